@@ -1,0 +1,1 @@
+"""spacedeform: cage-based space deformation with OpenCL cage coordinates."""
