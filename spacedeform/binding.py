@@ -1,0 +1,213 @@
+"""Bind geometry to a cage once, apply any number of poses; or deform in one pass.
+
+``bind`` computes the coordinates (the costly step) and returns a :class:`Binding`, which saves
+to a versioned ``.npz`` file (NumPy arrays and a JSON header; never pickled) recording the
+method, its parameters, the rest cage (and its hash) and the geometry it was made for.
+``deform`` fuses bind and apply chunk by chunk for one-shot use: it never holds the full weight
+matrix, so its memory is bounded by the chunk size, not by the point count.
+"""
+import hashlib
+import json
+import os
+import zipfile
+
+import numpy as np
+
+from . import __version__
+from .cage import Cage, CageError
+from .coordinates import Coordinates, apply_weights
+from .io import read
+from .io.atomic import atomic_output
+from .mvc import mean_value_coordinates, mean_value_weight_chunks
+
+#: method name -> (function returning Coordinates, generator of weight chunks)
+METHODS = {"mvc": (mean_value_coordinates, mean_value_weight_chunks)}
+FORMAT = "spacedeform-binding"
+FORMAT_VERSION = 1
+
+
+class BindingError(ValueError):
+    """A binding file that is unreadable, or that does not match the cage or geometry given."""
+
+
+def _method(method):
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; available: {', '.join(sorted(METHODS))}")
+    return METHODS[method]
+
+
+def as_cage(cage):
+    """A :class:`Cage` from a Cage or a cage file path."""
+    if isinstance(cage, Cage):
+        return cage
+    if isinstance(cage, (str, os.PathLike)):
+        return Cage.load(cage)
+    raise TypeError(f"cage must be a Cage or a path to a cage file, not {type(cage).__name__}")
+
+
+def posed_positions(cage, posed):
+    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's faces."""
+    if isinstance(posed, (str, os.PathLike)):
+        mesh = read(posed, kind="mesh")
+        if mesh.triangles.shape != cage.triangles.shape or np.any(mesh.triangles != cage.triangles):
+            raise CageError(f"{os.fspath(posed)}: the posed cage's triangles differ from the rest cage's "
+                            f"({len(mesh.vertices)} vertices / {len(mesh.triangles)} triangles against "
+                            f"{len(cage.vertices)} / {len(cage.triangles)})")
+        posed = mesh.vertices
+    return cage.posed_vertices(posed)
+
+
+def _points_of(geometry):
+    points = getattr(geometry, "points", geometry)
+    return np.asarray(points, dtype=np.float64)
+
+
+def points_hash(points):
+    """Hex SHA-256 of the points as float64 little-endian: identifies the bound geometry."""
+    return hashlib.sha256(np.ascontiguousarray(points, dtype="<f8").tobytes()).hexdigest()
+
+
+def _moved(geometry, new_points):
+    return geometry.moved(new_points) if hasattr(geometry, "moved") else new_points
+
+
+class Binding:
+    """Coordinates of one geometry with respect to a rest cage, ready to apply to any pose.
+
+    Attributes
+    ----------
+    coordinates : Coordinates
+    geometry : PointCloud, TriangleMesh, PolygonSoup, (n, 3) ndarray or None
+        What the binding deforms; ``None`` after :meth:`load` without geometry.
+    source : str or None
+        The geometry file the binding was made from, when known (used by ``spacedeform apply``).
+    """
+
+    def __init__(self, coordinates, geometry=None, *, source=None, points_sha256=None):
+        self.coordinates = coordinates
+        self.geometry = geometry
+        self.source = source
+        self.points_sha256 = points_sha256 or points_hash(_points_of(geometry))
+
+    @property
+    def cage(self):
+        return self.coordinates.cage
+
+    @property
+    def method(self):
+        return self.coordinates.method
+
+    def __len__(self):
+        return len(self.coordinates)
+
+    def __repr__(self):
+        return f"Binding(method={self.method!r}, points={len(self)}, cage={self.cage!r})"
+
+    def attach(self, geometry):
+        """Attach the geometry this binding was made for, refusing any other."""
+        points = _points_of(geometry)
+        if points.ndim != 2 or len(points) != len(self):
+            raise BindingError(f"the binding is for {len(self)} points, the geometry has "
+                               f"{len(points) if points.ndim == 2 else points.shape}")
+        if points_hash(points) != self.points_sha256:
+            raise BindingError("the geometry's points differ from those the binding was made for "
+                               "(same count, other coordinates)")
+        self.geometry = geometry
+        return self
+
+    def apply(self, posed_cage):
+        """The geometry deformed by ``posed_cage`` (a Cage, a (V, 3) array or a cage file)."""
+        if self.geometry is None:
+            raise BindingError("this binding has no geometry attached: pass geometry= to Binding.load "
+                               "or call attach(geometry)")
+        return _moved(self.geometry, self.coordinates.deform(posed_positions(self.cage, posed_cage)))
+
+    def save(self, path):
+        """Write the binding atomically to ``path`` (``.npz``: arrays and a JSON header)."""
+        header = {
+            "format": FORMAT, "version": FORMAT_VERSION, "spacedeform": __version__,
+            "method": self.method, "parameters": self.coordinates.parameters,
+            "cage_sha256": self.cage.hash(), "point_count": len(self),
+            "points_sha256": self.points_sha256,
+            "source": os.path.abspath(self.source) if self.source else None,
+        }
+        arrays = {
+            "header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+            "cage_vertices": self.cage.vertices, "cage_triangles": self.cage.triangles,
+            "weights": self.coordinates.weights,
+        }
+        with atomic_output(path) as handle:
+            np.savez(handle, **arrays)
+
+    @classmethod
+    def load(cls, path, *, geometry=None, cage=None):
+        """Read a binding file; refuses a mismatched ``cage`` or ``geometry`` when given."""
+        name = os.fspath(path)
+        try:
+            with np.load(name, allow_pickle=False) as archive:
+                missing = {"header", "cage_vertices", "cage_triangles", "weights"} - set(archive.files)
+                if missing:
+                    raise BindingError(f"{name}: not a spacedeform binding (missing {sorted(missing)})")
+                header = json.loads(archive["header"].tobytes().decode())
+                vertices, triangles = archive["cage_vertices"], archive["cage_triangles"]
+                weights = archive["weights"]
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
+            if isinstance(error, (BindingError, FileNotFoundError)):
+                raise
+            raise BindingError(f"{name}: unreadable binding file, truncated or not a binding ({error})") from None
+        if header.get("format") != FORMAT:
+            raise BindingError(f"{name}: not a spacedeform binding file")
+        if header.get("version") != FORMAT_VERSION:
+            raise BindingError(f"{name}: binding format version {header.get('version')}, this spacedeform "
+                               f"reads version {FORMAT_VERSION}")
+        rest = Cage(vertices, triangles)
+        if rest.hash() != header["cage_sha256"]:
+            raise BindingError(f"{name}: the stored cage does not match its recorded hash (corrupt file)")
+        if cage is not None and as_cage(cage).hash() != rest.hash():
+            raise BindingError(f"{name}: the binding was made for another rest cage "
+                               f"({len(rest.vertices)} vertices, hash {rest.hash()[:12]})")
+        if weights.shape != (header["point_count"], len(rest.vertices)):
+            raise BindingError(f"{name}: weights have shape {weights.shape}, expected "
+                               f"({header['point_count']}, {len(rest.vertices)})")
+        coordinates = Coordinates(weights, rest, header["method"], header["parameters"])
+        binding = cls(coordinates, None, source=header.get("source"),
+                      points_sha256=header["points_sha256"])
+        return binding.attach(geometry) if geometry is not None else binding
+
+
+def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress=True, source=None):
+    """Coordinates of ``geometry``'s points with respect to ``cage``, as a :class:`Binding`.
+
+    Parameters
+    ----------
+    geometry : PointCloud, TriangleMesh, PolygonSoup or (n, 3) array_like
+    cage : Cage or path
+    method : str
+        ``"mvc"`` (mean value coordinates).
+    dtype, device, progress
+        As for :func:`spacedeform.mean_value_coordinates`.
+    source : str, optional
+        The file the geometry came from, recorded in the binding.
+    """
+    coordinates_function, _ = _method(method)
+    cage = as_cage(cage)
+    coordinates = coordinates_function(_points_of(geometry), cage, dtype=dtype, device=device,
+                                       progress=progress)
+    return Binding(coordinates, geometry, source=source)
+
+
+def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True):
+    """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass, chunk by chunk.
+
+    Bind and apply are fused: each chunk's weights are used and dropped, so peak memory is bounded
+    by the chunk size whatever the point count. Returns the same kind of geometry (an ``(n, 3)``
+    array for an array input), every attribute kept and normals brought up to date.
+    """
+    _, chunks = _method(method)
+    cage = as_cage(cage)
+    posed = posed_positions(cage, posed_cage)
+    points = _points_of(geometry)
+    moved = np.empty_like(points)
+    for start, stop, weights in chunks(points, cage, dtype=dtype, device=device, progress=progress):
+        moved[start:stop] = apply_weights(weights, cage, posed)
+    return _moved(geometry, moved)

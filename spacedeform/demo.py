@@ -1,0 +1,212 @@
+"""The demo behind ``spacedeform demo OUTDIR`` and ``make demo``.
+
+It generates a synthetic scan of a carved "statue", builds a cage around it, bends and twists
+the cage, deforms the scan through the cage with mean value coordinates, and writes the scan,
+the cages and a before/after picture into ``OUTDIR``.
+"""
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_demo", "before_after_picture"]
+
+
+def _cage_edges(triangles):
+    t = np.asarray(triangles, dtype=np.int64)
+    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    return np.unique(np.sort(edges, axis=1), axis=0)
+
+
+def _rgb(cloud, index):
+    attrs = cloud.attributes
+    if all(k in attrs for k in ("red", "green", "blue")):
+        rgb = np.stack([np.asarray(attrs[k])[index] for k in ("red", "green", "blue")], 1).astype(np.float64)
+        top = 255.0 if rgb.max(initial=0) <= 255 else 65535.0
+        return np.clip(rgb / top, 0.0, 1.0)
+    z = cloud.points[index, 2]
+    span = np.ptp(z) or 1.0
+    import matplotlib
+
+    return matplotlib.colormaps["viridis"]((z - z.min()) / span)[:, :3]
+
+
+_LIGHT = np.array([-0.5, -0.8, 0.45]) / np.linalg.norm([-0.5, -0.8, 0.45])
+
+
+def _shade(cloud, index):
+    """Soft Lambert shading from the normals (1 everywhere when there are none): shows the relief."""
+    if cloud.normals is None:
+        return np.ones(len(index))
+    lambert = np.abs(np.asarray(cloud.normals)[index] @ _LIGHT)
+    return np.nan_to_num(0.6 + 0.4 * lambert, nan=1.0)
+
+
+def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, triangles, *,
+                         max_points=30_000, seed=0, titles=("rest", "deformed")):
+    """Write a PNG of the rest and deformed clouds side by side, cage wireframes overlaid.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output PNG file (written atomically).
+    rest, deformed : PointCloud
+        The clouds before and after; the same points are shown in both (a random subset of
+        at most ``max_points``), coloured by their ``red``/``green``/``blue`` attributes.
+    cage_vertices, posed_vertices : (V, 3) array_like of float
+        Rest and posed cage vertices.
+    triangles : (F, 3) array_like of int
+        Cage triangles.
+    max_points : int
+        Number of points drawn per panel at most.
+    seed : int
+        Seed of the subsampling.
+    titles : (str, str)
+        Panel titles.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    # the Agg canvas directly, no pyplot: works headless and leaves the user's backend alone
+    from matplotlib.figure import Figure
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    path = Path(path)
+    n = len(rest.points)
+    rng = np.random.default_rng(seed)
+    index = np.sort(rng.choice(n, size=min(n, int(max_points)), replace=False)) if n else np.zeros(0, int)
+    colours = _rgb(rest, index)
+    shades = [_shade(rest, index), _shade(deformed, index)]
+    edges = _cage_edges(triangles)
+    panels = [
+        (np.asarray(rest.points)[index], np.asarray(cage_vertices, dtype=np.float64), titles[0]),
+        (np.asarray(deformed.points)[index], np.asarray(posed_vertices, dtype=np.float64), titles[1]),
+    ]
+    everything = np.concatenate([p for pts, cage, _ in panels for p in (pts, cage)])
+    lo, hi = everything.min(axis=0), everything.max(axis=0)
+    lo, hi = lo - 0.03 * (hi - lo).max(), hi + 0.03 * (hi - lo).max()
+
+    elev, azim = 14.0, -62.0
+    towards_viewer = np.array([np.cos(np.radians(elev)) * np.cos(np.radians(azim)),
+                               np.cos(np.radians(elev)) * np.sin(np.radians(azim)), np.sin(np.radians(elev))])
+    clouds = (rest, deformed)
+    fig = Figure(figsize=(11, 8), dpi=110)
+    FigureCanvasAgg(fig)
+    for k, (pts, cage, title) in enumerate(panels):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        rgb = colours * shades[k][:, None]
+        normals = clouds[k].normals
+        if normals is not None:
+            # matplotlib has no depth test: draw only the points facing the viewer
+            front = np.asarray(normals)[index] @ towards_viewer > -0.05
+            pts, rgb = pts[front], rgb[front]
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=rgb, s=1.0, marker="o", edgecolors="none",
+                   depthshade=False)
+        ax.add_collection3d(Line3DCollection(cage[edges], colors=(0.15, 0.15, 0.2, 0.55), linewidths=0.7))
+        ax.scatter(cage[:, 0], cage[:, 1], cage[:, 2], c="k", s=4, depthshade=False)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(tuple(hi - lo))  # equal scaling on the three axes
+        ax.locator_params(nbins=4)
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        ax.set_title(f"{title} ({len(index):,} of {n:,} points shown)")
+    fig.suptitle("spacedeform: cage-based deformation of a synthetic scan (mean value coordinates)")
+    fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.92, wspace=-0.2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress=True):
+    """Generate, cage, pose and deform a synthetic scan; write the results into ``outdir``.
+
+    Parameters
+    ----------
+    outdir : str or os.PathLike
+        Output folder, created if needed. Receives ``scan_rest.ply``, ``scan_deformed.ply``,
+        ``cage_rest.ply``, ``cage_posed.ply`` and ``before_after.png``.
+    n_points : int
+        Number of points of the synthetic scan.
+    device : str, optional
+        Engine device (see :func:`spacedeform.deform`); ``None`` picks the default.
+    dtype : {"float32", "float64"}
+        Precision on the device.
+    progress : bool
+        Show progress bars.
+
+    Returns
+    -------
+    dict
+        ``timings`` (seconds per step: ``generate``, ``deform``, ``write``, ``picture``,
+        ``total``), ``paths`` (name -> pathlib.Path of each file written), ``n_points``,
+        ``cage_vertices``, ``cage_triangles`` and ``outdir``.
+    """
+    from spacedeform.binding import deform
+    from spacedeform.cage import Cage
+    from spacedeform.datasets import posed_cage, scan_cage, synthetic_scan
+    from spacedeform.geometry import TriangleMesh
+    from spacedeform.io import write
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    start = time.perf_counter()
+
+    def step(name, t0):
+        timings[name] = time.perf_counter() - t0
+        return time.perf_counter()
+
+    t0 = time.perf_counter()
+    scan = synthetic_scan(n_points)
+    cage_vertices, cage_triangles = scan_cage()
+    posed = posed_cage(cage_vertices)
+    cage = Cage(cage_vertices, cage_triangles)
+    t0 = step("generate", t0)
+    print(f"generate: synthetic scan of {len(scan):,} points, cage of {len(cage_vertices)} vertices / "
+          f"{len(cage_triangles)} triangles, posed (bent and twisted) ... {timings['generate']:.2f} s", flush=True)
+
+    deformed = deform(scan, cage, posed, method="mvc", device=device, dtype=dtype, progress=progress)
+    t0 = step("deform", t0)
+    print(f"bind+deform: mean value coordinates, {len(scan):,} points x {len(cage_vertices)} cage vertices "
+          f"({dtype}) ... {timings['deform']:.2f} s", flush=True)
+
+    paths = {
+        "scan_rest": outdir / "scan_rest.ply",
+        "scan_deformed": outdir / "scan_deformed.ply",
+        "cage_rest": outdir / "cage_rest.ply",
+        "cage_posed": outdir / "cage_posed.ply",
+    }
+    write(paths["scan_rest"], scan)
+    write(paths["scan_deformed"], deformed)
+    write(paths["cage_rest"], TriangleMesh(cage_vertices, cage_triangles))
+    write(paths["cage_posed"], TriangleMesh(posed, cage_triangles))
+    t0 = step("write", t0)
+    print(f"write: {', '.join(p.name for p in paths.values())} in {outdir} ... {timings['write']:.2f} s", flush=True)
+
+    paths["before_after"] = before_after_picture(outdir / "before_after.png", scan, deformed,
+                                                 cage_vertices, posed, cage_triangles)
+    t0 = step("picture", t0)
+    print(f"picture: {paths['before_after']} ... {timings['picture']:.2f} s", flush=True)
+    timings["total"] = time.perf_counter() - start
+    print(f"done in {timings['total']:.2f} s", flush=True)
+    return {
+        "outdir": outdir,
+        "n_points": len(scan),
+        "cage_vertices": len(cage_vertices),
+        "cage_triangles": len(cage_triangles),
+        "timings": timings,
+        "paths": paths,
+    }

@@ -1,0 +1,149 @@
+"""Reading and writing geometry files.
+
+``read(path)`` picks the format from the extension (case-insensitive) and returns a
+:class:`~spacedeform.geometry.PointCloud`, :class:`~spacedeform.geometry.TriangleMesh` or
+:class:`~spacedeform.geometry.PolygonSoup`; ``write(path, geometry)`` writes one back, atomically.
+
+======  =====================================  ==========================================
+ext     read as                                write accepts
+======  =====================================  ==========================================
+.ply    PointCloud (no faces) / TriangleMesh   PointCloud, TriangleMesh, PolygonSoup
+.pcd    PointCloud                             PointCloud (binary PCD)
+.xyz    PointCloud                             PointCloud
+.las    PointCloud                             PointCloud
+.laz    PointCloud                             PointCloud
+.obj    TriangleMesh                           TriangleMesh, PolygonSoup
+.off    TriangleMesh                           TriangleMesh, PolygonSoup
+.stl    PolygonSoup                            PolygonSoup, TriangleMesh (binary STL)
+======  =====================================  ==========================================
+
+``read(path, kind="soup")`` reads a mesh file as a PolygonSoup, ``kind="mesh"`` welds an STL
+into a TriangleMesh (exactly equal corners merged), ``kind="cloud"`` gives a mesh file's vertices
+as a PointCloud (normals and vertex attributes kept).
+"""
+import os
+
+import numpy as np
+
+from ..geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh
+from .atomic import atomic_output
+from .errors import GeometryFileError
+
+__all__ = ["read", "write", "GeometryFileError", "atomic_output", "SUPPORTED_EXTENSIONS"]
+
+
+def _formats():
+    from . import las, obj, off, pcd, ply, stl, xyz
+    return {
+        ".ply": ply, ".pcd": pcd, ".xyz": xyz, ".las": las, ".laz": las,
+        ".obj": obj, ".off": off, ".stl": stl,
+    }
+
+
+SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl")
+_KINDS = (None, "cloud", "mesh", "soup")
+
+
+def _module_for(path):
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    module = _formats().get(ext)
+    if module is None:
+        raise GeometryFileError(
+            path, f"unknown extension {ext or '(none)'!r}; supported: "
+                  + ", ".join(SUPPORTED_EXTENSIONS))
+    return module
+
+
+def _mesh_to_soup(mesh):
+    return PolygonSoup(mesh.vertices[mesh.triangles])
+
+
+def _soup_to_mesh(soup):
+    flat = soup.points
+    unique, inverse = np.unique(flat, axis=0, return_inverse=True)
+    return TriangleMesh(unique, inverse.reshape(-1, 3), face_attributes=soup.face_attributes)
+
+
+def read(path, *, kind=None):
+    """Read a geometry file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    kind : {None, "cloud", "mesh", "soup"}, optional
+        Convert to this kind; ``None`` keeps the format's natural kind.
+
+    Returns
+    -------
+    PointCloud or TriangleMesh or PolygonSoup
+
+    Raises
+    ------
+    GeometryFileError
+        For an unknown extension or a malformed file (the message names the file).
+    """
+    if kind not in _KINDS:
+        raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}")
+    module = _module_for(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{os.fspath(path)}: no such file")
+    try:
+        geometry = module.read(path)
+    except GeometryError as exc:  # bad geometry inside a well-formed file
+        raise GeometryFileError(path, str(exc)) from exc
+    if kind is None:
+        return geometry
+    if kind == "soup":
+        if isinstance(geometry, TriangleMesh):
+            return _mesh_to_soup(geometry)
+        if isinstance(geometry, PolygonSoup):
+            return geometry
+    elif kind == "mesh":
+        if isinstance(geometry, PolygonSoup):
+            return _soup_to_mesh(geometry)
+        if isinstance(geometry, TriangleMesh):
+            return geometry
+    elif kind == "cloud":
+        if isinstance(geometry, TriangleMesh):
+            return PointCloud(geometry.vertices, normals=geometry.normals,
+                              attributes=geometry.vertex_attributes)
+        if isinstance(geometry, PolygonSoup):
+            return PointCloud(geometry.points)
+        return geometry
+    raise GeometryFileError(path, f"holds a {type(geometry).__name__}, cannot read it as "
+                                  f"kind={kind!r}")
+
+
+def write(path, geometry):
+    """Write ``geometry`` to ``path`` atomically, in the format named by the extension.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    geometry : PointCloud or TriangleMesh or PolygonSoup
+
+    Raises
+    ------
+    GeometryFileError
+        For an unknown extension.
+    TypeError
+        When the format cannot hold this kind of geometry.
+    """
+    module = _module_for(path)
+    if isinstance(geometry, PolygonSoup) and PolygonSoup not in module.WRITES \
+            and TriangleMesh in module.WRITES:
+        geometry = _soup_to_mesh_unwelded(geometry)
+    elif isinstance(geometry, TriangleMesh) and TriangleMesh not in module.WRITES \
+            and PolygonSoup in module.WRITES:
+        geometry = _mesh_to_soup(geometry)
+    if not isinstance(geometry, module.WRITES):
+        raise TypeError(f"{os.path.splitext(os.fspath(path))[1]} files cannot hold a "
+                        f"{type(geometry).__name__}; they take "
+                        + ", ".join(k.__name__ for k in module.WRITES))
+    module.write(path, geometry)
+
+
+def _soup_to_mesh_unwelded(soup):
+    m = soup.corners.shape[0]
+    return TriangleMesh(soup.points, np.arange(3 * m, dtype=np.int64).reshape(m, 3),
+                        face_attributes=soup.face_attributes)

@@ -1,0 +1,128 @@
+"""ASPRS LAS and LAZ point clouds through ``laspy`` (LAZ with the ``lazrs`` backend).
+
+Points are the scaled float64 coordinates ``X * scale + offset`` (full precision). Every other
+point dimension becomes an attribute holding the **stored** values bit for bit, in point-format
+order: the packed sub-byte fields (``return_number``, ``classification``, flags...) as their small
+integers, and extra-bytes dimensions as their raw stored values (not scaled). The header
+(version, point format, scales, offsets, VLRs and EVLRs, hence the CRS) is kept in ``source``.
+
+Writing reuses that header and re-quantises the points with its scales and offsets
+(``round((x - offset) / scale)``); a coordinate that no longer fits the int32 range raises
+:class:`~spacedeform.geometry.GeometryError`. A cloud that did not come from a LAS file is
+written as LAS 1.4, point format 7 when it has ``red green blue`` attributes and 6 otherwise,
+with offsets at the minimum and the finest power-of-ten scale that fits; attributes named like
+standard dimensions fill them, the others (and normals, as ``normal_x/y/z``) become extra bytes.
+"""
+import copy
+import os
+
+import laspy
+import numpy as np
+
+from ..geometry import GeometryError, PointCloud
+from .atomic import atomic_output
+from .errors import GeometryFileError
+
+WRITES = (PointCloud,)
+_XYZ = ("X", "Y", "Z")
+
+
+def read(path):
+    try:
+        las = laspy.read(os.fspath(path))
+    except Exception as exc:  # laspy / lazrs raise several kinds for corrupt or short files
+        raise GeometryFileError(path, f"cannot read LAS/LAZ: {exc}") from None
+    raw = las.points.array
+    header = las.header
+    n = len(raw)
+    if header.point_count != n:
+        raise GeometryFileError(path, f"header announces {header.point_count} points, "
+                                      f"the file holds {n}")
+    scales, offsets = header.scales, header.offsets
+    points = np.column_stack([raw[a].astype(np.float64) * scales[i] + offsets[i]
+                              for i, a in enumerate(_XYZ)])
+    attributes = {}
+    for name in las.point_format.dimension_names:
+        if name in _XYZ:
+            continue
+        if name in raw.dtype.names:
+            attributes[name] = raw[name].copy()
+        else:
+            attributes[name] = np.array(las.points[name])
+    source = {"format": "las", "header": header, "raw": raw.copy()}
+    return PointCloud(points, attributes=attributes, source=source)
+
+
+def _quantise(points, scales, offsets):
+    q = np.round((points - offsets) / scales)
+    bad = ~((q >= np.iinfo(np.int32).min) & (q <= np.iinfo(np.int32).max)).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise GeometryError(
+            f"{idx.size} points no longer fit the LAS int32 coordinate range with scales "
+            f"{list(scales)} and offsets {list(offsets)} (indices "
+            + ", ".join(map(str, idx[:10])) + ("..." if idx.size > 10 else "")
+            + "); write to a new header with other offsets/scales")
+    return q.astype(np.int32)
+
+
+def _fresh_header(cloud):
+    has_rgb = all(c in cloud.attributes for c in ("red", "green", "blue"))
+    header = laspy.LasHeader(version="1.4", point_format=7 if has_rgb else 6)
+    pts = cloud.points
+    lo = np.floor(pts.min(axis=0)) if len(pts) else np.zeros(3)
+    extent = (pts.max(axis=0) - lo) if len(pts) else np.ones(3)
+    exponent = np.ceil(np.log10(np.maximum(extent, 1e-300) / 2.0e9))
+    header.scales = 10.0 ** np.clip(exponent, -9, None)
+    header.offsets = lo
+    standard = set(header.point_format.dimension_names)
+    extra = []
+    columns = {}
+    for name, value in cloud.attributes.items():
+        value = np.asarray(value)
+        if name in standard:
+            continue
+        flat = value.reshape(len(pts), -1)
+        names = [name] if value.ndim == 1 else [f"{name}_{j}" for j in range(flat.shape[1])]
+        for j, sub in enumerate(names):
+            columns[sub] = flat[:, j]
+    if cloud.normals is not None:
+        columns.update(zip(("normal_x", "normal_y", "normal_z"), cloud.normals.T))
+    for name, value in columns.items():
+        dt = np.dtype("u1") if value.dtype.kind == "b" else value.dtype
+        if dt.kind not in "iuf":
+            raise TypeError(f"LAS cannot store attribute {name!r} of dtype {value.dtype}")
+        extra.append(laspy.ExtraBytesParams(name=name, type=dt))
+    if extra:
+        header.add_extra_dims(extra)
+    return header, columns
+
+
+def write(path, cloud):
+    src = cloud.source if isinstance(cloud.source, dict) and cloud.source.get("format") == \
+        "las" else None
+    n = len(cloud)
+    compress = os.fspath(path).lower().endswith(".laz")
+    if src is not None and len(src["raw"]) == n:
+        header = copy.deepcopy(src["header"])
+        raw = src["raw"].copy()
+        extra_columns = {}
+    else:
+        header, extra_columns = _fresh_header(cloud)
+        raw = np.zeros(n, header.point_format.dtype())
+    xyz = _quantise(cloud.points, np.asarray(header.scales), np.asarray(header.offsets))
+    las = laspy.LasData(header)
+    las.points = laspy.ScaleAwarePointRecord(raw, header.point_format, header.scales,
+                                             header.offsets)
+    array = las.points.array
+    for name, value in cloud.attributes.items():
+        if name in array.dtype.names:
+            array[name] = value
+        elif name in las.point_format.dimension_names:
+            las.points[name] = value
+    for name, value in extra_columns.items():
+        array[name] = value
+    for i, axis in enumerate(_XYZ):
+        array[axis] = xyz[:, i]
+    with atomic_output(path, "wb") as out:
+        las.write(out, do_compress=compress)
