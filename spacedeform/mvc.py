@@ -1,14 +1,18 @@
 """Mean value coordinates (Ju, Schaefer, Warren, "Mean value coordinates for closed triangular
 meshes", SIGGRAPH 2005), in OpenCL (``kernels/mvc.cl``) and in its NumPy float64 twin.
 
-Both use the same reformulation of the paper's weights (see ``kernels/mvc.cl``): per edge the
-angle theta, sin(theta) and 1 - cos(theta) from the chord between unit vectors; the spherical law
-of cosines for the paper's c_i; the triple product for its s_i; one division per triangle.
+Both use the same reformulation of the paper's weights (see ``kernels/mvc.cl``): per edge, the
+angle and its functions from the chord between unit vectors; the spherical law of cosines for
+the paper's c_i and the triple product for its s_i; one division per triangle; a numerator
+summed from its O(theta^4) terms only, so that small spherical triangles lose nothing.
 
 Points are first expressed about the cage's centre and in units of its size (the coordinates
 do not change under a similarity), so float32 kernels keep their precision for georeferenced
-data. Points the float32 kernel cannot resolve — within 1e-3 cage sizes of the surface, or
-farther than 50 cage sizes — are flagged by the kernel and re-evaluated by the float64 twin.
+data. Points the float32 kernel cannot resolve — within 1e-3 cage sizes of the surface, farther
+than 50 cage sizes, or where its own rounding-error estimate exceeds 1e-5 of the total weight
+(typically outside the cage, where front and back faces cancel) — are flagged by the kernel and
+re-evaluated in float64: by the float64 kernel where the device has it, then by the NumPy twin
+for the few the float64 kernel flags in turn (within 1e-8 cage sizes of the surface).
 A point on a face, an edge or a vertex gets the interpolating limit: the barycentric
 coordinates of its projection onto that face.
 """
@@ -22,8 +26,12 @@ from .progress import progress_bar
 #: Within this distance (cage sizes) of a vertex, or this angular gap of a face or edge
 #: (pi minus the half perimeter of the spherical triangle), the twin interpolates on the face.
 ON_CAGE = 1e-10
-#: Kernel tolerances by float type: (near the cage, far from the cage), in cage sizes.
-KERNEL_TOLERANCES = {"float32": (1e-3, 50.0), "float64": (1e-8, 1e6)}
+#: Kernel tolerances by float type: near the cage and far from it (cage sizes), the largest
+#: estimated relative rounding error of the weights, and the unit roundoff.
+KERNEL_TOLERANCES = {
+    "float32": dict(NEAR_TOLERANCE=1e-3, FAR_TOLERANCE=50.0, ERROR_TOLERANCE=1e-5, ROUNDING=6e-8),
+    "float64": dict(NEAR_TOLERANCE=1e-8, FAR_TOLERANCE=1e100, ERROR_TOLERANCE=1e-12, ROUNDING=1.2e-16),
+}
 #: Query points x triangles evaluated per NumPy block.
 TWIN_BLOCK = 1 << 20
 
@@ -59,30 +67,61 @@ def mean_value_weights_numpy(points, vertices, triangles):
     return out
 
 
+#: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
+_ASIN_RATIO_TAYLOR = [0.16666666666666666, 0.075, 0.044642857142857144, 0.030381944444444444,
+                      0.022372159090909092, 0.017352764423076924, 0.01396484375, 0.011551800896139705,
+                      0.009761609529194078, 0.008390335809616815, 0.0073125258735988454]
+
+
+def _edge_terms(half_chord2):
+    """theta, q = theta / sin(theta), q - 1, G = theta sin(theta) - l^2 and L = 1 - cos(theta) of
+    edges from a^2 = (l / 2)^2, the small ones without cancellation (as ``EDGE`` in mvc.cl)."""
+    a2 = np.minimum(half_chord2, 1.0)
+    a, b = np.sqrt(a2), np.sqrt(1.0 - a2)
+    m = np.minimum(a, b)
+    z = m * m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        direct = (np.arcsin(m) / m - 1.0) / z
+    P = np.where(z < 0.05, np.polynomial.polynomial.polyval(z, _ASIN_RATIO_TAYLOR), direct)
+    asin_m = m + m * z * P
+    small = a <= b
+    theta = 2.0 * np.where(small, asin_m, 0.5 * np.pi - asin_m)
+    sine = 2.0 * a * b
+    inv_1b = 1.0 / (1.0 + b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q_large = np.where(sine > 1e-300, theta / sine, 1.0)
+        qm1 = np.where(small, a2 * (inv_1b + P) / b, q_large - 1.0)
+    G = np.where(small, 4.0 * a2 * a2 * (P * b - inv_1b), theta * sine - 4.0 * a2)
+    return theta, 1.0 + qm1, qm1, G, 2.0 * a2
+
+
 def _twin_block(points, vertices, triangles, corner_matrices):
     offsets = vertices[None, :, :] - points[:, None, :]
     distance = np.linalg.norm(offsets, axis=2)
     unit = offsets / np.maximum(distance, 1e-300)[:, :, None]
-    u = [unit[:, triangles[:, k]] for k in range(3)]
-    theta, sine, ratio, one_minus_cos = [], [], [], []
-    for k in range(3):
-        chord2 = np.minimum(np.sum((u[(k + 1) % 3] - u[(k + 2) % 3]) ** 2, axis=2), 4.0)
-        chord = np.sqrt(chord2)
-        t = 2.0 * np.arcsin(0.5 * chord)
-        s = chord * np.sqrt(1.0 - 0.25 * chord2)
-        theta.append(t)
-        sine.append(s)
-        ratio.append(np.divide(t, s, out=np.ones_like(t), where=s > 1e-300))
-        one_minus_cos.append(0.5 * chord2)
-    det = np.einsum("ptk,ptk->pt", np.cross(u[0], u[1]), u[2])
+    corners = [triangles[:, k] for k in range(3)]
+
+    def half_chord2(j, k):
+        # |u_j - u_k|^2 / 4 from the exact edge vector: u_j - u_k = (delta - u_k (d_j - d_k)) / d_j,
+        # d_j - d_k = delta . (e_j + e_k) / (d_j + d_k); no cancellation between nearby unit vectors.
+        delta = vertices[corners[j]] - vertices[corners[k]]
+        dj, dk = np.maximum(distance[:, corners[j]], 1e-300), distance[:, corners[k]]
+        gap = np.einsum("td,ptd->pt", delta, offsets[:, corners[j]] + offsets[:, corners[k]]) / (dj + dk)
+        chord = (delta[None] - unit[:, corners[k]] * gap[:, :, None]) / dj[:, :, None]
+        return 0.25 * np.sum(chord ** 2, axis=2)
+
+    theta, q, qm1, G, L = zip(*(_edge_terms(half_chord2((k + 1) % 3, (k + 2) % 3)) for k in range(3)))
+    # det[u_0 u_1 u_2] = n . u_0 / (d_1 d_2) with the triangle's exact normal n = (v1 - v0) x (v2 - v0)
+    normals = np.cross(vertices[corners[1]] - vertices[corners[0]], vertices[corners[2]] - vertices[corners[0]])
+    det = np.einsum("td,ptd->pt", normals, unit[:, corners[0]]) / (distance[:, corners[1]] * distance[:, corners[2]])
     inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=np.abs(det) > 1e-300)
-    L = one_minus_cos
-    N = [L[(k + 1) % 3] + L[(k + 2) % 3] - L[k] - L[(k + 1) % 3] * L[(k + 2) % 3] for k in range(3)]
     inv_distance = 1.0 / np.maximum(distance, 1e-300)
     weights = np.zeros((len(points), len(vertices)))
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
-        w = (theta[i] * sine[i] - N[j] * ratio[k] - N[k] * ratio[j]) * inv_det
+        # theta_i sin(theta_i) - N_j q_k - N_k q_j from O(l^4) terms (NUMERATOR in mvc.cl)
+        w = (G[i] - (L[k] + L[i] - L[j]) * qm1[k] + L[k] * L[i] * q[k]
+             - (L[i] + L[j] - L[k]) * qm1[j] + L[i] * L[j] * q[j]) * inv_det
         w *= inv_distance[:, triangles[:, i]]
         weights += (corner_matrices[i].T @ w.T).T
     total = weights.sum(axis=1, keepdims=True)
@@ -214,16 +253,17 @@ def triangle_edge_table(triangles):
 class _OpenCLMeanValue:
     """The mean value kernel bound to one cage on one device."""
 
-    def __init__(self, engine, local_vertices, triangles, dtype):
+    def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None):
+        """``shared``: force the shared-corner kernel on (True) or off (False); default by device."""
         import pyopencl as cl
 
         self.engine = engine
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
-        near, far = KERNEL_TOLERANCES[self.dtype]
-        defines = dict(NEAR_TOLERANCE=near, GAP_TOLERANCE=near, FAR_TOLERANCE=far)
+        defines = dict(KERNEL_TOLERANCES[self.dtype])
+        defines["GAP_TOLERANCE"] = defines["NEAR_TOLERANCE"]
         if self.dtype == "float64":
-            defines["USE_BUILTIN_ASIN"] = 1
+            defines["DOUBLE_ASIN"] = 1
         self.program = engine.program("mvc", self.dtype, **defines)
         self.local_vertices = local_vertices
         self.triangles = triangles
@@ -231,29 +271,43 @@ class _OpenCLMeanValue:
         self.n_vertices = len(local_vertices)
         self.chunk_points = engine.chunk_points((self.n_vertices + 3) * itemsize + 4, self.dtype)
         self.lanes = LANES[self.dtype]
-        vertices4 = np.zeros((self.n_vertices, 4), dtype=self.real)
-        vertices4[:, :3] = local_vertices
-        triangles4 = np.zeros((len(triangles), 4), dtype=np.int32)
-        triangles4[:, :3] = triangles
-        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        self.vertices_buffer = cl.Buffer(engine.context, flags, hostbuf=vertices4)
-        self.triangles_buffer = cl.Buffer(engine.context, flags, hostbuf=triangles4)
         edges, triangle_edges = triangle_edge_table(triangles)
         self.n_edges = len(edges)
+        v = np.asarray(local_vertices, dtype=np.float64)
+        corners = [v[triangles[:, k]] for k in range(3)]
+        normals = np.cross(corners[1] - corners[0], corners[2] - corners[0])
+        normals = np.hstack([normals, np.linalg.norm(normals, axis=1, keepdims=True)])
+        triangle_edge_vectors = np.stack([corners[1] - corners[2], corners[2] - corners[0],
+                                          corners[0] - corners[1]], axis=1)
+        mf = cl.mem_flags
+
+        def constant(array, dtype):
+            """A read-only device copy of ``array`` padded with zeros to 4 in its last axis."""
+            array = np.asarray(array)
+            padded = np.zeros(array.shape[:-1] + (4,), dtype=dtype)
+            padded[..., :array.shape[-1]] = array
+            return cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=padded)
+
+        self.vertices_buffer = constant(v, self.real)
+        self.triangles_buffer = constant(triangles, np.int32)
+        self.normals_buffer = constant(normals, self.real)
         vector_bytes = itemsize * self.lanes
-        self.local_bytes = (4 * vector_bytes * self.n_vertices, 4 * vector_bytes * self.n_edges)
+        self.local_bytes = (5 * vector_bytes * self.n_vertices, 5 * vector_bytes * self.n_edges)
         device = engine.device
-        self.shared = bool(device.type & cl.device_type.CPU) and sum(self.local_bytes) <= device.local_mem_size
-        self.host_memory = bool(device.type & cl.device_type.CPU)
-        self._host = (None, None)
+        fits = sum(self.local_bytes) <= device.local_mem_size
+        self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
         if self.shared:
             self.kernel = cl.Kernel(self.program, "mean_value_weights_shared")
-            table = np.zeros((len(triangles), 4), dtype=np.int32)
-            table[:, :3] = triangle_edges
-            self.edges_buffer = cl.Buffer(engine.context, flags, hostbuf=edges.astype(np.int32))
-            self.triangle_edges_buffer = cl.Buffer(engine.context, flags, hostbuf=table)
+            self.edges_buffer = cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                          hostbuf=np.ascontiguousarray(edges, dtype=np.int32))
+            self.edge_vectors_buffer = constant(v[edges[:, 0]] - v[edges[:, 1]], self.real)
+            self.triangle_edges_buffer = constant(triangle_edges, np.int32)
         else:
             self.kernel = cl.Kernel(self.program, "mean_value_weights")
+            self.triangle_edge_vectors_buffer = constant(triangle_edge_vectors, self.real)
+        self.host_memory = bool(device.type & cl.device_type.CPU)
+        self._precise = None
+        self._host = (None, None)
 
     def evaluate(self, local_points, out, column):
         """Weights of normalized points into columns ``column:column + m`` of ``out`` ``(V, ncols)``.
@@ -284,12 +338,14 @@ class _OpenCLMeanValue:
         layout = (np.int32(padded), weights_buffer, np.int32(stride), np.int32(offset), flags_buffer)
         if self.shared:
             self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
-                        self.triangles_buffer, self.edges_buffer, self.triangle_edges_buffer,
+                        self.triangles_buffer, self.normals_buffer, self.edges_buffer,
+                        self.edge_vectors_buffer, self.triangle_edges_buffer,
                         *counts, np.int32(self.n_edges), *layout,
                         cl.LocalMemory(self.local_bytes[0]), cl.LocalMemory(self.local_bytes[1]))
         else:
             self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
-                        self.triangles_buffer, *counts, *layout)
+                        self.triangles_buffer, self.normals_buffer, self.triangle_edge_vectors_buffer,
+                        *counts, *layout)
         flags = np.empty(padded, dtype=np.int32)
         cl.enqueue_copy(queue, flags, flags_buffer)
         if weights_buffer is self._host[1]:
@@ -303,9 +359,19 @@ class _OpenCLMeanValue:
         queue.finish()
         flagged = np.flatnonzero(flags[:count])
         if flagged.size:
-            out[:, column + flagged] = mean_value_weights_numpy(
-                local_points[flagged], self.local_vertices, self.triangles).T
+            out[:, column + flagged] = self._reevaluate(local_points[flagged])
         return flagged.size
+
+    def _reevaluate(self, local_points):
+        """float64 weights ``(V, m)`` of points this kernel flagged: by the float64 kernel when
+        this kernel is float32 and the device has float64, else by the NumPy twin."""
+        if self.dtype == "float32" and self.engine.has_float64:
+            if self._precise is None:
+                self._precise = _OpenCLMeanValue(self.engine, self.local_vertices, self.triangles, "float64")
+            storage = np.empty((self.n_vertices, -(-len(local_points) // LANES["float64"]) * LANES["float64"]))
+            self._precise.evaluate(local_points, storage, 0)
+            return storage[:, :len(local_points)]
+        return mean_value_weights_numpy(local_points, self.local_vertices, self.triangles).T
 
     def _host_buffer(self, out):
         """A device buffer over the host array ``out``, made once per array."""

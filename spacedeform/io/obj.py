@@ -17,7 +17,7 @@ normals, and the faces as stored.
 """
 import numpy as np
 
-from ..geometry import PolygonSoup, TriangleMesh, fan_triangulate, vertex_normals
+from ..geometry import TriangleMesh, fan_triangulate, vertex_normals
 from ._text import floats, fmt, read_lines
 from .atomic import atomic_output
 from .errors import GeometryFileError
@@ -116,7 +116,7 @@ def read(path):
         face_arg = [np.array(f, dtype=np.int64) for f in faces]
     else:
         face_arg = np.zeros((0, 3), dtype=np.int64)
-    triangles, owner, split = fan_triangulate(face_arg)
+    triangles, _, split = fan_triangulate(face_arg)
     if any_nrm:
         acc = np.zeros((n, 3))
         count = np.zeros(n)
