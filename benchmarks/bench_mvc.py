@@ -193,7 +193,8 @@ def bench_bind(sizes, with_vtk):
             subset = points[:sizes[size_key]]
             seconds, error = bind(subset, cage)
             rows.append({"cage_vertices": len(cage.vertices), "cage_triangles": len(cage.triangles),
-                         "implementation": name, "points": len(subset), "seconds": seconds,
+                         "implementation": name, "points": len(subset),
+                         "subset": len(subset) < len(points), "seconds": seconds,
                          "tri_points_per_s": len(subset) * len(cage.triangles) / seconds,
                          "affine_max_error": error})
     add_ratios(rows)
@@ -324,12 +325,13 @@ def print_report(result):
     print(f"machine: {result['machine']['cpu']}, {result['machine']['logical_cores']} cores, "
           f"{result['machine']['ram_bytes'] / 2**30:.1f} GiB; device: {result['device']}")
     print(f"{'cage V':>6} {'tris':>5}  {'implementation':<15} {'points':>8} {'seconds':>8} "
-          f"{'tri·pt/s':>9} {'/VTK':>6} {'/numpy':>7} {'affine err':>10}")
+          f"{'tri·pt/s':>9} {'/VTK':>6} {'/numpy':>7} {'affine err':>10}  note")
     for row in result["bind"]:
-        print(f"{row['cage_vertices']:>6} {row['cage_triangles']:>5}  {row['implementation']:<15} "
+        line = (f"{row['cage_vertices']:>6} {row['cage_triangles']:>5}  {row['implementation']:<15} "
               f"{row['points']:>8} {row['seconds']:>8.3f} {row['tri_points_per_s']:>9.3g} "
               f"{ratio(row['over_vtk']):>6} {ratio(row['over_numpy-float64']):>7} "
-              f"{row['affine_max_error']:>10.1e}")
+              f"{row['affine_max_error']:>10.1e}  {'subset of the points' if row['subset'] else ''}")
+        print(line.rstrip())
     apply = result["apply"]
     print(f"\napply, {apply['points']} points x {apply['cage_vertices']} cage vertices "
           f"({apply['weights_dtype']} weights, {apply['weights_bytes'] / 2**30:.2f} GiB): "
@@ -344,10 +346,14 @@ def print_report(result):
           f"before the deform {oneshot['peak_rss_before_deform_bytes'] / 2**20:.0f} MiB, "
           f"during the deform {oneshot['deform_peak_rss_bytes'] / 2**20:.0f} MiB; "
           f"points + result arrays {oneshot['points_and_result_bytes'] / 2**20:.0f} MiB)")
+    if result["source_changed_during_run"]:
+        print("WARNING: spacedeform's sources changed during the run; the figures mix two versions")
+    print(f"load average at start {result['machine']['load_average_at_start'][0]:.2f}, "
+          f"at end {result['load_average_at_end'][0]:.2f}")
     print("\ntargets:")
     for name, entry in result["targets"].items():
         state = {True: "met", False: "NOT met", None: "not measured"}[entry["met"]]
-        measured = "-" if entry["measured"] is None else f"{entry['measured']:.3g}"
+        measured = "-" if entry["measured"] is None else f"{entry['measured']:.4g}"
         print(f"  {name}: {entry['sense']} {entry['target']:.3g}, measured {measured}: {state}")
 
 
@@ -392,6 +398,8 @@ def main():
     result["oneshot"] = bench_oneshot(sizes["oneshot"])
     result["targets"] = targets_report(result["bind"], result["apply"], result["oneshot"])
     result["elapsed_s"] = (datetime.datetime.now().astimezone() - started).total_seconds()
+    result["load_average_at_end"] = os.getloadavg()
+    result["source_changed_during_run"] = source_digest() != result["versions"]["spacedeform_source_sha256"]
     print_report(result)
     path = arguments.json or default_json_path()
     write_json(result, path)

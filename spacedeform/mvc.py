@@ -105,7 +105,7 @@ def _twin_block(points, vertices, triangles, corner_matrices):
         # |u_j - u_k|^2 / 4 from the exact edge vector: u_j - u_k = (delta - u_k (d_j - d_k)) / d_j,
         # d_j - d_k = delta . (e_j + e_k) / (d_j + d_k); no cancellation between nearby unit vectors.
         delta = vertices[corners[j]] - vertices[corners[k]]
-        dj, dk = np.maximum(distance[:, corners[j]], 1e-300), distance[:, corners[k]]
+        dj, dk = np.maximum(distance[:, corners[j]], 1e-150), distance[:, corners[k]]
         gap = np.einsum("td,ptd->pt", delta, offsets[:, corners[j]] + offsets[:, corners[k]]) / (dj + dk)
         chord = (delta[None] - unit[:, corners[k]] * gap[:, :, None]) / dj[:, :, None]
         return 0.25 * np.sum(chord ** 2, axis=2)
