@@ -38,7 +38,7 @@ SIZES = {
 }
 TARGETS = {
     "bind_float32_rate": 2e8, "bind_float32_over_vtk": 20.0, "bind_float64_over_vtk": 5.0,
-    "apply_over_numpy_matmul": 1.5, "oneshot_peak_rss_bytes": 2 * 2**30,
+    "apply_over_numpy_matmul": 1.5, "oneshot_peak_rss_bytes": 2e9,
 }
 #: Runs shorter than this are repeated (best of REPEATS); longer ones run once.
 SHORT_RUN_S = 5.0
@@ -230,6 +230,7 @@ def bench_apply(n_points):
             "weights_dtype": str(coordinates.weights.dtype), "weights_bytes": coordinates.weights.nbytes,
             "bind_seconds": bind_seconds,
             "bind_tri_points_per_s": n_points * len(cage.triangles) / bind_seconds,
+            "deform": "coordinates.deform(posed)", "matmul": "coordinates.weights @ posed.astype(weights.dtype)",
             "deform_seconds": deform_seconds, "matmul_seconds": matmul_seconds,
             "deform_over_matmul": deform_seconds / matmul_seconds,
             "max_difference": float(np.abs(deformed - product).max())}

@@ -31,3 +31,13 @@ def floats(path, rows, line_numbers, what):
 def fmt(value):
     """Shortest text that reads back as the same float64."""
     return repr(float(value))
+
+
+def face_array(faces):
+    """Faces read from a text file: an ``(m, k)`` int64 array when every face has k corners,
+    else a list of int64 arrays (polygons of several sizes)."""
+    if faces and len({len(f) for f in faces}) == 1:
+        return np.array(faces, dtype=np.int64)
+    if faces:
+        return [np.array(f, dtype=np.int64) for f in faces]
+    return np.zeros((0, 3), dtype=np.int64)

@@ -18,7 +18,7 @@ normals, and the faces as stored.
 import numpy as np
 
 from ..geometry import TriangleMesh, fan_triangulate, vertex_normals
-from ._text import floats, fmt, read_lines
+from ._text import face_array, floats, fmt, read_lines
 from .atomic import atomic_output
 from .errors import GeometryFileError
 
@@ -110,12 +110,7 @@ def read(path):
     n = vertices.shape[0]
     vn = floats(path, vn_rows, vn_lines, "normal") if vn_rows else np.zeros((0, 3))
     normals = None
-    if faces and len({len(f) for f in faces}) == 1:
-        face_arg = np.array(faces, dtype=np.int64)
-    elif faces:
-        face_arg = [np.array(f, dtype=np.int64) for f in faces]
-    else:
-        face_arg = np.zeros((0, 3), dtype=np.int64)
+    face_arg = face_array(faces)
     triangles, _, split = fan_triangulate(face_arg)
     if any_nrm:
         acc = np.zeros((n, 3))

@@ -9,7 +9,7 @@ become the face attribute ``"color"`` (float64), otherwise they are ignored.
 import numpy as np
 
 from ..geometry import TriangleMesh, fan_triangulate
-from ._text import fmt, read_lines
+from ._text import face_array, fmt, read_lines
 from .atomic import atomic_output
 from .errors import GeometryFileError
 
@@ -95,12 +95,7 @@ def read(path):
         vattr["color"] = np.array(colors, dtype=np.float64)
     if face_cols and len({len(c) for c in face_cols}) == 1 and face_cols[0]:
         fattr["color"] = np.array(face_cols, dtype=np.float64)
-    if faces and len({len(f) for f in faces}) == 1:
-        face_arg = np.array(faces, dtype=np.int64)
-    elif faces:
-        face_arg = [np.array(f, dtype=np.int64) for f in faces]
-    else:
-        face_arg = np.zeros((0, 3), dtype=np.int64)
+    face_arg = face_array(faces)
     triangles, _, split = fan_triangulate(face_arg)
     return TriangleMesh(verts, triangles, normals=normals, vertex_attributes=vattr,
                         face_attributes=fattr, faces=face_arg, triangulated=split,
