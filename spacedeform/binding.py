@@ -12,6 +12,7 @@ import os
 import zipfile
 
 import numpy as np
+from scipy import sparse
 
 from . import __version__
 from .cage import Cage, CageError
@@ -134,8 +135,17 @@ class Binding:
         arrays = {
             "header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
             "cage_vertices": self.cage.vertices, "cage_triangles": self.cage.triangles,
-            "weights": self.coordinates.weights,
         }
+        c = self.coordinates
+        matrices = {"weights": c.weights, "face_weights": c.face_weights}
+        for prefix, gradients in (("gradients", c.gradients), ("face_gradients", c.face_gradients)):
+            for axis, matrix in zip("xyz", gradients or ()):
+                matrices[f"{prefix}_{axis}"] = matrix
+        for name, matrix in matrices.items():
+            if matrix is not None:
+                _store_matrix(arrays, name, matrix)
+        if c.inside is not None:
+            arrays["inside"] = np.asarray(c.inside, dtype=bool)
         with atomic_output(path) as handle:
             np.savez(handle, **arrays)
 
@@ -145,12 +155,18 @@ class Binding:
         name = os.fspath(path)
         try:
             with np.load(name, allow_pickle=False) as archive:
-                missing = {"header", "cage_vertices", "cage_triangles", "weights"} - set(archive.files)
-                if missing:
-                    raise BindingError(f"{name}: not a spacedeform binding (missing {sorted(missing)})")
+                files = set(archive.files)
+                missing = {"header", "cage_vertices", "cage_triangles"} - files
+                if missing or not {"weights", "weights.data"} & files:
+                    raise BindingError(f"{name}: not a spacedeform binding (missing "
+                                       f"{sorted(missing) or ['weights']})")
                 header = json.loads(archive["header"].tobytes().decode())
                 vertices, triangles = archive["cage_vertices"], archive["cage_triangles"]
-                weights = archive["weights"]
+                matrices = {key: _load_matrix(archive, key) for key in
+                            ["weights", "face_weights"] + [f"{p}_{a}" for p in ("gradients", "face_gradients")
+                                                           for a in "xyz"]}
+                inside = archive["inside"] if "inside" in files else None
+                weights = matrices["weights"]
         except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
             if isinstance(error, (BindingError, FileNotFoundError)):
                 raise
@@ -169,10 +185,35 @@ class Binding:
         if weights.shape != (header["point_count"], len(rest.vertices)):
             raise BindingError(f"{name}: weights have shape {weights.shape}, expected "
                                f"({header['point_count']}, {len(rest.vertices)})")
-        coordinates = Coordinates(weights, rest, header["method"], header["parameters"])
+        gradients, face_gradients = ([matrices[f"{p}_{a}"] for a in "xyz"] for p in ("gradients", "face_gradients"))
+        coordinates = Coordinates(weights, rest, header["method"], header["parameters"],
+                                  gradients=None if gradients[0] is None else gradients,
+                                  face_weights=matrices["face_weights"],
+                                  face_gradients=None if face_gradients[0] is None else face_gradients,
+                                  inside=inside)
         binding = cls(coordinates, None, source=header.get("source"),
                       points_sha256=header["points_sha256"])
         return binding.attach(geometry) if geometry is not None else binding
+
+
+def _store_matrix(arrays, name, matrix):
+    """Put a dense or SciPy sparse matrix into ``arrays`` (sparse ones as CSR parts)."""
+    if sparse.issparse(matrix):
+        matrix = matrix.tocsr()
+        arrays.update({f"{name}.data": matrix.data, f"{name}.indices": matrix.indices,
+                       f"{name}.indptr": matrix.indptr, f"{name}.shape": np.array(matrix.shape)})
+    else:
+        arrays[name] = matrix
+
+
+def _load_matrix(archive, name):
+    """A matrix stored by :func:`_store_matrix`, or None when absent."""
+    if name in archive.files:
+        return archive[name]
+    if f"{name}.data" in archive.files:
+        parts = [archive[f"{name}.{part}"] for part in ("data", "indices", "indptr", "shape")]
+        return sparse.csr_matrix(tuple(parts[:3]), shape=tuple(parts[3]))
+    return None
 
 
 def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress=True, source=None):

@@ -13,41 +13,111 @@ def as_query_points(points, name="points"):
     return array
 
 
+class GradientsMissing(ValueError):
+    """Jacobians were asked of coordinates computed without their gradients."""
+
+
 class Coordinates:
     """Generalized barycentric coordinates of ``n`` points with respect to a cage.
 
+    Every matrix below is ``(n, columns)``, dense (possibly a transposed view of vertex-major
+    storage) or a SciPy sparse matrix.
+
     Attributes
     ----------
-    weights : (n, V) ndarray
-        One row per point, one column per cage vertex; rows sum to one.
+    weights : (n, V) matrix
+        Vertex weights; for every method but Green's, rows sum to one.
     cage : Cage
         The rest cage the weights were computed for.
     method : str
-        ``"mvc"``, ...
+        ``"mvc"``, ``"green"``, ...
     parameters : dict
         The method's parameters (dtype, ...), recorded in binding files.
+    gradients : tuple of three (n, V) matrices, or None
+        d(weights)/dx, d/dy, d/dz, when computed (``gradients=True``).
+    face_weights : (n, F) matrix or None
+        Green coordinates' face weights psi.
+    face_gradients : tuple of three (n, F) matrices, or None
+    inside : (n,) bool ndarray or None
+        Which points lie inside the cage, for methods defined only there.
     """
 
-    def __init__(self, weights, cage, method, parameters=None):
-        if weights.ndim != 2 or weights.shape[1] != len(cage.vertices):
-            raise ValueError(f"weights must have shape (n, {len(cage.vertices)}), got {weights.shape}")
+    def __init__(self, weights, cage, method, parameters=None, *, gradients=None, face_weights=None,
+                 face_gradients=None, inside=None):
+        n_vertices, n_faces = len(cage.vertices), len(cage.triangles)
+        n = weights.shape[0]
+        _check_shape("weights", weights, (n, n_vertices))
+        if face_weights is not None:
+            _check_shape("face_weights", face_weights, (n, n_faces))
+        for name, matrices, columns in (("gradients", gradients, n_vertices),
+                                        ("face_gradients", face_gradients, n_faces)):
+            if matrices is not None:
+                if len(matrices) != 3:
+                    raise ValueError(f"{name} must hold three matrices (d/dx, d/dy, d/dz)")
+                for matrix in matrices:
+                    _check_shape(name, matrix, (n, columns))
+        if inside is not None and np.shape(inside) != (n,):
+            raise ValueError(f"inside must have shape ({n},), got {np.shape(inside)}")
         self.weights = weights
         self.cage = cage
         self.method = method
         self.parameters = dict(parameters or {})
+        self.gradients = None if gradients is None else tuple(gradients)
+        self.face_weights = face_weights
+        self.face_gradients = None if face_gradients is None else tuple(face_gradients)
+        self.inside = inside
 
     def __len__(self):
         return self.weights.shape[0]
 
     def __repr__(self):
-        return f"Coordinates(method={self.method!r}, points={len(self)}, cage_vertices={self.weights.shape[1]})"
+        return (f"Coordinates(method={self.method!r}, points={len(self)}, cage_vertices={self.weights.shape[1]}"
+                f"{', gradients' if self.gradients is not None else ''})")
 
     def deform(self, posed):
         """Deformed positions ``(n, 3)`` float64 of the points for a posed cage.
 
         ``posed`` is a :class:`Cage` or a ``(V, 3)`` array of posed vertex positions.
         """
-        return apply_weights(self.weights, self.cage, self.cage.posed_vertices(posed))
+        posed = self.cage.posed_vertices(posed)
+        moved = apply_weights(self.weights, self.cage, posed)
+        if self.face_weights is not None:
+            moved += _product(self.face_weights, self._face_vectors(posed))
+        return moved
+
+    def jacobians(self, posed):
+        """Derivative ``(n, 3, 3)`` of the deformation at each point: ``J[p, a, b] = dx'_a / dx_b``.
+
+        Exact (from the stored weight gradients), so it needs coordinates computed with
+        ``gradients=True``.
+        """
+        if self.gradients is None:
+            raise GradientsMissing(
+                f"these {self.method} coordinates were computed without gradients; compute them with "
+                f"gradients=True (spacedeform.bind(..., gradients=True), or 'spacedeform bind --gradients')")
+        posed = self.cage.posed_vertices(posed)
+        offsets = posed - self.cage.centre
+        columns = [_product(g, offsets) for g in self.gradients]
+        if self.face_gradients is not None:
+            vectors = self._face_vectors(posed)
+            columns = [c + _product(g, vectors) for c, g in zip(columns, self.face_gradients)]
+        return np.stack(columns, axis=2)
+
+    def _face_vectors(self, posed):
+        from .green import stretched_face_normals
+
+        return stretched_face_normals(self.cage, posed)
+
+
+def _check_shape(name, matrix, shape):
+    if matrix.ndim != 2 or matrix.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {matrix.shape}")
+
+
+def _product(matrix, vectors):
+    """``matrix @ vectors`` in the matrix's precision, returned as float64."""
+    result = matrix @ vectors.astype(matrix.dtype)
+    return np.asarray(result, dtype=np.float64)
 
 
 def apply_weights(weights, cage, posed_vertices):
@@ -57,6 +127,4 @@ def apply_weights(weights, cage, posed_vertices):
     exact to the weights' precision relative to the cage's size: rows sum to one, so
     ``W @ P = c + W @ (P - c)``.
     """
-    centre = cage.centre
-    offsets = (posed_vertices - centre).astype(weights.dtype)
-    return weights @ offsets + centre
+    return _product(weights, posed_vertices - cage.centre) + cage.centre
