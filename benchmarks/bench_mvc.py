@@ -58,6 +58,17 @@ def best_time(function):
     return min(times), result
 
 
+def best_times_interleaved(functions, repeats=5):
+    """Best wall time of each function, run in turn ``repeats`` times, so that they share conditions."""
+    best = [float("inf")] * len(functions)
+    for _ in range(repeats):
+        for index, function in enumerate(functions):
+            start = time.perf_counter()
+            function()
+            best[index] = min(best[index], time.perf_counter() - start)
+    return best
+
+
 def affine(points):
     matrix, offset = AFFINE
     return points @ matrix.T + offset
@@ -214,18 +225,20 @@ def add_ratios(rows):
 # --- apply ----------------------------------------------------------------------------------
 
 def bench_apply(n_points):
-    """``Coordinates.deform`` against ``weights @ posed`` (posed in the weights' dtype), same weights."""
+    """``Coordinates.deform`` against ``weights @ posed`` (posed in the weights' dtype), same weights,
+    timed in turn (best of 5 each)."""
     cage = sd.Cage(*icosphere(SUBDIVISIONS[-1], radius=CAGE_RADIUS))
     warm_up(cage)
     points = uniform_ball(n_points, radius=1.0, seed=0)
-    bind_seconds = time.perf_counter()
+    start = time.perf_counter()
     coordinates = sd.mean_value_coordinates(points, cage, dtype="float32", progress=False)
-    bind_seconds = time.perf_counter() - bind_seconds
+    bind_seconds = time.perf_counter() - start
     del points
     posed = twisted(cage.vertices)
     posed_cast = posed.astype(coordinates.weights.dtype)
-    deform_seconds, deformed = best_time(lambda: coordinates.deform(posed))
-    matmul_seconds, product = best_time(lambda: coordinates.weights @ posed_cast)
+    deform_seconds, matmul_seconds = best_times_interleaved(
+        [lambda: coordinates.deform(posed), lambda: coordinates.weights @ posed_cast])
+    difference = np.abs(coordinates.deform(posed) - coordinates.weights @ posed_cast).max()
     return {"cage_vertices": len(cage.vertices), "points": n_points,
             "weights_dtype": str(coordinates.weights.dtype), "weights_bytes": coordinates.weights.nbytes,
             "bind_seconds": bind_seconds,
@@ -233,7 +246,7 @@ def bench_apply(n_points):
             "deform": "coordinates.deform(posed)", "matmul": "coordinates.weights @ posed.astype(weights.dtype)",
             "deform_seconds": deform_seconds, "matmul_seconds": matmul_seconds,
             "deform_over_matmul": deform_seconds / matmul_seconds,
-            "max_difference": float(np.abs(deformed - product).max())}
+            "max_difference": float(difference)}
 
 
 # --- one-shot deform, in a child process ----------------------------------------------------

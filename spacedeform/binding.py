@@ -21,7 +21,8 @@ from .io import read
 from .io.atomic import atomic_output
 from .mvc import mean_value_coordinates, mean_value_weight_chunks
 
-#: method name -> (function returning Coordinates, generator of weight chunks)
+#: method name -> (function returning Coordinates, generator of weight chunks or None). Both take
+#: ``(points, cage, *, dtype, device, progress, **options)``.
 METHODS = {"mvc": (mean_value_coordinates, mean_value_weight_chunks)}
 FORMAT = "spacedeform-binding"
 FORMAT_VERSION = 1
@@ -216,7 +217,8 @@ def _load_matrix(archive, name):
     return None
 
 
-def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress=True, source=None):
+def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress=True, source=None,
+         **options):
     """Coordinates of ``geometry``'s points with respect to ``cage``, as a :class:`Binding`.
 
     Parameters
@@ -224,31 +226,38 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     geometry : PointCloud, TriangleMesh, PolygonSoup or (n, 3) array_like
     cage : Cage or path
     method : str
-        ``"mvc"`` (mean value coordinates).
+        A key of :data:`METHODS`: ``"mvc"`` (mean value coordinates), ...
     dtype, device, progress
         As for :func:`spacedeform.mean_value_coordinates`.
     source : str, optional
         The file the geometry came from, recorded in the binding.
+    **options
+        The method's own options (e.g. ``gradients=True``, ``resolution=``), passed through.
     """
     coordinates_function, _ = _method(method)
     cage = as_cage(cage)
     coordinates = coordinates_function(_points_of(geometry), cage, dtype=dtype, device=device,
-                                       progress=progress)
+                                       progress=progress, **options)
     return Binding(coordinates, geometry, source=source)
 
 
-def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True):
-    """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass, chunk by chunk.
+def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True,
+           **options):
+    """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass.
 
-    Bind and apply are fused: each chunk's weights are used and dropped, so peak memory is bounded
-    by the chunk size whatever the point count. Returns the same kind of geometry (an ``(n, 3)``
-    array for an array input), every attribute kept and normals brought up to date.
+    For methods with a chunk generator (``"mvc"``), bind and apply are fused chunk by chunk: each
+    chunk's weights are used and dropped, so peak memory is bounded by the chunk size whatever the
+    point count. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
+    attribute kept and normals brought up to date.
     """
-    _, chunks = _method(method)
+    coordinates_function, chunks = _method(method)
     cage = as_cage(cage)
     posed = posed_positions(cage, posed_cage)
     points = _points_of(geometry)
+    if chunks is None:
+        coordinates = coordinates_function(points, cage, dtype=dtype, device=device, progress=progress, **options)
+        return _moved(geometry, coordinates.deform(posed))
     moved = np.empty_like(points)
-    for start, stop, weights in chunks(points, cage, dtype=dtype, device=device, progress=progress):
+    for start, stop, weights in chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
         moved[start:stop] = apply_weights(weights, cage, posed)
     return _moved(geometry, moved)

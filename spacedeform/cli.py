@@ -13,7 +13,16 @@ _FAILURES = (ValueError, TypeError, OSError, RuntimeError)
 
 
 def _add_engine_options(parser):
-    parser.add_argument("--method", default="mvc", help="coordinate method (default: mvc)")
+    from .binding import METHODS
+
+    parser.add_argument("--method", default="mvc", choices=sorted(METHODS),
+                        help="coordinate method (default: mvc)")
+    parser.add_argument("--resolution", type=int, default=None,
+                        help="harmonic: grid cells along the cage's longest side; "
+                             "pmvc: cube-map pixels per face side (default: the method's)")
+    parser.add_argument("--outside", default=None, choices=("error", "fixed", "mvc"),
+                        help="methods defined inside the cage only: what to do with points outside "
+                             "(default: error)")
     parser.add_argument("--device", default=None,
                         help="numpy, cpu, gpu, P:D or a name substring (default: $SPACEDEFORM_DEVICE, "
                              "else the first GPU, else the first OpenCL device)")
@@ -23,6 +32,12 @@ def _add_engine_options(parser):
 
 def _add_quiet(parser):
     parser.add_argument("--quiet", action="store_true", help="no progress bars or messages")
+
+
+def _method_options(args):
+    """The method options given on the command line (those left out take the method's defaults)."""
+    names = ("resolution", "outside", "gradients")
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) not in (None, False)}
 
 
 def _say(args, message):
@@ -38,7 +53,7 @@ def _deform(args):
     geometry = read(args.input)
     cage = as_cage(args.cage)
     result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
-                    device=args.device, progress=not args.quiet)
+                    device=args.device, progress=not args.quiet, **_method_options(args))
     write(args.output, result)
     _say(args, f"deformed {len(geometry.points)} points of {args.input} with {args.method} "
                f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s")
@@ -51,7 +66,7 @@ def _bind(args):
     start = time.perf_counter()
     geometry = read(args.input)
     binding = bind(geometry, args.cage, method=args.method, dtype=args.precision, device=args.device,
-                   progress=not args.quiet, source=args.input)
+                   progress=not args.quiet, source=args.input, **_method_options(args))
     binding.save(args.binding)
     _say(args, f"bound {len(binding)} points of {args.input} to {args.cage} with {args.method} "
                f"into {args.binding} in {time.perf_counter() - start:.2f} s")
@@ -111,6 +126,8 @@ def build_parser():
     p = commands.add_parser("bind", help="compute the coordinates of geometry in a rest cage, save a binding")
     p.add_argument("--cage", required=True, help="rest cage file")
     _add_engine_options(p)
+    p.add_argument("--gradients", action="store_true",
+                   help="also store the weights' gradients (3x the size), for exact Jacobians at apply")
     _add_quiet(p)
     p.add_argument("input", metavar="INPUT", help="geometry file")
     p.add_argument("binding", metavar="BINDING", help="binding file to write (.npz)")
