@@ -40,20 +40,21 @@ TARGETS = {
     "bind_float32_rate": 2e8, "bind_float32_over_vtk": 20.0, "bind_float64_over_vtk": 5.0,
     "apply_over_numpy_matmul": 1.5, "oneshot_peak_rss_bytes": 2e9,
 }
-#: Runs shorter than this are repeated (best of REPEATS); longer ones run once.
-SHORT_RUN_S = 5.0
-REPEATS = 3
+#: Timed runs repeat (best time kept) at least MIN_REPEATS times and until MIN_TIMED_S have been
+#: spent, at most MAX_REPEATS times; a run longer than LONG_RUN_S runs once.
+MIN_REPEATS, MAX_REPEATS = 3, 10
+MIN_TIMED_S, LONG_RUN_S = 1.0, 5.0
 AFFINE = (np.array([[1.1, 0.2, 0.0], [-0.1, 0.9, 0.15], [0.05, 0.0, 1.2]]), np.array([0.3, -0.2, 0.5]))
 
 
 def best_time(function):
-    """Best wall time of ``function()`` over REPEATS runs (one run if it is long) and its last result."""
+    """Best wall time of ``function()`` over its repeats (see MIN_REPEATS) and its last result."""
     times = []
-    while len(times) < REPEATS:
+    while len(times) < MAX_REPEATS:
         start = time.perf_counter()
         result = function()
         times.append(time.perf_counter() - start)
-        if times[0] > SHORT_RUN_S:
+        if times[0] > LONG_RUN_S or (len(times) >= MIN_REPEATS and sum(times) >= MIN_TIMED_S):
             break
     return min(times), result
 
@@ -99,17 +100,17 @@ def machine_info():
             "load_average_at_start": os.getloadavg()}
 
 
-def source_digest():
-    """SHA-256 of spacedeform's Python and OpenCL sources, naming the exact code that was timed."""
+def source_digests():
+    """SHA-256 of each of spacedeform's Python and OpenCL sources, naming the exact code timed."""
     import spacedeform._kernels
-    digest = hashlib.sha256()
+    digests = {}
     for package in (sd, spacedeform._kernels):
         folder = os.path.dirname(package.__file__)
         for name in sorted(os.listdir(folder)):
             if name.endswith((".py", ".cl")):
                 with open(os.path.join(folder, name), "rb") as source:
-                    digest.update(name.encode() + b"\0" + source.read())
-    return digest.hexdigest()
+                    digests[f"{package.__name__}/{name}"] = hashlib.sha256(source.read()).hexdigest()
+    return digests
 
 
 def versions(engine, with_vtk):
@@ -117,7 +118,7 @@ def versions(engine, with_vtk):
     found = {"spacedeform": sd.__version__, "numpy": np.__version__, "pyopencl": pyopencl.VERSION_TEXT,
              "opencl_platform": engine.device.platform.version.strip(),
              "opencl_driver": engine.device.driver_version, "python": platform.python_version(),
-             "spacedeform_source_sha256": source_digest()}
+             "spacedeform_sources_sha256": source_digests()}
     if with_vtk:
         import vtk
         found["vtk"] = vtk.vtkVersion.GetVTKVersion()
@@ -360,8 +361,8 @@ def print_report(result):
           f"before the deform {oneshot['peak_rss_before_deform_bytes'] / 2**20:.0f} MiB, "
           f"during the deform {oneshot['deform_peak_rss_bytes'] / 2**20:.0f} MiB; "
           f"points + result arrays {oneshot['points_and_result_bytes'] / 2**20:.0f} MiB)")
-    if result["source_changed_during_run"]:
-        print("WARNING: spacedeform's sources changed during the run; the figures mix two versions")
+    if result["sources_changed_during_run"]:
+        print(f"WARNING: sources changed during the run: {', '.join(result['sources_changed_during_run'])}")
     print(f"load average at start {result['machine']['load_average_at_start'][0]:.2f}, "
           f"at end {result['load_average_at_end'][0]:.2f}")
     print("\ntargets:")
@@ -413,7 +414,9 @@ def main():
     result["targets"] = targets_report(result["bind"], result["apply"], result["oneshot"])
     result["elapsed_s"] = (datetime.datetime.now().astimezone() - started).total_seconds()
     result["load_average_at_end"] = os.getloadavg()
-    result["source_changed_during_run"] = source_digest() != result["versions"]["spacedeform_source_sha256"]
+    before, after = result["versions"]["spacedeform_sources_sha256"], source_digests()
+    result["sources_changed_during_run"] = sorted(name for name in before.keys() | after.keys()
+                                                  if before.get(name) != after.get(name))
     print_report(result)
     path = arguments.json or default_json_path()
     write_json(result, path)

@@ -172,6 +172,9 @@ inline realv asin_ratio(realv z, realv m)
     const realv inv_total = (REAL)1 / total;                                           \
     for (int v = 0; v < n_vertices; ++v)                                               \
         vstorev(vloadv(0, w + v * stride) * inv_total, 0, w + v * stride);             \
+    FLAG_POINTS
+
+#define FLAG_POINTS                                                                    \
     const REAL nearest_tol2 = (REAL)NEAR_TOLERANCE * (REAL)NEAR_TOLERANCE;             \
     const REAL farthest_tol2 = (REAL)FAR_TOLERANCE * (REAL)FAR_TOLERANCE;              \
     const realv trusted = fabs(total) * (REAL)(ERROR_TOLERANCE / ROUNDING);            \
@@ -260,4 +263,175 @@ __kernel void mean_value_weights_shared(__global const REAL *points,
         ADD_TRIANGLE(vload4(t, normals))
     }
     END_POINTS
+}
+
+// ---------------------------------------------------------------------------------------------
+// Weights and their exact gradients with respect to the point (chain rule through the formulas
+// above; any device, every triangle computing its own corners and edges).
+//
+// Corner: du/dp = (u u^T - I) / d, d(1/d)/dp = u / d^2. Edge: a^2 = |u_j - u_k|^2 / 4 has
+//   grad a^2 = ((u_j - u_k) (d_j - d_k) / (d_j d_k) + 2 a^2 (u_j / d_j + u_k / d_k)) / 2,
+// and theta, q, G, L are functions of a^2 alone (their derivatives below, again free of
+// cancellation for small angles). det = (n . u_a) / (d_b d_c). The numerator depends on the three
+// a^2 only. Finally grad w_i = (grad w^_i - w_i grad T) / T with T the total weight.
+
+#ifdef DOUBLE_ASIN
+// dP/dz: the derivative of the Taylor series below z = 0.05, of the direct form above.
+inline realv asin_ratio_derivative(realv z, realv m, realv P)
+{
+    const realv taylor = (((((((((10 * 0.0073125258735988454 * z + 9 * 0.008390335809616815) * z +
+        8 * 0.009761609529194078) * z + 7 * 0.011551800896139705) * z + 6 * 0.01396484375) * z +
+        5 * 0.017352764423076924) * z + 4 * 0.022372159090909092) * z + 3 * 0.030381944444444444) * z +
+        2 * 0.044642857142857144) * z + 0.075);
+    const realv direct = (((REAL)0.5 / sqrt((REAL)1 - z) - (REAL)0.5 * asin(m) / m) / z - P) / z;
+    return select(direct, taylor, z < (REAL)0.05);
+}
+#else
+inline realv asin_ratio_derivative(realv z, realv m, realv P)
+{
+    return (((((((REAL)8 * (REAL)0.10901717820875072 * z + (REAL)7 * (REAL)-0.12133638985984527) * z +
+        (REAL)6 * (REAL)0.09396837677762723) * z + (REAL)5 * (REAL)-0.008800525862024032) * z +
+        (REAL)4 * (REAL)0.027211576833465527) * z + (REAL)3 * (REAL)0.029890355117607414) * z +
+        (REAL)2 * (REAL)0.044667469391914655) * z + (REAL)0.0749995316210432;
+}
+#endif
+
+// EDGE plus dq/da^2 (= d(q - 1)/da^2), dG/da^2 and grad a^2 (gx, gy, gz).
+#define EDGE_GRADIENT(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, inv_dk, delta,        \
+                      theta, q, qm1, G, L, dq, dG, gx, gy, gz)                            \
+    {                                                                                     \
+        const real4 dl = (delta);                                                         \
+        const realv gap = (dl.x * (ujx * dj + ukx * dk) + dl.y * (ujy * dj + uky * dk) +  \
+                           dl.z * (ujz * dj + ukz * dk)) / (dj + dk);                     \
+        const realv chord_x = (dl.x - ukx * gap) * inv_dj,                                 \
+                    chord_y = (dl.y - uky * gap) * inv_dj,                                 \
+                    chord_z = (dl.z - ukz * gap) * inv_dj;                                 \
+        const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y +        \
+                                            chord_z * chord_z), (REAL)1);                  \
+        const realv a = sqrt(a2), b = sqrt((REAL)1 - a2);                                 \
+        const realv m = fmin(a, b), z = m * m;                                            \
+        const realv P = asin_ratio(z, m);                                                 \
+        const realv asin_m = m + m * z * P;                                               \
+        theta = (REAL)2 * select((REAL)1.57079632679489662 - asin_m, asin_m, a <= b);     \
+        const realv sn = (REAL)2 * a * b;                                                 \
+        const realv inv_1b = (REAL)1 / ((REAL)1 + b);                                     \
+        const realv q_large = select((realv)(REAL)1, theta / sn, sn > (REAL)1e-30);       \
+        qm1 = select(q_large - (REAL)1, a2 * (inv_1b + P) / b, a <= b);                   \
+        q = (REAL)1 + qm1;                                                                \
+        G = select(theta * sn - (REAL)4 * a2, (REAL)4 * a2 * a2 * (P * b - inv_1b), a <= b); \
+        L = (REAL)2 * a2;                                                                 \
+        const realv dP = asin_ratio_derivative(z, m, P);                                  \
+        const realv inv_b = (REAL)1 / b;                                                  \
+        const realv d_inv_1b = (REAL)0.5 * inv_b * inv_1b * inv_1b;                       \
+        const realv dq_small = (inv_1b + P) * inv_b +                                     \
+                               a2 * ((d_inv_1b + dP) * inv_b + (REAL)0.5 * (inv_1b + P) * inv_b * inv_b * inv_b); \
+        const realv dG_small = (REAL)8 * a2 * (P * b - inv_1b) +                          \
+                               (REAL)4 * a2 * a2 * (dP * b - (REAL)0.5 * P * inv_b - d_inv_1b); \
+        const realv t_cos_ab = select((realv)(REAL)0, theta * ((REAL)1 - (REAL)2 * a2) / (a * b), sn > (REAL)1e-30); \
+        dq = select(((REAL)2 - t_cos_ab) / fmax(sn * sn, (REAL)1e-30), dq_small, a <= b);   \
+        dG = select(t_cos_ab - (REAL)2, dG_small, a <= b);                                 \
+        const realv spread = gap * inv_dj * inv_dk;                                       \
+        const realv two_a2 = (REAL)2 * a2;                                                \
+        gx = (REAL)0.5 * (chord_x * spread + two_a2 * (ujx * inv_dj + ukx * inv_dk));      \
+        gy = (REAL)0.5 * (chord_y * spread + two_a2 * (ujy * inv_dj + uky * inv_dk));      \
+        gz = (REAL)0.5 * (chord_z * spread + two_a2 * (ujz * inv_dj + ukz * inv_dk));      \
+    }
+
+// d(numerator_i)/d(a^2_i), /d(a^2_j), /d(a^2_k), with j = i + 1, k = i + 2 (see NUMERATOR).
+#define NUMERATOR_PARTIALS(si, sj, sk, dGi, Li, Lj, Lk, qj, qm1_j, dqj, qk, qm1_k, dqk)   \
+    const realv si = dGi - (REAL)2 * qm1_k + (REAL)2 * Lk * qk - (REAL)2 * qm1_j + (REAL)2 * Lj * qj; \
+    const realv sj = (REAL)2 * qm1_k - (REAL)2 * qm1_j - (Li + Lj - Lk) * dqj +            \
+                     (REAL)2 * Li * qj + Li * Lj * dqj;                                    \
+    const realv sk = -(REAL)2 * qm1_k - (Lk + Li - Lj) * dqk + (REAL)2 * Li * qk +         \
+                     Lk * Li * dqk + (REAL)2 * qm1_j;
+
+// Accumulate one corner's weight w and gradient into its four rows (weight, d/dx, d/dy, d/dz).
+#define ACCUMULATE(row, wv, wx, wy, wz)                                                    \
+    {                                                                                     \
+        __global REAL *r = w + (row) * stride;                                            \
+        vstorev(vloadv(0, r) + (wv), 0, r);                                               \
+        vstorev(vloadv(0, r + plane) + (wx), 0, r + plane);                               \
+        vstorev(vloadv(0, r + 2 * plane) + (wy), 0, r + 2 * plane);                       \
+        vstorev(vloadv(0, r + 3 * plane) + (wz), 0, r + 3 * plane);                       \
+    }
+
+// Weight gradient of corner i: d/dp [num_i (1/d_i) inv_det].
+#define CORNER_GRADIENT(wi, numi, idi, uix, uiy, uiz, si, gi, sj, gj, sk, gk, out_x, out_y, out_z) \
+    {                                                                                     \
+        const realv f = idi * inv_det, h = numi * inv_det * idi * idi;                     \
+        const realv c = numi * idi * inv_det;                                             \
+        out_x = (si * gi##x + sj * gj##x + sk * gk##x) * f + h * uix - c * inv_det * ddet_x; \
+        out_y = (si * gi##y + sj * gj##y + sk * gk##y) * f + h * uiy - c * inv_det * ddet_y; \
+        out_z = (si * gi##z + sj * gj##z + sk * gk##z) * f + h * uiz - c * inv_det * ddet_z; \
+    }
+
+__kernel void mean_value_weights_gradients(
+    __global const REAL *points, __global const REAL *vertices, __global const int *triangles,
+    __global const REAL *normals, __global const REAL *triangle_edge_vectors,
+    const int n_vertices, const int n_triangles, const int n_padded,
+    __global REAL *weights,  // (4 n_vertices, weight_stride): weights, then d/dx, d/dy, d/dz planes
+    const int weight_stride, const int column_offset, __global int *near_cage)
+{
+    BEGIN_POINTS
+    const size_t plane = (size_t)n_vertices * stride;
+    for (int v = 0; v < n_vertices; ++v)
+        for (int k = 1; k < 4; ++k)
+            vstorev((realv)(REAL)0, 0, w + v * stride + k * plane);
+    realv total_x = (realv)(REAL)0, total_y = (realv)(REAL)0, total_z = (realv)(REAL)0;
+    for (int t = 0; t < n_triangles; ++t) {
+        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
+        realv ax, ay, az, ida, da, bx, by, bz, idb, db, cx, cy, cz, idc, dc;
+        CORNER(vload4(ia, vertices), ax, ay, az, ida, da);
+        CORNER(vload4(ib, vertices), bx, by, bz, idb, db);
+        CORNER(vload4(ic, vertices), cx, cy, cz, idc, dc);
+        realv t0, q0, qm1_0, G0, L0, dq0, dG0, g0x, g0y, g0z;
+        realv t1, q1, qm1_1, G1, L1, dq1, dG1, g1x, g1y, g1z;
+        realv t2, q2, qm1_2, G2, L2, dq2, dG2, g2x, g2y, g2z;
+        EDGE_GRADIENT(bx, by, bz, db, idb, cx, cy, cz, dc, idc, vload4(3 * t, triangle_edge_vectors),
+                      t0, q0, qm1_0, G0, L0, dq0, dG0, g0x, g0y, g0z);
+        EDGE_GRADIENT(cx, cy, cz, dc, idc, ax, ay, az, da, ida, vload4(3 * t + 1, triangle_edge_vectors),
+                      t1, q1, qm1_1, G1, L1, dq1, dG1, g1x, g1y, g1z);
+        EDGE_GRADIENT(ax, ay, az, da, ida, bx, by, bz, db, idb, vload4(3 * t + 2, triangle_edge_vectors),
+                      t2, q2, qm1_2, G2, L2, dq2, dG2, g2x, g2y, g2z);
+        const real4 n = vload4(t, normals);
+        const realv nu = n.x * ax + n.y * ay + n.z * az;
+        const realv det = nu * idb * idc;
+        smallest_gap = fmin(smallest_gap, PI_R - (REAL)0.5 * (t0 + t1 + t2));
+        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, fabs(det) > (REAL)1e-37);
+        // grad det = grad(n . u_a) idb idc + nu (grad idb idc + idb grad idc),
+        // grad(n . u_a) = (u_a nu - n) / d_a, grad(1/d) = u / d^2
+        const realv bc = idb * idc, nb = nu * idb * idb * idc, nc = nu * idb * idc * idc;
+        const realv ddet_x = (ax * nu - n.x) * ida * bc + nb * bx + nc * cx;
+        const realv ddet_y = (ay * nu - n.y) * ida * bc + nb * by + nc * cy;
+        const realv ddet_z = (az * nu - n.z) * ida * bc + nb * bz + nc * cz;
+        NUMERATOR(w0, e0, G0, L0, L1, L2, q1, qm1_1, q2, qm1_2)
+        NUMERATOR(w1, e1, G1, L1, L2, L0, q2, qm1_2, q0, qm1_0)
+        NUMERATOR(w2, e2, G2, L2, L0, L1, q0, qm1_0, q1, qm1_1)
+        NUMERATOR_PARTIALS(s00, s01, s02, dG0, L0, L1, L2, q1, qm1_1, dq1, q2, qm1_2, dq2)
+        NUMERATOR_PARTIALS(s11, s12, s10, dG1, L1, L2, L0, q2, qm1_2, dq2, q0, qm1_0, dq0)
+        NUMERATOR_PARTIALS(s22, s20, s21, dG2, L2, L0, L1, q0, qm1_0, dq0, q1, qm1_1, dq1)
+        realv w0x, w0y, w0z, w1x, w1y, w1z, w2x, w2y, w2z;
+        CORNER_GRADIENT(w0, w0, ida, ax, ay, az, s00, g0, s01, g1, s02, g2, w0x, w0y, w0z);
+        CORNER_GRADIENT(w1, w1, idb, bx, by, bz, s11, g1, s12, g2, s10, g0, w1x, w1y, w1z);
+        CORNER_GRADIENT(w2, w2, idc, cx, cy, cz, s22, g2, s20, g0, s21, g1, w2x, w2y, w2z);
+        roundoff += (e0 * ida + e1 * idb + e2 * idc) * fabs(inv_det) +
+                    (fabs(w0 * ida) + fabs(w1 * idb) + fabs(w2 * idc)) * n.w * fabs(inv_det) * bc * fabs(inv_det);
+        const realv v0 = w0 * ida * inv_det, v1 = w1 * idb * inv_det, v2 = w2 * idc * inv_det;
+        total += v0 + v1 + v2;
+        total_x += w0x + w1x + w2x; total_y += w0y + w1y + w2y; total_z += w0z + w1z + w2z;
+        ACCUMULATE(ia, v0, w0x, w0y, w0z)
+        ACCUMULATE(ib, v1, w1x, w1y, w1z)
+        ACCUMULATE(ic, v2, w2x, w2y, w2z)
+    }
+    // weights and gradients of the normalised coordinates: (grad w^ - w grad T) / T
+    const realv inv_total = (REAL)1 / total;
+    for (int v = 0; v < n_vertices; ++v) {
+        __global REAL *r = w + v * stride;
+        const realv wv = vloadv(0, r) * inv_total;
+        vstorev(wv, 0, r);
+        vstorev((vloadv(0, r + plane) - wv * total_x) * inv_total, 0, r + plane);
+        vstorev((vloadv(0, r + 2 * plane) - wv * total_y) * inv_total, 0, r + 2 * plane);
+        vstorev((vloadv(0, r + 3 * plane) - wv * total_z) * inv_total, 0, r + 3 * plane);
+    }
+    FLAG_POINTS
 }

@@ -7,6 +7,7 @@ method, its parameters, the rest cage (and its hash) and the geometry it was mad
 matrix, so its memory is bounded by the chunk size, not by the point count.
 """
 import hashlib
+import inspect
 import json
 import os
 import zipfile
@@ -19,6 +20,7 @@ from .cage import Cage, CageError
 from .coordinates import Coordinates, apply_weights
 from .io import read
 from .io.atomic import atomic_output
+from .jacobians import DerivedAttributes, jacobians_from_gradients
 from .mvc import mean_value_coordinates, mean_value_weight_chunks
 
 #: method name -> (function returning Coordinates, generator of weight chunks or None). Both take
@@ -69,10 +71,6 @@ def points_hash(points):
     return hashlib.sha256(np.ascontiguousarray(points, dtype="<f8").tobytes()).hexdigest()
 
 
-def _moved(geometry, new_points):
-    return geometry.moved(new_points) if hasattr(geometry, "moved") else new_points
-
-
 class Binding:
     """Coordinates of one geometry with respect to a rest cage, ready to apply to any pose.
 
@@ -117,12 +115,24 @@ class Binding:
         self.geometry = geometry
         return self
 
-    def apply(self, posed_cage):
-        """The geometry deformed by ``posed_cage`` (a Cage, a (V, 3) array or a cage file)."""
+    def apply(self, posed_cage, *, vectors=(), distortion=False):
+        """The geometry deformed by ``posed_cage`` (a Cage, a (V, 3) array or a cage file).
+
+        With gradients in the binding, point-cloud normals are carried exactly (cofactor of the
+        Jacobian); without, they are re-estimated from the deformed neighbourhoods. ``vectors``
+        (names of (n, 3) attributes, e.g. a velocity) are transformed by the Jacobian and
+        ``distortion=True`` adds ``jacobian_det`` and ``distortion`` attributes; both need a
+        binding made with ``gradients=True``.
+        """
         if self.geometry is None:
             raise BindingError("this binding has no geometry attached: pass geometry= to Binding.load "
                                "or call attach(geometry)")
-        return _moved(self.geometry, self.coordinates.deform(posed_positions(self.cage, posed_cage)))
+        posed = posed_positions(self.cage, posed_cage)
+        derived = DerivedAttributes(self.geometry, vectors, distortion)
+        exact = self.coordinates.gradients is not None or derived.needs_jacobian
+        if derived.needed and exact:
+            derived.add(slice(None), self.coordinates.jacobians(posed))
+        return derived.moved(self.geometry, self.coordinates.deform(posed), exact_normals=exact)
 
     def save(self, path):
         """Write the binding atomically to ``path`` (``.npz``: arrays and a JSON header)."""
@@ -242,22 +252,35 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
 
 
 def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True,
-           **options):
+           vectors=(), distortion=False, **options):
     """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass.
 
     For methods with a chunk generator (``"mvc"``), bind and apply are fused chunk by chunk: each
     chunk's weights are used and dropped, so peak memory is bounded by the chunk size whatever the
     point count. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
-    attribute kept and normals brought up to date.
+    attribute kept. Point-cloud normals, ``vectors`` (names of (n, 3) attributes transformed by
+    the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
+    Jacobian where the method has gradients; mesh normals are recomputed from the faces.
     """
     coordinates_function, chunks = _method(method)
     cage = as_cage(cage)
     posed = posed_positions(cage, posed_cage)
     points = _points_of(geometry)
+    derived = DerivedAttributes(geometry, vectors, distortion)
+    with_gradients = derived.needed and "gradients" in inspect.signature(coordinates_function).parameters
+    if derived.needs_jacobian and not with_gradients:
+        raise ValueError(f"method {method!r} has no gradients: vectors and distortion need them")
+    if with_gradients:
+        options = dict(options, gradients=True)
     if chunks is None:
         coordinates = coordinates_function(points, cage, dtype=dtype, device=device, progress=progress, **options)
-        return _moved(geometry, coordinates.deform(posed))
+        if with_gradients:
+            derived.add(slice(None), coordinates.jacobians(posed))
+        return derived.moved(geometry, coordinates.deform(posed), exact_normals=with_gradients)
     moved = np.empty_like(points)
-    for start, stop, weights in chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
-        moved[start:stop] = apply_weights(weights, cage, posed)
-    return _moved(geometry, moved)
+    for chunk in chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
+        rows = slice(chunk.start, chunk.stop)
+        moved[rows] = apply_weights(chunk.weights, cage, posed)
+        if with_gradients:
+            derived.add(rows, jacobians_from_gradients(chunk.gradients, cage, posed))
+    return derived.moved(geometry, moved, exact_normals=with_gradients)

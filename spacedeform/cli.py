@@ -40,6 +40,14 @@ def _method_options(args):
     return {name: getattr(args, name) for name in names if getattr(args, name, None) not in (None, False)}
 
 
+def _add_jacobian_options(parser):
+    parser.add_argument("--vectors", type=lambda text: tuple(filter(None, text.split(","))), default=(),
+                        metavar="NAMES", help="comma-separated (n, 3) attributes to transform by the "
+                                              "Jacobian (e.g. velocity)")
+    parser.add_argument("--distortion", action="store_true",
+                        help="add per-point jacobian_det and distortion (s_max / s_min of the Jacobian)")
+
+
 def _say(args, message):
     if not args.quiet:
         print(message, file=sys.stderr)
@@ -53,7 +61,8 @@ def _deform(args):
     geometry = read(args.input)
     cage = as_cage(args.cage)
     result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
-                    device=args.device, progress=not args.quiet, **_method_options(args))
+                    device=args.device, progress=not args.quiet, vectors=args.vectors,
+                    distortion=args.distortion, **_method_options(args))
     write(args.output, result)
     _say(args, f"deformed {len(geometry.points)} points of {args.input} with {args.method} "
                f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s")
@@ -81,7 +90,7 @@ def _apply(args):
     if not source:
         raise BindingError(f"{args.binding} records no input geometry file: pass --input INPUT")
     binding.attach(read(source))
-    write(args.output, binding.apply(args.posed))
+    write(args.output, binding.apply(args.posed, vectors=args.vectors, distortion=args.distortion))
     _say(args, f"applied {args.posed} to {len(binding)} points of {source} into {args.output}")
 
 
@@ -119,6 +128,7 @@ def build_parser():
     p.add_argument("--posed", required=True, help="posed cage file, same triangles as the rest cage")
     _add_engine_options(p)
     _add_quiet(p)
+    _add_jacobian_options(p)
     p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL)")
     p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")
     p.set_defaults(run=_deform)
@@ -137,6 +147,7 @@ def build_parser():
     p.add_argument("--input", default=None,
                    help="the bound geometry file (default: the one recorded in the binding)")
     _add_quiet(p)
+    _add_jacobian_options(p)
     p.add_argument("binding", metavar="BINDING", help="binding file from 'spacedeform bind'")
     p.add_argument("posed", metavar="POSED", help="posed cage file")
     p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")

@@ -95,13 +95,11 @@ class Coordinates:
             raise GradientsMissing(
                 f"these {self.method} coordinates were computed without gradients; compute them with "
                 f"gradients=True (spacedeform.bind(..., gradients=True), or 'spacedeform bind --gradients')")
+        from .jacobians import jacobians_from_gradients
+
         posed = self.cage.posed_vertices(posed)
-        offsets = posed - self.cage.centre
-        columns = [_product(g, offsets) for g in self.gradients]
-        if self.face_gradients is not None:
-            vectors = self._face_vectors(posed)
-            columns = [c + _product(g, vectors) for c, g in zip(columns, self.face_gradients)]
-        return np.stack(columns, axis=2)
+        face_vectors = self._face_vectors(posed) if self.face_gradients is not None else None
+        return jacobians_from_gradients(self.gradients, self.cage, posed, self.face_gradients, face_vectors)
 
     def _face_vectors(self, posed):
         from .green import stretched_face_normals

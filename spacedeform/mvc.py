@@ -15,7 +15,14 @@ re-evaluated in float64: by the float64 kernel where the device has it, then by 
 for the few the float64 kernel flags in turn (within 1e-8 cage sizes of the surface).
 A point on a face, an edge or a vertex gets the interpolating limit: the barycentric
 coordinates of its projection onto that face.
+
+With ``gradients=True`` the exact derivatives of the weights with respect to the point come
+too, by the chain rule through the same formulas (``mean_value_weights_gradients`` in the
+kernel, ``gradients=True`` in the twin); at points on the cage, the one-sided derivative from
+inside the cage (evaluated 1e-6 cage sizes inside).
 """
+from collections import namedtuple
+
 import numpy as np
 from scipy import sparse
 
@@ -34,6 +41,17 @@ KERNEL_TOLERANCES = {
 }
 #: Query points x triangles evaluated per NumPy block.
 TWIN_BLOCK = 1 << 20
+#: Where the twin takes one-sided derivatives of points on the cage (cage sizes inside).
+INSIDE_STEP = 1e-6
+#: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
+_ASIN_RATIO_TAYLOR = np.array([
+    0.16666666666666666, 0.075, 0.044642857142857144, 0.030381944444444444, 0.022372159090909092,
+    0.017352764423076924, 0.01396484375, 0.011551800896139705, 0.009761609529194078,
+    0.008390335809616815, 0.0073125258735988454])
+
+#: One chunk of coordinates: points ``start:stop``, their ``(m, V)`` weights and, when asked
+#: for, their gradients (three ``(m, V)`` matrices, d/dx, d/dy, d/dz), else None.
+Chunk = namedtuple("Chunk", "start stop weights gradients")
 
 
 def normalized_cage_frame(cage, points):
@@ -41,8 +59,8 @@ def normalized_cage_frame(cage, points):
     return (points - cage.centre) / cage.scale, (cage.vertices - cage.centre) / cage.scale
 
 
-def mean_value_weights_numpy(points, vertices, triangles):
-    """Mean value coordinates ``(n, V)`` float64 of ``points`` (the NumPy twin of the kernel).
+def mean_value_weights_numpy(points, vertices, triangles, *, gradients=False):
+    """Mean value coordinates ``(n, V)`` float64 of ``points`` (the NumPy twin of the kernels).
 
     Parameters
     ----------
@@ -51,6 +69,8 @@ def mean_value_weights_numpy(points, vertices, triangles):
         Cage vertices, best expressed in the same normalized frame as the points.
     triangles : (F, 3) ndarray of int
         Outward-oriented triangles of a closed cage.
+    gradients : bool
+        Also return the gradients, a ``(3, n, V)`` array (d/dx, d/dy, d/dz).
     """
     points = np.asarray(points, dtype=np.float64)
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -59,30 +79,29 @@ def mean_value_weights_numpy(points, vertices, triangles):
     corner_matrices = [
         sparse.csr_matrix((np.ones(n_triangles), (np.arange(n_triangles), triangles[:, k])),
                           shape=(n_triangles, n_vertices)) for k in range(3)]
-    out = np.empty((len(points), n_vertices))
-    block = max(1, TWIN_BLOCK // max(n_triangles, 1))
+    weights = np.empty((len(points), n_vertices))
+    derivatives = np.empty((3, len(points), n_vertices)) if gradients else None
+    block = max(1, TWIN_BLOCK // max(n_triangles, 1) // (4 if gradients else 1))
     for start in range(0, len(points), block):
         stop = min(start + block, len(points))
-        out[start:stop] = _twin_block(points[start:stop], vertices, triangles, corner_matrices)
-    return out
+        result = _twin_block(points[start:stop], vertices, triangles, corner_matrices, gradients)
+        weights[start:stop] = result[0]
+        if gradients:
+            derivatives[:, start:stop] = result[1]
+    return (weights, derivatives) if gradients else weights
 
 
-#: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
-_ASIN_RATIO_TAYLOR = [0.16666666666666666, 0.075, 0.044642857142857144, 0.030381944444444444,
-                      0.022372159090909092, 0.017352764423076924, 0.01396484375, 0.011551800896139705,
-                      0.009761609529194078, 0.008390335809616815, 0.0073125258735988454]
-
-
-def _edge_terms(half_chord2):
+def _edge_terms(half_chord2, derivatives=False):
     """theta, q = theta / sin(theta), q - 1, G = theta sin(theta) - l^2 and L = 1 - cos(theta) of
-    edges from a^2 = (l / 2)^2, the small ones without cancellation (as ``EDGE`` in mvc.cl)."""
+    edges from a^2 = (l / 2)^2, the small ones without cancellation (as ``EDGE`` in mvc.cl); with
+    ``derivatives``, also dq/da^2 and dG/da^2 (as ``EDGE_GRADIENT``)."""
     a2 = np.minimum(half_chord2, 1.0)
     a, b = np.sqrt(a2), np.sqrt(1.0 - a2)
     m = np.minimum(a, b)
     z = m * m
     with np.errstate(divide="ignore", invalid="ignore"):
-        direct = (np.arcsin(m) / m - 1.0) / z
-    P = np.where(z < 0.05, np.polynomial.polynomial.polyval(z, _ASIN_RATIO_TAYLOR), direct)
+        asin_over_m = np.arcsin(m) / m
+        P = np.where(z < 0.05, np.polynomial.polynomial.polyval(z, _ASIN_RATIO_TAYLOR), (asin_over_m - 1.0) / z)
     asin_m = m + m * z * P
     small = a <= b
     theta = 2.0 * np.where(small, asin_m, 0.5 * np.pi - asin_m)
@@ -92,47 +111,96 @@ def _edge_terms(half_chord2):
         q_large = np.where(sine > 1e-300, theta / sine, 1.0)
         qm1 = np.where(small, a2 * (inv_1b + P) / b, q_large - 1.0)
     G = np.where(small, 4.0 * a2 * a2 * (P * b - inv_1b), theta * sine - 4.0 * a2)
-    return theta, 1.0 + qm1, qm1, G, 2.0 * a2
+    terms = (theta, 1.0 + qm1, qm1, G, 2.0 * a2)
+    if not derivatives:
+        return terms
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        taylor = np.polynomial.polynomial.polyval(z, np.polynomial.polynomial.polyder(_ASIN_RATIO_TAYLOR))
+        dP = np.where(z < 0.05, taylor, ((0.5 / np.sqrt(1.0 - z) - 0.5 * asin_over_m) / z - P) / z)
+        inv_b = 1.0 / b
+        d_inv_1b = 0.5 * inv_b * inv_1b ** 2
+        dq_small = (inv_1b + P) * inv_b + a2 * ((d_inv_1b + dP) * inv_b + 0.5 * (inv_1b + P) * inv_b ** 3)
+        dG_small = 8.0 * a2 * (P * b - inv_1b) + 4.0 * a2 * a2 * (dP * b - 0.5 * P * inv_b - d_inv_1b)
+        t_cos_ab = np.where(sine > 1e-300, theta * (1.0 - 2.0 * a2) / (a * b), 0.0)
+        dq = np.where(small, dq_small, (2.0 - t_cos_ab) / np.maximum(sine * sine, 1e-300))
+        dG = np.where(small, dG_small, t_cos_ab - 2.0)
+    return terms + (dq, dG)
 
 
-def _twin_block(points, vertices, triangles, corner_matrices):
+def _dot(a, b):
+    return np.einsum("...d,...d->...", a, b)
+
+
+def _twin_block(points, vertices, triangles, corner_matrices, gradients):
     offsets = vertices[None, :, :] - points[:, None, :]
     distance = np.linalg.norm(offsets, axis=2)
-    unit = offsets / np.maximum(distance, 1e-300)[:, :, None]
+    safe = np.maximum(distance, 1e-150)
+    unit = offsets / safe[:, :, None]
     corners = [triangles[:, k] for k in range(3)]
+    u = [unit[:, c] for c in corners]
+    inv_d = [1.0 / safe[:, c] for c in corners]
 
-    def half_chord2(j, k):
-        # |u_j - u_k|^2 / 4 from the exact edge vector: u_j - u_k = (delta - u_k (d_j - d_k)) / d_j,
+    def edge(j, k):
+        # |u_j - u_k| from the exact edge vector: u_j - u_k = (delta - u_k (d_j - d_k)) / d_j,
         # d_j - d_k = delta . (e_j + e_k) / (d_j + d_k); no cancellation between nearby unit vectors.
         delta = vertices[corners[j]] - vertices[corners[k]]
-        dj, dk = np.maximum(distance[:, corners[j]], 1e-150), distance[:, corners[k]]
-        gap = np.einsum("td,ptd->pt", delta, offsets[:, corners[j]] + offsets[:, corners[k]]) / (dj + dk)
-        chord = (delta[None] - unit[:, corners[k]] * gap[:, :, None]) / dj[:, :, None]
-        return 0.25 * np.sum(chord ** 2, axis=2)
+        dj, dk = safe[:, corners[j]], safe[:, corners[k]]
+        gap = _dot(delta[None], offsets[:, corners[j]] + offsets[:, corners[k]]) / (dj + dk)
+        chord = (delta[None] - u[k] * gap[:, :, None]) / dj[:, :, None]
+        a2 = 0.25 * np.sum(chord ** 2, axis=2)
+        terms = _edge_terms(a2, derivatives=gradients)
+        if not gradients:
+            return terms
+        spread = gap * inv_d[j] * inv_d[k]
+        grad_a2 = 0.5 * (chord * spread[:, :, None]
+                         + 2.0 * np.minimum(a2, 1.0)[:, :, None] * (u[j] * inv_d[j][:, :, None] + u[k] * inv_d[k][:, :, None]))
+        return terms + (grad_a2,)
 
-    theta, q, qm1, G, L = zip(*(_edge_terms(half_chord2((k + 1) % 3, (k + 2) % 3)) for k in range(3)))
+    edges = [edge((k + 1) % 3, (k + 2) % 3) for k in range(3)]
+    theta, q, qm1, G, L = (tuple(e[i] for e in edges) for i in range(5))
     # det[u_0 u_1 u_2] = n . u_0 / (d_1 d_2) with the triangle's exact normal n = (v1 - v0) x (v2 - v0)
     normals = np.cross(vertices[corners[1]] - vertices[corners[0]], vertices[corners[2]] - vertices[corners[0]])
-    det = np.einsum("td,ptd->pt", normals, unit[:, corners[0]]) / (distance[:, corners[1]] * distance[:, corners[2]])
+    nu = _dot(normals[None], u[0])
+    det = nu * inv_d[1] * inv_d[2]
     inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=np.abs(det) > 1e-300)
-    inv_distance = 1.0 / np.maximum(distance, 1e-300)
-    weights = np.zeros((len(points), len(vertices)))
+    if gradients:
+        dq, dG, grad_a2 = (tuple(e[i] for e in edges) for i in range(5, 8))
+        grad_det = ((u[0] * nu[:, :, None] - normals[None]) * (inv_d[0] * inv_d[1] * inv_d[2])[:, :, None]
+                    + (nu * inv_d[1] ** 2 * inv_d[2])[:, :, None] * u[1]
+                    + (nu * inv_d[1] * inv_d[2] ** 2)[:, :, None] * u[2])
+    n_points, n_vertices = len(points), len(vertices)
+    weights = np.zeros((n_points, n_vertices))
+    derivative = np.zeros((3, n_points, n_vertices)) if gradients else None
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
         # theta_i sin(theta_i) - N_j q_k - N_k q_j from O(l^4) terms (NUMERATOR in mvc.cl)
-        w = (G[i] - (L[k] + L[i] - L[j]) * qm1[k] + L[k] * L[i] * q[k]
-             - (L[i] + L[j] - L[k]) * qm1[j] + L[i] * L[j] * q[j]) * inv_det
-        w *= inv_distance[:, triangles[:, i]]
+        numerator = (G[i] - (L[k] + L[i] - L[j]) * qm1[k] + L[k] * L[i] * q[k]
+                     - (L[i] + L[j] - L[k]) * qm1[j] + L[i] * L[j] * q[j])
+        w = numerator * inv_d[i] * inv_det
         weights += (corner_matrices[i].T @ w.T).T
+        if gradients:
+            # NUMERATOR_PARTIALS and CORNER_GRADIENT in mvc.cl
+            s_i = dG[i] - 2 * qm1[k] + 2 * L[k] * q[k] - 2 * qm1[j] + 2 * L[j] * q[j]
+            s_j = 2 * qm1[k] - 2 * qm1[j] - (L[i] + L[j] - L[k]) * dq[j] + 2 * L[i] * q[j] + L[i] * L[j] * dq[j]
+            s_k = -2 * qm1[k] - (L[k] + L[i] - L[j]) * dq[k] + 2 * L[i] * q[k] + L[k] * L[i] * dq[k] + 2 * qm1[j]
+            grad_numerator = (s_i[:, :, None] * grad_a2[i] + s_j[:, :, None] * grad_a2[j]
+                              + s_k[:, :, None] * grad_a2[k])
+            grad_w = (grad_numerator * (inv_d[i] * inv_det)[:, :, None]
+                      + (numerator * inv_det * inv_d[i] ** 2)[:, :, None] * u[i]
+                      - (w * inv_det)[:, :, None] * grad_det)
+            for axis in range(3):
+                derivative[axis] += (corner_matrices[i].T @ grad_w[:, :, axis].T).T
     total = weights.sum(axis=1, keepdims=True)
     with np.errstate(divide="ignore", invalid="ignore"):
         weights /= total
+        if gradients:
+            derivative = (derivative - weights[None] * derivative.sum(axis=2, keepdims=True)) / total[None]
 
     gap = np.pi - 0.5 * (theta[0] + theta[1] + theta[2])
     nearest_vertex = np.argmin(distance, axis=1)
-    on_vertex = distance[np.arange(len(points)), nearest_vertex] < ON_CAGE
+    on_vertex = distance[np.arange(n_points), nearest_vertex] < ON_CAGE
     closest_face = np.argmin(gap, axis=1)
-    on_face = (gap[np.arange(len(points)), closest_face] < ON_CAGE) & ~on_vertex
+    on_face = (gap[np.arange(n_points), closest_face] < ON_CAGE) & ~on_vertex
     if on_vertex.any():
         weights[on_vertex] = 0.0
         weights[on_vertex, nearest_vertex[on_vertex]] = 1.0
@@ -143,36 +211,63 @@ def _twin_block(points, vertices, triangles, corner_matrices):
         bary = _projected_barycentric(points[rows], vertices[faces])
         for k in range(3):
             np.add.at(weights, (rows, faces[:, k]), bary[:, k])
+    if gradients and (on_vertex.any() or on_face.any()):
+        rows = np.flatnonzero(on_vertex | on_face)
+        inward = -normals[closest_face[rows]]
+        inward[on_vertex[rows]] = -points[rows][on_vertex[rows]]
+        inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+        derivative[:, rows] = _twin_block(points[rows] + INSIDE_STEP * inward, vertices, triangles,
+                                          corner_matrices, True)[1]
     bad = ~np.all(np.isfinite(weights), axis=1)
     if bad.any():
         raise ValueError(
             f"mean value coordinates are undefined at {bad.sum()} points (total weight zero): "
             f"first block-local indices {np.flatnonzero(bad)[:10].tolist()}")
-    return weights
+    return weights, derivative
 
 
 def _projected_barycentric(points, corners):
     """Barycentric coordinates (clamped to the triangle) of points projected on triangles."""
     a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
     normal = np.cross(b - a, c - a)
-    area2 = np.einsum("ij,ij->i", normal, normal)
-    bary = np.stack([
-        np.einsum("ij,ij->i", np.cross(c - b, points - b), normal),
-        np.einsum("ij,ij->i", np.cross(a - c, points - c), normal),
-        np.einsum("ij,ij->i", np.cross(b - a, points - a), normal)], axis=1) / area2[:, None]
+    area2 = _dot(normal, normal)
+    bary = np.stack([_dot(np.cross(c - b, points - b), normal), _dot(np.cross(a - c, points - c), normal),
+                     _dot(np.cross(b - a, points - a), normal)], axis=1) / area2[:, None]
     bary = np.clip(bary, 0.0, None)
     return bary / bary.sum(axis=1, keepdims=True)
 
 
-def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, progress=True, out=None):
-    """Mean value coordinates chunk by chunk: yields ``(start, stop, weights)``.
+def weight_storage(n_points, n_vertices, dtype, device=None, *, gradients=False):
+    """Vertex-major storage for the weights of ``n_points``: ``(V, m)``, or ``(4, V, m)`` with the
+    three gradient planes after the weights; ``m`` is padded to the device's vector lanes."""
+    engine = resolve_device(device)
+    if engine == NUMPY:
+        dtype, columns = np.float64, n_points
+    else:
+        lanes = LANES[engine.check_dtype(dtype)]
+        columns = -(-n_points // lanes) * lanes
+    return np.empty(((4,) if gradients else ()) + (n_vertices, columns), dtype=dtype)
 
-    ``weights`` is ``(stop - start, V)`` in ``dtype`` (float64 for ``device="numpy"``), a view
-    of vertex-major storage. Chunks fit the device's max allocation, so memory stays bounded
-    whatever the point count. Without ``out`` one chunk's storage is reused by the next, so use
-    each chunk before asking for the next; with ``out``, a vertex-major ``(V, m)`` array with
-    ``m >= n`` (a multiple of the device's vector lanes for OpenCL, see :func:`weight_storage`),
-    the weights are written into its columns.
+
+def _chunk_views(storage, column, count, scale):
+    """Weights (and gradients, scaled to world units) ``(count, V)`` views of storage columns."""
+    if storage.ndim == 2:
+        return storage[:, column:column + count].T, None
+    planes = storage[:, :, column:column + count]
+    planes[1:] /= scale
+    return planes[0].T, tuple(planes[k].T for k in (1, 2, 3))
+
+
+def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, progress=True, out=None,
+                             gradients=False):
+    """Mean value coordinates chunk by chunk: yields :data:`Chunk` ``(start, stop, weights, gradients)``.
+
+    ``weights`` is ``(stop - start, V)`` in ``dtype`` (float64 for ``device="numpy"``), a view of
+    vertex-major storage; ``gradients`` three such views (or None without ``gradients=True``).
+    Chunks fit the device's max allocation, so memory stays bounded whatever the point count.
+    Without ``out`` one chunk's storage is reused by the next, so use each chunk before asking
+    for the next; with ``out`` (from :func:`weight_storage` for all the points) the weights are
+    written into its columns.
     """
     points = as_query_points(points)
     dtype = canonical_dtype(dtype)
@@ -182,36 +277,30 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
     if engine == NUMPY:
         kernel, chunk = None, max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
     else:
-        kernel = _OpenCLMeanValue(engine, local_vertices, triangles, dtype)
+        kernel = _OpenCLMeanValue(engine, local_vertices, triangles, dtype, gradients=gradients)
         chunk = min(kernel.chunk_points, -(-len(points) // kernel.lanes) * kernel.lanes)
-        if out is None:
-            out = np.empty((len(local_vertices), chunk), dtype=kernel.real)
+    if out is None:
+        out = weight_storage(min(chunk, len(points)), len(local_vertices), dtype, engine, gradients=gradients)
+    whole = out.shape[-1] >= len(points)
     with progress_bar(len(points), "mean value coordinates", progress) as bar:
         for start in range(0, len(points), chunk):
             stop = min(start + chunk, len(points))
+            column = start if whole else 0
             if kernel is None:
-                weights = mean_value_weights_numpy(local_points[start:stop], local_vertices, triangles)
-                if out is not None:
-                    out[:, start:stop] = weights.T
-                    weights = out[:, start:stop].T
+                result = mean_value_weights_numpy(local_points[start:stop], local_vertices, triangles,
+                                                  gradients=gradients)
+                if gradients:
+                    out[0, :, column:column + stop - start] = result[0].T
+                    out[1:, :, column:column + stop - start] = result[1].transpose(0, 2, 1)
+                else:
+                    out[:, column:column + stop - start] = result.T
             else:
-                column = start if out.shape[1] >= len(points) else 0
                 kernel.evaluate(local_points[start:stop], out, column)
-                weights = out[:, column:column + stop - start].T
             bar.update(stop - start)
-            yield start, stop, weights
+            yield Chunk(start, stop, *_chunk_views(out, column, stop - start, cage.scale))
 
 
-def weight_storage(n_points, n_vertices, dtype, device=None):
-    """Vertex-major storage ``(V, m)`` for the weights of ``n_points`` (m padded to the lanes)."""
-    engine = resolve_device(device)
-    if engine == NUMPY:
-        return np.empty((n_vertices, n_points), dtype=np.float64)
-    lanes = LANES[engine.check_dtype(dtype)]
-    return np.empty((n_vertices, -(-n_points // lanes) * lanes), dtype=dtype)
-
-
-def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progress=True):
+def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
     """Mean value coordinates of ``points`` with respect to ``cage`` (Ju, Schaefer, Warren 2005).
 
     Parameters
@@ -225,6 +314,9 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
         See :mod:`spacedeform.engine`; ``"numpy"`` selects the float64 NumPy twin.
     progress : bool
         Show a progress bar (only on a terminal).
+    gradients : bool
+        Also compute the weights' exact gradients (3x the memory), for
+        :meth:`Coordinates.jacobians`.
 
     Returns
     -------
@@ -234,11 +326,13 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     points = as_query_points(points)
     engine = resolve_device(device)
     used_dtype = "float64" if engine == NUMPY else engine.check_dtype(dtype)
-    storage = weight_storage(len(points), len(cage.vertices), used_dtype, engine)
+    storage = weight_storage(len(points), len(cage.vertices), used_dtype, engine, gradients=gradients)
     for _ in mean_value_weight_chunks(points, cage, dtype=used_dtype, device=engine, progress=progress,
-                                      out=storage):
+                                      out=storage, gradients=gradients):
         pass
-    return Coordinates(storage[:, :len(points)].T, cage, "mvc", {"dtype": used_dtype})
+    weights, derivatives = _chunk_views(storage, 0, len(points), 1.0)
+    parameters = {"dtype": used_dtype, "gradients": bool(gradients)}
+    return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
 
 def triangle_edge_table(triangles):
@@ -253,11 +347,14 @@ def triangle_edge_table(triangles):
 class _OpenCLMeanValue:
     """The mean value kernel bound to one cage on one device."""
 
-    def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None):
-        """``shared``: force the shared-corner kernel on (True) or off (False); default by device."""
+    def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False):
+        """``shared``: force the shared-corner kernel on (True) or off (False); default by device.
+        ``gradients``: the kernel that also writes the weights' gradients (never shared)."""
         import pyopencl as cl
 
         self.engine = engine
+        self.gradients = gradients
+        self.rows = 4 if gradients else 1  # output planes of (V, ncols): weights [, d/dx, d/dy, d/dz]
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
         defines = dict(KERNEL_TOLERANCES[self.dtype])
@@ -269,7 +366,7 @@ class _OpenCLMeanValue:
         self.triangles = triangles
         itemsize = np.dtype(self.real).itemsize
         self.n_vertices = len(local_vertices)
-        self.chunk_points = engine.chunk_points((self.n_vertices + 3) * itemsize + 4, self.dtype)
+        self.chunk_points = engine.chunk_points((self.rows * self.n_vertices + 3) * itemsize + 4, self.dtype)
         self.lanes = LANES[self.dtype]
         edges, triangle_edges = triangle_edge_table(triangles)
         self.n_edges = len(edges)
@@ -296,6 +393,7 @@ class _OpenCLMeanValue:
         device = engine.device
         fits = sum(self.local_bytes) <= device.local_mem_size
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
+        self.shared = self.shared and not gradients
         if self.shared:
             self.kernel = cl.Kernel(self.program, "mean_value_weights_shared")
             self.edges_buffer = cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
@@ -303,14 +401,16 @@ class _OpenCLMeanValue:
             self.edge_vectors_buffer = constant(v[edges[:, 0]] - v[edges[:, 1]], self.real)
             self.triangle_edges_buffer = constant(triangle_edges, np.int32)
         else:
-            self.kernel = cl.Kernel(self.program, "mean_value_weights")
+            name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
+            self.kernel = cl.Kernel(self.program, name)
             self.triangle_edge_vectors_buffer = constant(triangle_edge_vectors, self.real)
         self.host_memory = bool(device.type & cl.device_type.CPU)
         self._precise = None
         self._host = (None, None)
 
     def evaluate(self, local_points, out, column):
-        """Weights of normalized points into columns ``column:column + m`` of ``out`` ``(V, ncols)``.
+        """Weights of normalized points into columns ``column:column + m`` of ``out``: ``(V, ncols)``,
+        or ``(4, V, ncols)`` for the gradient kernel.
 
         On a CPU device the kernel writes straight into ``out`` (a buffer over host memory);
         elsewhere into a device buffer, read back by a rectangular copy.
@@ -319,7 +419,8 @@ class _OpenCLMeanValue:
 
         count = len(local_points)
         padded = -(-count // self.lanes) * self.lanes
-        if column % self.lanes or column + padded > out.shape[1] or not out.flags.c_contiguous:
+        if (column % self.lanes or column + padded > out.shape[-1] or not out.flags.c_contiguous
+                or out.shape[:-1] != ((4,) if self.gradients else ()) + (self.n_vertices,)):
             raise ValueError("weight storage must be C-contiguous with lane-aligned, padded columns")
         soa = np.full((3, padded), 0.5, dtype=self.real)  # padding lanes: any point off the cage
         soa[:, :count] = local_points.T
@@ -330,9 +431,9 @@ class _OpenCLMeanValue:
         itemsize = np.dtype(self.real).itemsize
         if self.host_memory and out.nbytes <= self.engine.device.max_mem_alloc_size:
             weights_buffer = self._host_buffer(out)
-            stride, offset = out.shape[1], column
+            stride, offset = out.shape[-1], column
         else:
-            weights_buffer = cl.Buffer(context, mf.READ_WRITE, self.n_vertices * padded * itemsize)
+            weights_buffer = cl.Buffer(context, mf.READ_WRITE, self.rows * self.n_vertices * padded * itemsize)
             stride, offset = padded, 0
         counts = (np.int32(self.n_vertices), np.int32(len(self.triangles)))
         layout = (np.int32(padded), weights_buffer, np.int32(stride), np.int32(offset), flags_buffer)
@@ -354,24 +455,32 @@ class _OpenCLMeanValue:
             del mapped  # unmapping makes the kernel's writes visible in host memory
         else:
             cl.enqueue_copy(queue, out, weights_buffer, buffer_origin=(0, 0),
-                            host_origin=(column * itemsize, 0), region=(count * itemsize, self.n_vertices),
+                            host_origin=(column * itemsize, 0),
+                            region=(count * itemsize, self.rows * self.n_vertices),
                             buffer_pitches=(padded * itemsize,), host_pitches=(out.strides[0],))
         queue.finish()
         flagged = np.flatnonzero(flags[:count])
         if flagged.size:
-            out[:, column + flagged] = self._reevaluate(local_points[flagged])
+            out[..., column + flagged] = self._reevaluate(local_points[flagged])
         return flagged.size
 
     def _reevaluate(self, local_points):
-        """float64 weights ``(V, m)`` of points this kernel flagged: by the float64 kernel when
-        this kernel is float32 and the device has float64, else by the NumPy twin."""
+        """float64 weights ``(V, m)`` (``(4, V, m)`` with gradients) of points this kernel flagged:
+        by the float64 kernel when this kernel is float32 and the device has float64, else by
+        the NumPy twin."""
+        count = len(local_points)
         if self.dtype == "float32" and self.engine.has_float64:
             if self._precise is None:
-                self._precise = _OpenCLMeanValue(self.engine, self.local_vertices, self.triangles, "float64")
-            storage = np.empty((self.n_vertices, -(-len(local_points) // LANES["float64"]) * LANES["float64"]))
+                self._precise = _OpenCLMeanValue(self.engine, self.local_vertices, self.triangles, "float64",
+                                                 gradients=self.gradients)
+            storage = weight_storage(count, self.n_vertices, "float64", self.engine, gradients=self.gradients)
             self._precise.evaluate(local_points, storage, 0)
-            return storage[:, :len(local_points)]
-        return mean_value_weights_numpy(local_points, self.local_vertices, self.triangles).T
+            return storage[..., :count]
+        result = mean_value_weights_numpy(local_points, self.local_vertices, self.triangles,
+                                          gradients=self.gradients)
+        if self.gradients:
+            return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1)])
+        return result.T
 
     def _host_buffer(self, out):
         """A device buffer over the host array ``out``, made once per array."""

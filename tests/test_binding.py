@@ -25,7 +25,8 @@ def test_bind_apply_equals_one_shot_deform(cage, scan):
     bound = binding.apply(posed)
     fused = sd.deform(scan, cage, posed)
     assert isinstance(bound, sd.PointCloud) and isinstance(fused, sd.PointCloud)
-    np.testing.assert_allclose(bound.points, fused.points, atol=1e-9)
+    # float32 kernels: the fused path (with gradients, for the normals) rounds differently
+    np.testing.assert_allclose(bound.points, fused.points, atol=1e-5)
     assert set(bound.attributes) == set(scan.attributes)
     for name, values in scan.attributes.items():
         assert np.array_equal(bound.attributes[name], values), name
@@ -79,7 +80,7 @@ def test_binding_file_round_trip(tmp_path, cage, scan):
     path = tmp_path / "scan.binding.npz"
     binding.save(path)
     loaded = sd.Binding.load(path, geometry=scan, cage=cage)
-    assert loaded.method == "mvc" and loaded.coordinates.parameters == {"dtype": "float32"}
+    assert loaded.method == "mvc" and loaded.coordinates.parameters == {"dtype": "float32", "gradients": False}
     assert np.array_equal(loaded.coordinates.weights, binding.coordinates.weights)
     assert loaded.source.endswith("scan.ply")
     posed = posed_cage(cage.vertices)

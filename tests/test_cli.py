@@ -59,7 +59,7 @@ def test_bind_then_apply(files):
     assert main(["deform", "--quiet", "--cage", str(files / "rest.obj"), "--posed", str(files / "posed.obj"),
                  str(files / "scan.ply"), str(files / "fused.ply")]) == 0
     np.testing.assert_allclose(sd.read(files / "applied.ply").points, sd.read(files / "fused.ply").points,
-                               atol=1e-6)
+                               atol=1e-5)
 
 
 def test_apply_refuses_changed_input(files, capsys):

@@ -1,0 +1,114 @@
+"""What the Jacobian J of a deformation gives the geometry: exact normals, transformed vectors,
+and a per-point distortion measure."""
+import numpy as np
+
+from .geometry import GeometryError, PointCloud, TriangleMesh
+
+#: Scalar attributes written by ``distortion=True``.
+DISTORTION_ATTRIBUTES = ("jacobian_det", "distortion")
+
+
+def jacobians_from_gradients(gradients, cage, posed_vertices, face_gradients=None, face_vectors=None):
+    """``J[p, a, b] = dx'_a / dx_b`` ``(n, 3, 3)`` from weight gradients (three (n, V) matrices),
+    plus Green's face terms when given. Uses ``posed - centre``: gradients of weights that sum to
+    one sum to zero."""
+    offsets = posed_vertices - cage.centre
+    columns = [_product(g, offsets) for g in gradients]
+    if face_gradients is not None:
+        columns = [c + _product(g, face_vectors) for c, g in zip(columns, face_gradients)]
+    return np.stack(columns, axis=2)
+
+
+def _product(matrix, vectors):
+    return np.asarray(matrix @ vectors.astype(matrix.dtype), dtype=np.float64)
+
+
+def transformed_normals(jacobians, normals):
+    """Normals carried exactly by the deformation: cof(J) n, normalised (cof(J) = det(J) J^-T)."""
+    c0, c1, c2 = jacobians[:, :, 0], jacobians[:, :, 1], jacobians[:, :, 2]
+    carried = (normals[:, :1] * np.cross(c1, c2) + normals[:, 1:2] * np.cross(c2, c0)
+               + normals[:, 2:] * np.cross(c0, c1))
+    length = np.linalg.norm(carried, axis=1, keepdims=True)
+    return np.where(length > 0, carried / np.where(length > 0, length, 1.0), normals)
+
+
+def distortion_measures(jacobians):
+    """``det J`` (volume change; negative where the deformation folds) and ``s_max / s_min``, the
+    ratio of J's extreme singular values (1 for a similarity, growing with anisotropic stretch)."""
+    singular = np.linalg.svd(jacobians, compute_uv=False)
+    ratio = singular[:, 0] / np.maximum(singular[:, -1], np.finfo(float).tiny)
+    return np.linalg.det(jacobians), ratio
+
+
+class DerivedAttributes:
+    """Per-point results of the Jacobian for one geometry, filled chunk by chunk.
+
+    Parameters
+    ----------
+    geometry : PointCloud, TriangleMesh, PolygonSoup or ndarray
+    vectors : sequence of str
+        Names of ``(n, 3)`` attributes (point-cloud attributes, mesh vertex attributes) that are
+        vectors, transformed by J (e.g. a velocity).
+    distortion : bool
+        Add the scalar attributes of :data:`DISTORTION_ATTRIBUTES`.
+    """
+
+    def __init__(self, geometry, vectors=(), distortion=False):
+        self.attributes = _attributes_of(geometry)
+        n = len(getattr(geometry, "points", geometry))
+        if (vectors or distortion) and self.attributes is None:
+            raise GeometryError(f"vector attributes and distortion need a point cloud or a triangle mesh, "
+                                f"not a {type(geometry).__name__}")
+        for name in vectors:
+            if self.attributes is None or name not in self.attributes:
+                raise GeometryError(f"no vector attribute {name!r} to transform; the geometry has "
+                                    f"{sorted(self.attributes or [])}")
+            if np.shape(self.attributes[name]) != (n, 3):
+                raise GeometryError(f"attribute {name!r} has shape {np.shape(self.attributes[name])}, "
+                                    f"a vector attribute needs ({n}, 3)")
+        self.normals = getattr(geometry, "normals", None) if isinstance(geometry, PointCloud) else None
+        self.vectors = {name: np.empty((n, 3)) for name in vectors}
+        self.new_normals = None if self.normals is None else np.empty((n, 3))
+        self.distortion = {name: np.empty(n) for name in DISTORTION_ATTRIBUTES} if distortion else {}
+
+    @property
+    def needed(self):
+        """Whether anything here needs the Jacobian."""
+        return bool(self.vectors or self.distortion or self.new_normals is not None)
+
+    @property
+    def needs_jacobian(self):
+        """Whether something was asked for that only the Jacobian gives (not the normals)."""
+        return bool(self.vectors or self.distortion)
+
+    def add(self, rows, jacobians):
+        """Fill the results of points ``rows`` (a slice) from their Jacobians."""
+        if self.new_normals is not None:
+            self.new_normals[rows] = transformed_normals(jacobians, self.normals[rows])
+        for name, out in self.vectors.items():
+            out[rows] = np.einsum("pab,pb->pa", jacobians, self.attributes[name][rows])
+        if self.distortion:
+            det, ratio = distortion_measures(jacobians)
+            self.distortion["jacobian_det"][rows] = det
+            self.distortion["distortion"][rows] = ratio
+
+    def moved(self, geometry, new_points, *, exact_normals):
+        """``geometry`` at ``new_points`` with the results attached (exact normals when filled)."""
+        if not hasattr(geometry, "moved"):
+            return new_points
+        if isinstance(geometry, PointCloud):
+            result = geometry.moved(new_points, normals=self.new_normals if exact_normals else None)
+        else:
+            result = geometry.moved(new_points)
+        target = _attributes_of(result)
+        for name, values in list(self.vectors.items()) + list(self.distortion.items()):
+            target[name] = values.astype(self.attributes[name].dtype) if name in self.vectors else values
+        return result
+
+
+def _attributes_of(geometry):
+    if isinstance(geometry, PointCloud):
+        return geometry.attributes
+    if isinstance(geometry, TriangleMesh):
+        return geometry.vertex_attributes
+    return None
