@@ -171,27 +171,28 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
     n_points, n_vertices = len(points), len(vertices)
     weights = np.zeros((n_points, n_vertices))
     derivative = np.zeros((3, n_points, n_vertices)) if gradients else None
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        # theta_i sin(theta_i) - N_j q_k - N_k q_j from O(l^4) terms (NUMERATOR in mvc.cl)
-        numerator = (G[i] - (L[k] + L[i] - L[j]) * qm1[k] + L[k] * L[i] * q[k]
-                     - (L[i] + L[j] - L[k]) * qm1[j] + L[i] * L[j] * q[j])
-        w = numerator * inv_d[i] * inv_det
-        weights += (corner_matrices[i].T @ w.T).T
-        if gradients:
-            # NUMERATOR_PARTIALS and CORNER_GRADIENT in mvc.cl
-            s_i = dG[i] - 2 * qm1[k] + 2 * L[k] * q[k] - 2 * qm1[j] + 2 * L[j] * q[j]
-            s_j = 2 * qm1[k] - 2 * qm1[j] - (L[i] + L[j] - L[k]) * dq[j] + 2 * L[i] * q[j] + L[i] * L[j] * dq[j]
-            s_k = -2 * qm1[k] - (L[k] + L[i] - L[j]) * dq[k] + 2 * L[i] * q[k] + L[k] * L[i] * dq[k] + 2 * qm1[j]
-            grad_numerator = (s_i[:, :, None] * grad_a2[i] + s_j[:, :, None] * grad_a2[j]
-                              + s_k[:, :, None] * grad_a2[k])
-            grad_w = (grad_numerator * (inv_d[i] * inv_det)[:, :, None]
-                      + (numerator * inv_det * inv_d[i] ** 2)[:, :, None] * u[i]
-                      - (w * inv_det)[:, :, None] * grad_det)
-            for axis in range(3):
-                derivative[axis] += (corner_matrices[i].T @ grad_w[:, :, axis].T).T
-    total = weights.sum(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # points on the cage divide by zero here; they are replaced below
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for i in range(3):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            # theta_i sin(theta_i) - N_j q_k - N_k q_j from O(l^4) terms (NUMERATOR in mvc.cl)
+            numerator = (G[i] - (L[k] + L[i] - L[j]) * qm1[k] + L[k] * L[i] * q[k]
+                         - (L[i] + L[j] - L[k]) * qm1[j] + L[i] * L[j] * q[j])
+            w = numerator * inv_d[i] * inv_det
+            weights += (corner_matrices[i].T @ w.T).T
+            if gradients:
+                # NUMERATOR_PARTIALS and CORNER_GRADIENT in mvc.cl
+                s_i = dG[i] - 2 * qm1[k] + 2 * L[k] * q[k] - 2 * qm1[j] + 2 * L[j] * q[j]
+                s_j = 2 * qm1[k] - 2 * qm1[j] - (L[i] + L[j] - L[k]) * dq[j] + 2 * L[i] * q[j] + L[i] * L[j] * dq[j]
+                s_k = -2 * qm1[k] - (L[k] + L[i] - L[j]) * dq[k] + 2 * L[i] * q[k] + L[k] * L[i] * dq[k] + 2 * qm1[j]
+                grad_numerator = (s_i[:, :, None] * grad_a2[i] + s_j[:, :, None] * grad_a2[j]
+                                  + s_k[:, :, None] * grad_a2[k])
+                grad_w = (grad_numerator * (inv_d[i] * inv_det)[:, :, None]
+                          + (numerator * inv_det * inv_d[i] ** 2)[:, :, None] * u[i]
+                          - (w * inv_det)[:, :, None] * grad_det)
+                for axis in range(3):
+                    derivative[axis] += (corner_matrices[i].T @ grad_w[:, :, axis].T).T
+        total = weights.sum(axis=1, keepdims=True)
         weights /= total
         if gradients:
             derivative = (derivative - weights[None] * derivative.sum(axis=2, keepdims=True)) / total[None]
@@ -219,6 +220,8 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
         derivative[:, rows] = _twin_block(points[rows] + INSIDE_STEP * inward, vertices, triangles,
                                           corner_matrices, True)[1]
     bad = ~np.all(np.isfinite(weights), axis=1)
+    if gradients:
+        bad |= ~np.all(np.isfinite(derivative), axis=(0, 2))
     if bad.any():
         raise ValueError(
             f"mean value coordinates are undefined at {bad.sum()} points (total weight zero): "
