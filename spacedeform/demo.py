@@ -8,6 +8,7 @@ import os
 import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 
 __all__ = ["run_demo", "before_after_picture"]
@@ -27,8 +28,6 @@ def _rgb(cloud, index):
         return np.clip(rgb / top, 0.0, 1.0)
     z = cloud.points[index, 2]
     span = np.ptp(z) or 1.0
-    import matplotlib
-
     return matplotlib.colormaps["viridis"]((z - z.min()) / span)[:, :3]
 
 
@@ -44,7 +43,7 @@ def _shade(cloud, index):
 
 
 def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, triangles, *,
-                         max_points=30_000, seed=0, titles=("rest", "deformed")):
+                         max_points=30_000, seed=0, titles=("rest", "deformed"), colour_by=None):
     """Write a PNG of the rest and deformed clouds side by side, cage wireframes overlaid.
 
     Parameters
@@ -64,6 +63,9 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
         Seed of the subsampling.
     titles : (str, str)
         Panel titles.
+    colour_by : str, optional
+        A scalar attribute of ``deformed`` (e.g. ``"distortion"``): a third panel shows the
+        deformed cloud coloured by it, with a colour bar.
 
     Returns
     -------
@@ -92,12 +94,20 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
     elev, azim = 14.0, -62.0
     towards_viewer = np.array([np.cos(np.radians(elev)) * np.cos(np.radians(azim)),
                                np.cos(np.radians(elev)) * np.sin(np.radians(azim)), np.sin(np.radians(elev))])
-    clouds = (rest, deformed)
-    fig = Figure(figsize=(11, 8), dpi=110)
+    clouds = [rest, deformed]
+    shaded = [colours * shades[0][:, None], colours * shades[1][:, None]]
+    if colour_by is not None:
+        values = np.asarray(deformed.attributes[colour_by], dtype=np.float64)[index]
+        low, high = np.percentile(values, [1, 99]) if len(values) else (0.0, 1.0)
+        colour_map = matplotlib.colormaps["magma"]
+        shaded.append(colour_map(np.clip((values - low) / max(high - low, 1e-12), 0, 1))[:, :3])
+        panels.append((panels[1][0], panels[1][1], f"deformed, coloured by {colour_by}"))
+        clouds.append(deformed)
+    fig = Figure(figsize=(5.5 * len(panels), 8), dpi=110)
     FigureCanvasAgg(fig)
     for k, (pts, cage, title) in enumerate(panels):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        rgb = colours * shades[k][:, None]
+        ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
+        rgb = shaded[k]
         normals = clouds[k].normals
         if normals is not None:
             # matplotlib has no depth test: draw only the points facing the viewer
@@ -117,6 +127,11 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
         ax.set_ylabel("y")
         ax.set_zlabel("z")
         ax.set_title(f"{title} ({len(index):,} of {n:,} points shown)")
+        if k == 2:
+            from matplotlib.cm import ScalarMappable
+            from matplotlib.colors import Normalize
+            fig.colorbar(ScalarMappable(Normalize(low, high), colour_map), ax=ax, shrink=0.5, pad=0.08,
+                         label=f"{colour_by} (s_max / s_min of the Jacobian)")
     fig.suptitle("spacedeform: cage-based deformation of a synthetic scan (mean value coordinates)")
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.92, wspace=-0.2)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -178,10 +193,11 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
     print(f"generate: synthetic scan of {len(scan):,} points, cage of {len(cage_vertices)} vertices / "
           f"{len(cage_triangles)} triangles, posed (bent and twisted) ... {timings['generate']:.2f} s", flush=True)
 
-    deformed = deform(scan, cage, posed, method="mvc", device=device, dtype=dtype, progress=progress)
+    deformed = deform(scan, cage, posed, method="mvc", device=device, dtype=dtype, progress=progress,
+                      distortion=True)
     t0 = step("deform", t0)
-    print(f"bind+deform: mean value coordinates, {len(scan):,} points x {len(cage_vertices)} cage vertices "
-          f"({dtype}) ... {timings['deform']:.2f} s", flush=True)
+    print(f"bind+deform: mean value coordinates with exact Jacobians (normals, distortion), {len(scan):,} "
+          f"points x {len(cage_vertices)} cage vertices ({dtype}) ... {timings['deform']:.2f} s", flush=True)
 
     paths = {
         "scan_rest": outdir / "scan_rest.ply",
@@ -197,7 +213,7 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
     print(f"write: {', '.join(p.name for p in paths.values())} in {outdir} ... {timings['write']:.2f} s", flush=True)
 
     paths["before_after"] = before_after_picture(outdir / "before_after.png", scan, deformed,
-                                                 cage_vertices, posed, cage_triangles)
+                                                 cage_vertices, posed, cage_triangles, colour_by="distortion")
     t0 = step("picture", t0)
     print(f"picture: {paths['before_after']} ... {timings['picture']:.2f} s", flush=True)
     timings["total"] = time.perf_counter() - start
