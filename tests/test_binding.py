@@ -148,8 +148,8 @@ def test_failed_save_leaves_no_file(tmp_path, cage, scan, monkeypatch):
 
 
 def test_unknown_method_and_inputs_untouched(cage, scan):
-    with pytest.raises(ValueError, match="unknown method 'harmonic'; available: mvc"):
-        sd.bind(scan, cage, method="harmonic")
+    with pytest.raises(ValueError, match="unknown method 'laplace'; available: .*mvc"):
+        sd.bind(scan, cage, method="laplace")
     before = scan.points.copy()
     sd.deform(scan, cage, posed_cage(cage.vertices), progress=False)
     assert np.array_equal(scan.points, before)
