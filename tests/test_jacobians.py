@@ -135,3 +135,20 @@ def test_cli_distortion_attribute(tmp_path, cage):
     out = sd.read(tmp_path / "out.ply")
     assert out.attributes["distortion"].shape == (300,) and np.all(out.attributes["distortion"] >= 1.0 - 1e-6)
     assert np.all(np.isfinite(out.attributes["jacobian_det"]))
+
+
+@pytest.mark.parametrize("host_memory", [True, False])
+def test_gradient_kernel_storage_paths(cage, host_memory):
+    """The gradient kernel writing into host memory (CPUs) or a device buffer read back (GPUs)."""
+    from spacedeform.engine import resolve_device
+    from spacedeform.mvc import _OpenCLMeanValue, weight_storage
+
+    points = inside_points(cage, 50, np.random.default_rng(19))
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True)
+    kernel.host_memory = host_memory
+    storage = weight_storage(len(points) + 16, len(cage.vertices), "float64", gradients=True)
+    kernel.evaluate(local_points, storage, 16)
+    weights, gradients = mean_value_weights_numpy(local_points, local_vertices, cage.triangles, gradients=True)
+    np.testing.assert_allclose(storage[0, :, 16:16 + len(points)].T, weights, atol=1e-12)
+    np.testing.assert_allclose(storage[1:, :, 16:16 + len(points)].transpose(0, 2, 1), gradients, atol=1e-9)

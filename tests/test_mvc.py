@@ -93,17 +93,22 @@ def test_invariants_on_real_cages(name):
     assert np.any(expected < -1e-6) or name == "bar", "concave real cages give some negative weights"
 
 
-@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("shared,host_memory", [(True, True), (False, True), (False, False)])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_both_kernels_match_the_twin(shared, dtype):
+def test_both_kernels_match_the_twin(shared, host_memory, dtype):
+    """The shared-corner kernel (CPUs), the plain one (any device), and the device-buffer path
+    with its rectangular read-back (GPUs), all on this machine's device."""
     cage = concave_cage()
     rng = np.random.default_rng(3)
     points = np.vstack([inside_points(cage, 250, rng), rng.normal(size=(50, 3)) * 4])
     local_points, local_vertices = normalized_cage_frame(cage, points)
     kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, dtype, shared=shared)
     assert kernel.shared == shared
-    storage = weight_storage(len(points), len(cage.vertices), dtype)
-    kernel.evaluate(local_points, storage, 0)
+    kernel.host_memory = host_memory
+    storage = weight_storage(len(points) + 40, len(cage.vertices), dtype)
+    kernel.evaluate(local_points[:200], storage, 0)
+    kernel.evaluate(local_points[200:], storage, 208)
+    storage = np.concatenate([storage[:, :200], storage[:, 208:308]], axis=1)
     atol = FLOAT32_ATOL if dtype == "float32" else 1e-10
     np.testing.assert_allclose(storage[:, :len(points)].T, twin(points, cage), atol=atol)
 

@@ -1,0 +1,249 @@
+"""Positive mean value coordinates: positivity, convergence to MVC, the ray-casting twin, nasty points,
+the outside policies and the deformation forms."""
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from spacedeform import Binding, Cage, bind, mean_value_coordinates, positive_mean_value_coordinates
+from spacedeform.datasets import icosphere, scan_cage
+from spacedeform.engine import resolve_device
+from spacedeform.mvc import normalized_cage_frame
+from spacedeform.outside import inside_cage, winding_numbers
+from spacedeform.pmvc import (_OpenCLPositiveMeanValue, pixel_moments, pixel_solid_angles,
+                              positive_mean_value_weights_numpy)
+
+BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
+CONCAVE_CAGES = {"bunny": BUNNY, "horse": "cages-mvc-horse/Horse_2_Cage.obj",
+                 "hand": "cages-tri-misc/hand_bones_bounding-proxy.obj"}
+#: float32 kernel against the float64 twin where both see the same triangle in every pixel
+#: (measured: 6e-8 on the icosphere, 3e-7 in the concave procedural cage).
+KERNEL_ATOL = 1e-5
+
+
+def ico():
+    return Cage(*icosphere(1, 1.0))
+
+
+def concave():
+    return Cage(*scan_cage())
+
+
+def inside_points(cage, n, seed=0):
+    rng = np.random.default_rng(seed)
+    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
+    candidates = rng.uniform(lo, hi, size=(max(50, 8 * n), 3))
+    return candidates[inside_cage(candidates, cage)][:n]
+
+
+def opencl():
+    try:
+        return resolve_device("cpu")
+    except Exception as error:  # pragma: no cover - machines without PoCL
+        pytest.skip(f"no OpenCL CPU device: {error}")
+
+
+def test_pixel_tables_are_exact():
+    for res in (1, 3, 8):
+        assert np.isclose(pixel_solid_angles(res).sum() * 6, 4 * np.pi)
+        moment = pixel_moments(res).sum(axis=(0, 1))
+        # integral of the unit direction over one face: (0, 0, pi/ (something)) by symmetry
+        assert np.allclose(moment[:2], 0, atol=1e-12) and moment[2] > 0
+    assert np.isclose(pixel_moments(1)[0, 0, 2], pixel_moments(8)[..., 2].sum())
+
+
+def test_non_negative_and_partition_of_unity():
+    engine = opencl()
+    for cage in (ico(), concave()):
+        points = inside_points(cage, 40)
+        coordinates = positive_mean_value_coordinates(points, cage, resolution=16, device=engine, progress=False)
+        assert coordinates.inside.all()
+        assert coordinates.weights.min() >= 0
+        assert np.allclose(coordinates.weights.sum(axis=1), 1, atol=1e-5)
+
+
+def test_convex_cage_converges_to_mvc():
+    """Observed (midpoint rule, icosphere cage, 30 interior points), max |PMVC - MVC|:
+    8: 8e-4, 16: 2.2e-4, 32: 5.7e-5, 64: 1.5e-5, i.e. second order (x 1/3.7 to 1/4 per doubling)."""
+    engine, cage = opencl(), ico()
+    points = inside_points(cage, 30, seed=3)
+    mvc = mean_value_coordinates(points, cage, dtype="float64", device="numpy", progress=False).weights
+    errors = []
+    for res in (8, 16, 32, 64):
+        pmvc = positive_mean_value_coordinates(points, cage, resolution=res, device=engine, progress=False)
+        errors.append(np.abs(pmvc.weights - mvc).max())
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all(ratios > 3.0), errors
+    assert errors[-1] < 3e-5, errors
+
+
+def test_kernel_against_ray_casting_twin():
+    engine = opencl()
+    for cage, res in ((ico(), 8), (concave(), 8), (concave(), 13)):
+        points = inside_points(cage, 6, seed=5)
+        local_points, local_vertices = normalized_cage_frame(cage, points)
+        twin, twin_index = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles,
+                                                             resolution=res, return_index=True)
+        kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res, "midpoint")
+        weights, winding, index = kernel.evaluate(local_points, keep_index=True)
+        assert (index == twin_index).mean() > 0.999
+        assert np.all(index >= 0)  # every pixel sees the closed cage
+        same = np.all(index == twin_index, axis=1)
+        assert np.abs(weights[same] - twin[same]).max() < KERNEL_ATOL
+        assert np.abs(weights - twin).max() < 1e-3
+        assert np.allclose(winding, 1, atol=1e-4)
+
+
+@pytest.mark.parametrize("variant", ["work-group", "global-scratch", "float64", "moment"])
+def test_kernel_variants_agree(variant):
+    """The GPU decomposition (work-items over triangles, then pixels, with atomics), the global
+    scratch fallback, float64 and the exact pixel moments, all on the CPU device."""
+    engine, cage = opencl(), concave()
+    points = inside_points(cage, 8, seed=7)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    base = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", 16, "midpoint")
+    reference, _, reference_index = base.evaluate(local_points, keep_index=True)
+    options = {"work-group": dict(group=8), "global-scratch": dict(local_map=False)}.get(variant, {})
+    dtype = "float64" if variant == "float64" else "float32"
+    quadrature = "moment" if variant == "moment" else "midpoint"
+    kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, dtype, 16, quadrature, **options)
+    weights, _, index = kernel.evaluate(local_points, keep_index=True)
+    if variant == "moment":
+        twin = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles, resolution=16,
+                                                 quadrature="moment")
+        assert weights.min() >= 0 and np.abs(weights - twin).max() < 1e-4
+        assert np.abs(weights - reference).max() < 0.02
+    else:
+        assert (index == reference_index).mean() > 0.999
+        assert np.abs(weights - reference).max() < 1e-4
+
+
+@pytest.mark.parametrize("name", sorted(CONCAVE_CAGES))
+def test_concave_real_cage(name):
+    """MVC goes negative inside the real concave cages, PMVC does not. The linear-precision error
+    |sum lambda_i c_i - p| (cage sizes) stays at float32 rounding (measured max 4e-7): the visible
+    surface is star-shaped about p, so the integral of (x - p) / |x - p| = omega over the sphere
+    vanishes, in the continuous form and, by the cube map's antipodal symmetry, in the discrete
+    one. The displacement form reproduces the rest cage and translations exactly (no rounding)."""
+    engine = opencl()
+    cage = Cage.load(shared_data(CONCAVE_CAGES[name]), orient=True)
+    points = inside_points(cage, 150, seed=11)
+    mvc = mean_value_coordinates(points, cage, progress=False).weights
+    assert mvc.min() < -1e-3
+    pmvc = positive_mean_value_coordinates(points, cage, resolution=16, device=engine, progress=False,
+                                           form="position")
+    assert pmvc.weights.min() >= 0
+    assert np.allclose(pmvc.weights.sum(axis=1), 1, atol=1e-5)
+    error = np.linalg.norm(pmvc.deform(cage.vertices) - points, axis=1) / cage.scale
+    print(f"{name}: linear-precision error, cage sizes: median {np.median(error):.2e}, max {error.max():.2e}")
+    assert error.max() < 5e-6
+    displacement = AnchoredDisplacement(pmvc)
+    shift = np.array([3.0, -1.0, 0.5]) * cage.scale
+    assert np.allclose(displacement.deform(cage.vertices), points, atol=1e-9 * cage.scale)
+    assert np.allclose(displacement.deform(cage.vertices + shift), points + shift, atol=1e-5 * cage.scale)
+
+
+def AnchoredDisplacement(coordinates):
+    """The same weights in the displacement form."""
+    from spacedeform.outside import AnchoredCoordinates
+
+    parameters = dict(coordinates.parameters, form="displacement")
+    return AnchoredCoordinates(coordinates.weights, coordinates.cage, "pmvc", parameters,
+                               rest_points=coordinates.rest_points, inside=coordinates.inside)
+
+
+def _inward_normal(cage, faces):
+    v, t = cage.vertices, cage.triangles[faces]
+    normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    direction = -normals.sum(axis=0)
+    return direction / np.linalg.norm(direction)
+
+
+def test_points_near_face_edge_vertex():
+    engine, cage = opencl(), concave()
+    v, t = cage.vertices, cage.triangles
+    for f in range(len(t)):  # the first face whose three cases all lie inside
+        face = t[f]
+        a, b, c = v[face]
+        edge_faces = np.flatnonzero(np.isin(t, face[:2]).sum(axis=1) == 2)
+        vertex_faces = np.flatnonzero(np.any(t == face[0], axis=1))
+        cases = {"face": ((a + b + c) / 3, face, [f]), "edge": ((a + b) / 2, face[:2], edge_faces),
+                 "vertex": (a, face[:1], vertex_faces)}
+        points = {kind: [where + gap * cage.scale * _inward_normal(cage, faces) for gap in (1e-2, 1e-4)]
+                  for kind, (where, _, faces) in cases.items()}
+        if inside_cage(np.vstack(sum(points.values(), [])), cage).all():
+            break
+    for kind, (_, corners, _) in cases.items():
+        for gap, point in zip((1e-2, 1e-4), points[kind]):
+            coordinates = positive_mean_value_coordinates(point[None], cage, resolution=32, device=engine,
+                                                          progress=False)
+            weights = coordinates.weights[0]
+            assert np.all(np.isfinite(weights)) and weights.min() >= 0
+            assert np.isclose(weights.sum(), 1, atol=1e-5)
+            share = weights[corners].sum()
+            assert share > (0.9 if gap == 1e-4 else 0.5), (kind, gap, share)
+
+
+def test_outside_policies():
+    engine, cage = opencl(), concave()
+    inside = inside_points(cage, 5)
+    far = cage.centre + 3 * cage.scale
+    points = np.vstack([inside, far[None]])
+    with pytest.raises(ValueError, match=r"1 of 6 points lie outside the cage.*indices \[5\]"):
+        positive_mean_value_coordinates(points, cage, resolution=8, device=engine, progress=False)
+    fixed = positive_mean_value_coordinates(points, cage, resolution=8, device=engine, progress=False,
+                                            outside="fixed", form="position")
+    assert list(fixed.inside) == [True] * 5 + [False]
+    assert np.all(fixed.weights[5] == 0)
+    moved = fixed.deform(cage.vertices * 2.0)
+    assert np.allclose(moved[5], far)
+    with_mvc = positive_mean_value_coordinates(points, cage, resolution=8, device=engine, progress=False,
+                                               outside="mvc")
+    mvc = mean_value_coordinates(far[None], cage, progress=False).weights[0]
+    assert np.allclose(with_mvc.weights[5], mvc, atol=1e-6)
+    assert np.allclose(with_mvc.weights[:5], fixed.weights[:5])
+    with pytest.raises(ValueError, match="outside must be one of"):
+        positive_mean_value_coordinates(points, cage, outside="clamp", device=engine)
+
+
+def test_bad_options():
+    cage = ico()
+    for resolution in (7, 129, 16.0, True):
+        with pytest.raises(ValueError, match="resolution must be an integer from 8 to 128"):
+            positive_mean_value_coordinates(np.zeros((1, 3)), cage, resolution=resolution)
+    with pytest.raises(ValueError, match="form"):
+        positive_mean_value_coordinates(np.zeros((1, 3)), cage, form="relative")
+    with pytest.raises(ValueError, match="quadrature"):
+        positive_mean_value_coordinates(np.zeros((1, 3)), cage, quadrature="gauss")
+
+
+def test_numpy_device_matches_kernel():
+    engine, cage = opencl(), ico()
+    points = inside_points(cage, 3, seed=2)
+    twin = positive_mean_value_coordinates(points, cage, resolution=8, device="numpy", progress=False)
+    kernel = positive_mean_value_coordinates(points, cage, resolution=8, device=engine, progress=False)
+    assert twin.parameters["dtype"] == "float64"
+    assert np.abs(twin.weights - kernel.weights).max() < KERNEL_ATOL
+
+
+def test_binding_round_trip_keeps_the_form(tmp_path):
+    engine, cage = opencl(), concave()
+    points = inside_points(cage, 20, seed=4)
+    binding = bind(points, cage, method="pmvc", device=engine, progress=False, resolution=8,
+                   form="displacement")
+    assert binding.coordinates.parameters["form"] == "displacement"
+    assert np.allclose(binding.apply(cage.vertices), points, atol=1e-9 * cage.scale)
+    path = tmp_path / "scan.binding.npz"
+    binding.save(path)
+    loaded = Binding.load(path, geometry=points)
+    assert loaded.method == "pmvc" and loaded.coordinates.parameters["resolution"] == 8
+    posed = cage.vertices + np.array([0.1, 0.2, -0.3])
+    assert np.allclose(loaded.apply(posed), binding.apply(posed))
+    assert np.allclose(loaded.apply(cage.vertices), points, atol=1e-9 * cage.scale)
+
+
+def test_winding_numbers():
+    cage = concave()
+    points = inside_points(cage, 10)
+    assert np.allclose(winding_numbers(points, cage), 1)
+    assert np.allclose(winding_numbers(cage.centre + 5 * cage.scale + points * 0, cage), 0, atol=1e-9)
