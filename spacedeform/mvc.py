@@ -466,7 +466,7 @@ class _OpenCLMeanValue:
             cl.enqueue_copy(queue, out, weights_buffer, buffer_origin=(0, 0),
                             host_origin=(column * itemsize, 0),
                             region=(count * itemsize, self.rows * self.n_vertices),
-                            buffer_pitches=(padded * itemsize,), host_pitches=(out.strides[0],))
+                            buffer_pitches=(padded * itemsize,), host_pitches=(out.strides[-2],))
         queue.finish()
         flagged = np.flatnonzero(flags[:count])
         if flagged.size:
