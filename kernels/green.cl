@@ -24,7 +24,9 @@
 //
 // Flags (points the host re-evaluates in float64): within NEAR_TOLERANCE of a corner, an edge or a
 // face, farther than FAR_TOLERANCE from every corner, a non-finite result, or a rounding estimate
-// ROUNDING * sum |terms| above ERROR_TOLERANCE.
+// above ERROR_TOLERANCE: ROUNDING * sqrt(sum over triangles of |terms|^2), the typical size of
+// independent per-triangle rounding errors (the worst case, sum |terms|, grows with the triangle
+// count and would flag every point of a fine cage while the measured errors stay near 1e-7).
 
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
@@ -71,8 +73,8 @@ typedef CAT(REAL, 4) real4;
 #define EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)      \
         D = ax * bx + ay * by + az * bz;                               \
         const realv ab = ra * rb;                                      \
-        const realv cx = ay * bz - az * by, cy = az * bx - ax * bz, cz = ax * by - ay * bx; \
-        const realv c2 = cx * cx + cy * cy + cz * cz;                  \
+        const realv w_x = ay * bz - az * by, w_y = az * bx - ax * bz, w_z = ax * by - ay * bx; \
+        const realv c2 = w_x * w_x + w_y * w_y + w_z * w_z;            \
         const realv P = select(ab + D, c2 / (ab - D), D < (REAL)0);    \
         const realv R = ra + rb;                                       \
         C = log1p((L) * (R + (L)) / P) * (INV_4PI / (L));              \
@@ -85,7 +87,7 @@ typedef CAT(REAL, 4) real4;
         const realv iP = INV_4PI / P;                                  \
         gx = (ax * ira + bx * irb) * iP; gy = (ay * ira + by * irb) * iP; gz = (az * ira + bz * irb) * iP; \
         const realv s = R / (ab * P);                                  \
-        kx = cx * s; ky = cy * s; kz = cz * s;                         \
+        kx = w_x * s; ky = w_y * s; kz = w_z * s;                      \
     }
 #else
 #define EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)        \
@@ -118,7 +120,7 @@ typedef CAT(REAL, 4) real4;
 // with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2).
 #define ADD_TRIANGLE                                                                   \
     {                                                                                  \
-        __constant const REAL *k = tri_constants + TRIANGLE_VALUES * t;                \
+        __global const REAL *k = tri_constants + TRIANGLE_VALUES * t;                \
         const REAL Nx = k[0], Ny = k[1], Nz = k[2], two_area = k[3], inv2a = k[4];     \
         const realv h = Nx * ax + Ny * ay + Nz * az;                                   \
         const realv div = ra * rb * rc + D0 * ra + D1 * rb + D2 * rc;                  \
@@ -135,8 +137,11 @@ typedef CAT(REAL, 4) real4;
         const realv ps = -om * h - (C0 * l0 + C1 * l1 + C2 * l2);                      \
         ADD3(ia, f0) ADD3(ib, f1) ADD3(ic, f2)                                         \
         vstorev(ps, 0, w + (size_t)(psi_row + t) * stride);                            \
-        roundoff += (fabs(om) * (fabs(l0) + fabs(l1) + fabs(l2)) +                     \
-                     fabs(h) * (C0 + C1 + C2) * k[5]) * inv2a;                          \
+        {                                                                              \
+            const realv size = (fabs(om) * (fabs(l0) + fabs(l1) + fabs(l2)) +          \
+                                fabs(h) * (C0 + C1 + C2) * k[5]) * inv2a;              \
+            roundoff += size * size;                                                   \
+        }                                                                              \
         near_face = select(near_face, (realv)(REAL)1,                                  \
                            (fabs(h) < (REAL)NEAR_TOLERANCE) & (fabs(om) > (REAL)0.02)); \
         TRIANGLE_GRADIENTS                                                             \
@@ -166,13 +171,12 @@ typedef CAT(REAL, 4) real4;
         GRAD_PHI(ia, l0, s0, 8, 9, 10, gs0)                                            \
         GRAD_PHI(ib, l1, s1, 11, 12, 13, gs1)                                          \
         GRAD_PHI(ic, l2, s2, 14, 15, 16, gs2)                                          \
-        /* the m_v are stored divided by 2A: multiply back for psi */                  \
         const realv psx = -gox * h + om * Nx - (g0x * l0 + g1x * l1 + g2x * l2)        \
-                          + (C0 * k[8] + C1 * k[11] + C2 * k[14]) * two_area;          \
+                          + (C0 * k[8] + C1 * k[11] + C2 * k[14]);          \
         const realv psy = -goy * h + om * Ny - (g0y * l0 + g1y * l1 + g2y * l2)        \
-                          + (C0 * k[9] + C1 * k[12] + C2 * k[15]) * two_area;          \
+                          + (C0 * k[9] + C1 * k[12] + C2 * k[15]);          \
         const realv psz = -goz * h + om * Nz - (g0z * l0 + g1z * l1 + g2z * l2)        \
-                          + (C0 * k[10] + C1 * k[13] + C2 * k[16]) * two_area;         \
+                          + (C0 * k[10] + C1 * k[13] + C2 * k[16]);         \
         vstorev(psx, 0, w + (size_t)(psi_row + n_triangles + t) * stride);             \
         vstorev(psy, 0, w + (size_t)(psi_row + 2 * n_triangles + t) * stride);         \
         vstorev(psz, 0, w + (size_t)(psi_row + 3 * n_triangles + t) * stride);         \
@@ -192,13 +196,13 @@ typedef CAT(REAL, 4) real4;
     for (int q = 0; q < LANES; ++q)                                                    \
         flags[g * LANES + q] = (near2[q] < near2_tol) || (near2[q] > far2_tol) ||       \
                                (nearf[q] > (REAL)0.5) || (neare[q] < near2_tol) ||     \
-                               !(err[q] * (REAL)ROUNDING <= (REAL)ERROR_TOLERANCE);
+                               !(sqrt(err[q]) * (REAL)ROUNDING <= (REAL)ERROR_TOLERANCE);
 
 // Any device: every triangle computes its own corners and edges.
 __kernel void green_coordinates(__global const REAL *points,        // x[n_padded], y[], z[]
                                 __global const REAL *vertices,      // (n_vertices, 4)
                                 __global const int *triangles,      // (n_triangles, 4)
-                                __constant const REAL *tri_constants, // (n_triangles, TRIANGLE_VALUES)
+                                __global const REAL *tri_constants, // (n_triangles, TRIANGLE_VALUES)
                                 __global const REAL *edge_lengths,  // (n_triangles, 4): |d_0|, |d_1|, |d_2|
                                 const int n_vertices, const int n_triangles, const int n_padded,
                                 __global REAL *out, const int out_stride, const int column_offset,
@@ -233,7 +237,7 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
 __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global const REAL *vertices,      // (n_vertices, 4)
                                        __global const int *triangles,      // (n_triangles, 4)
-                                       __constant const REAL *tri_constants,
+                                       __global const REAL *tri_constants,
                                        __global const int *edges,          // (n_edges, 2)
                                        __global const REAL *edge_lengths_e,// (n_edges)
                                        __global const int *triangle_edges, // (n_triangles, 4): edge, or ~edge when reversed

@@ -58,7 +58,6 @@ typedef CAT(REAL, 8) real8;
 #define FACE_PIXELS (RES * STRIDE)
 #define MAP_PIXELS (6 * FACE_PIXELS)
 #define INV_RES ((REAL)1 / (REAL)RES)
-#define SAFE_CONVERT CAT(convert_int_sat_rte, )
 
 // Pixel centre coordinate in [-1, 1] of index i (the same expression everywhere).
 #define CENTRE(i) ((REAL)(2 * (i) + 1) * INV_RES - (REAL)1)
@@ -88,10 +87,10 @@ inline real4 face_frame(real4 x, int f)
         count = m;                                                                    \
         for (int k = 0; k < count; ++k) poly[k] = clipped[k];                         \
     }
-#define PLANE_U0(x) ((x).z - (x).x)
-#define PLANE_U1(x) ((x).z + (x).x)
-#define PLANE_V0(x) ((x).z - (x).y)
-#define PLANE_V1(x) ((x).z + (x).y)
+#define PLANE_U0(P_) ((P_).z - (P_).x)
+#define PLANE_U1(P_) ((P_).z + (P_).x)
+#define PLANE_V0(P_) ((P_).z - (P_).y)
+#define PLANE_V1(P_) ((P_).z + (P_).y)
 
 inline void write_key(SCRATCH ulong *map, int pixel, ulong key)
 {
@@ -129,9 +128,9 @@ inline void raster_face(SCRATCH ulong *map, const int f, const uint triangle,
             vmin = (REAL)-1; vmax = (REAL)1;
         }
     }
-    const REAL half = (REAL)0.5 * (REAL)RES;
-    int j0 = (int)floor((fmax(vmin, (REAL)-1) + (REAL)1) * half - (REAL)0.5) - 1;
-    int j1 = (int)ceil((fmin(vmax, (REAL)1) + (REAL)1) * half - (REAL)0.5) + 1;
+    const REAL half_res = (REAL)0.5 * (REAL)RES;
+    int j0 = (int)floor((fmax(vmin, (REAL)-1) + (REAL)1) * half_res - (REAL)0.5) - 1;
+    int j1 = (int)ceil((fmin(vmax, (REAL)1) + (REAL)1) * half_res - (REAL)0.5) + 1;
     j0 = max(j0, 0); j1 = min(j1, RES - 1);
     const real8 lane = (real8)(0, 1, 2, 3, 4, 5, 6, 7);
     const ulong low = (ulong)triangle;
@@ -149,8 +148,8 @@ inline void raster_face(SCRATCH ulong *map, const int f, const uint triangle,
         else if (a < (REAL)0) empty = true;
         SPAN(a0, b0) SPAN(a1, b1) SPAN(a2, b2)
         if (empty || !(lo <= hi + (REAL)4 * INV_RES)) continue;
-        int i0 = (int)floor((lo + (REAL)1) * half - (REAL)0.5) - 1;
-        int i1 = (int)ceil((hi + (REAL)1) * half - (REAL)0.5) + 1;
+        int i0 = (int)floor((lo + (REAL)1) * half_res - (REAL)0.5) - 1;
+        int i1 = (int)ceil((hi + (REAL)1) * half_res - (REAL)0.5) + 1;
         i0 = max(i0, 0); i1 = min(i1, RES - 1);
         if (i0 > i1) continue;
         SCRATCH ulong *row = face + j * STRIDE;
@@ -171,14 +170,14 @@ inline void raster_face(SCRATCH ulong *map, const int f, const uint triangle,
                 }
             }
 #else
-            const real8 in_span = (real8)(index >= (real8)((REAL)i0)) ;
             const CAT(long, 8) inside = convert_long8(
                 (e0 >= (REAL)0) & (e1 >= (REAL)0) & (e2 >= (REAL)0) &
                 (index >= (real8)((REAL)i0)) & (index <= (real8)((REAL)i1)));
-            (void)in_span;
             const ulong8 keys = (convert_ulong8(~as_uint8(convert_float8(q))) << (ulong)32) | (ulong8)low;
-            const ulong8 old = vload8(0, row + ib);
-            vstore8(select(old, keys, inside & convert_long8(keys < old)), 0, row + ib);
+            SCRATCH ulong8 *slot = (SCRATCH ulong8 *)(row + ib);
+            const ulong8 old = *slot;
+            const ulong8 take = as_ulong8(inside & (keys < old));
+            *slot = (old & ~take) | (keys & take);
 #endif
         }
     }
@@ -205,11 +204,7 @@ inline real4 edge_cross(real4 p, real4 q, int ip, int iq)
 #if ATOMICS
 inline void add_local_real(SCRATCH REAL *address, REAL value)
 {
-#if LOCAL_MAP
     volatile SCRATCH uint *word = (volatile SCRATCH uint *)address;
-#else
-    volatile SCRATCH uint *word = (volatile SCRATCH uint *)address;
-#endif
     uint old = *word, assumed;
     do {
         assumed = old;

@@ -8,10 +8,13 @@ from .coordinates import Coordinates
 from .engine import DeviceError
 from .geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh
 from .io import GeometryFileError, read, write
+from .green import green_coordinates
+from .harmonic import harmonic_coordinates
 from .mvc import mean_value_coordinates
+from .pmvc import positive_mean_value_coordinates
 
 __all__ = [
     "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
     "GeometryFileError", "PointCloud", "PolygonSoup", "TriangleMesh", "bind", "deform",
-    "mean_value_coordinates", "read", "write", "__version__",
+    "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates", "read", "write", "__version__",
 ]

@@ -21,11 +21,18 @@ from .coordinates import Coordinates, apply_weights
 from .io import read
 from .io.atomic import atomic_output
 from .jacobians import DerivedAttributes, jacobians_from_gradients
+from .green import green_coordinates
+from .harmonic import harmonic_coordinates
 from .mvc import mean_value_coordinates, mean_value_weight_chunks
+from .outside import deformed_points
+from .pmvc import positive_mean_value_coordinates
 
 #: method name -> (function returning Coordinates, generator of weight chunks or None). Both take
 #: ``(points, cage, *, dtype, device, progress, **options)``.
-METHODS = {"mvc": (mean_value_coordinates, mean_value_weight_chunks)}
+METHODS = {"mvc": (mean_value_coordinates, mean_value_weight_chunks),
+           "green": (green_coordinates, None),
+           "pmvc": (positive_mean_value_coordinates, None),
+           "harmonic": (harmonic_coordinates, None)}
 FORMAT = "spacedeform-binding"
 FORMAT_VERSION = 1
 
@@ -132,7 +139,8 @@ class Binding:
         exact = self.coordinates.gradients is not None or derived.needs_jacobian
         if derived.needed and exact:
             derived.add(slice(None), self.coordinates.jacobians(posed))
-        return derived.moved(self.geometry, self.coordinates.deform(posed), exact_normals=exact)
+        return derived.moved(self.geometry, deformed_points(self.coordinates, posed, _points_of(self.geometry)),
+                             exact_normals=exact)
 
     def save(self, path):
         """Write the binding atomically to ``path`` (``.npz``: arrays and a JSON header)."""

@@ -40,10 +40,15 @@ class Coordinates:
     face_gradients : tuple of three (n, F) matrices, or None
     inside : (n,) bool ndarray or None
         Which points lie inside the cage, for methods defined only there.
+    fixed_points : tuple (indices, positions) or None
+        Points the deformation leaves where they are (e.g. harmonic coordinates' points outside
+        the cage with ``outside="fixed"``): ``indices`` (k,) int and ``positions`` (k, 3)
+        float64; their weight rows are zero, ``deform`` returns ``positions`` for them and
+        ``jacobians`` the identity.
     """
 
     def __init__(self, weights, cage, method, parameters=None, *, gradients=None, face_weights=None,
-                 face_gradients=None, inside=None):
+                 face_gradients=None, inside=None, fixed_points=None):
         n_vertices, n_faces = len(cage.vertices), len(cage.triangles)
         n = weights.shape[0]
         _check_shape("weights", weights, (n, n_vertices))
@@ -66,6 +71,14 @@ class Coordinates:
         self.face_weights = face_weights
         self.face_gradients = None if face_gradients is None else tuple(face_gradients)
         self.inside = inside
+        if fixed_points is not None:
+            indices = np.asarray(fixed_points[0], dtype=np.int64)
+            positions = np.asarray(fixed_points[1], dtype=np.float64).reshape(-1, 3)
+            if len(indices) != len(positions) or (indices.size and not 0 <= indices.min() <= indices.max() < n):
+                raise ValueError("fixed_points must be (indices, positions) with one position per index "
+                                 f"and indices in [0, {n})")
+            fixed_points = (indices, positions)
+        self.fixed_points = fixed_points
 
     def __len__(self):
         return self.weights.shape[0]
@@ -83,6 +96,8 @@ class Coordinates:
         moved = apply_weights(self.weights, self.cage, posed)
         if self.face_weights is not None:
             moved += _product(self.face_weights, self._face_vectors(posed))
+        if self.fixed_points is not None:
+            moved[self.fixed_points[0]] = self.fixed_points[1]
         return moved
 
     def jacobians(self, posed):
@@ -99,7 +114,10 @@ class Coordinates:
 
         posed = self.cage.posed_vertices(posed)
         face_vectors = self._face_vectors(posed) if self.face_gradients is not None else None
-        return jacobians_from_gradients(self.gradients, self.cage, posed, self.face_gradients, face_vectors)
+        jacobians = jacobians_from_gradients(self.gradients, self.cage, posed, self.face_gradients, face_vectors)
+        if self.fixed_points is not None:
+            jacobians[self.fixed_points[0]] = np.eye(3)
+        return jacobians
 
     def _face_vectors(self, posed):
         from .green import stretched_face_normals

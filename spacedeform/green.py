@@ -1,5 +1,56 @@
-"""Green coordinates (Lipman, Levin, Cohen-Or, "Green coordinates", SIGGRAPH 2008)."""
+"""Green coordinates (Lipman, Levin, Cohen-Or, "Green coordinates", SIGGRAPH 2008), inside and
+outside the cage, with their exact gradients; OpenCL kernel (``kernels/green.cl``) and NumPy
+float64 twin.
+
+The deformation is x' = sum_i phi_i(x) v'_i + sum_j psi_j(x) s_j n'_j (vertex weights phi, face
+weights psi, posed unit normals n'_j and the paper's stretch factors s_j, see
+:func:`stretched_face_normals`). Per triangle the interior formula of the paper (signed solid
+angle, the C_v log terms, Pt and J_v of its reference code) is evaluated in a rewritten form, see
+``kernels/green.cl``: the solid angle by Van Oosterom & Strackee's atan2, the log terms as
+log1p(|d| (R + |d|) / P) with P = |a||b| + a.b computed without cancellation near an edge.
+
+**Outside** (winding number, the sum of the signed solid angles, below 1/2) the interior formula
+reproduces zero; following the paper's section 4.2 the point is written in the frame of one face
+t_j, x = sum_k alpha_k c_k + alpha_4 N_j (alpha_k the barycentric coordinates of x's projection
+on t_j's plane, alpha_4 its signed distance to that plane), and alpha_k is added to phi of t_j's
+corners and alpha_4 to psi_j. This reproduces x and every similarity transform of the cage, and
+is continuous (indeed analytic) across the interior of t_j. **Rule for t_j**: the face nearest to
+x (Euclidean distance to the triangle); when several faces are at the same distance (the nearest
+cage point is on an edge or a vertex), the one whose plane x lies farthest in front of; then the
+lowest index. The map outside is therefore smooth inside each face's region and jumps across the
+boundaries between regions (for a non-similarity pose), as in the paper; far away the rule is the
+same (no special case, no NaN; float32 kernels hand points beyond 50 cage sizes to float64).
+
+**On the cage**: a point on a face is reproduced by the formula's limit (the solid angle's atan2
+takes its boundary value, and the winding number sends it to the inside or to the extension
+through that face, which agree there). A point within ``ON_CAGE`` of an edge or a corner (where
+the log terms diverge) gets the barycentric coordinates of its nearest point on the nearest face as
+phi and psi = 0: it moves with that face, piecewise linearly.
+
+Points are expressed about the cage's centre in units of its size (``mvc.normalized_cage_frame``):
+phi is invariant, psi scales with length and is multiplied back by ``cage.scale``.
+"""
 import numpy as np
+from scipy import sparse
+
+from .coordinates import Coordinates, as_query_points
+from .engine import LANES, NUMPY, canonical_dtype, resolve_device
+from .kernel_host import KernelOutput, lane_padded, points_soa
+from .mvc import normalized_cage_frame, triangle_edge_table
+from .progress import progress_bar
+
+#: Within this distance (cage sizes) of an edge or corner the twin moves a point with its face.
+ON_CAGE = 1e-10
+#: Kernel tolerances by float type (cage sizes; rounding estimate; unit roundoff): points nearer
+#: than NEAR to a corner, an edge or a face, farther than FAR from every corner, or whose
+#: estimated absolute rounding error exceeds ERROR are re-evaluated in float64.
+KERNEL_TOLERANCES = {
+    "float32": dict(NEAR_TOLERANCE=1e-3, FAR_TOLERANCE=50.0, ERROR_TOLERANCE=1e-5, ROUNDING=6e-8),
+    "float64": dict(NEAR_TOLERANCE=1e-8, FAR_TOLERANCE=1e100, ERROR_TOLERANCE=1e-12, ROUNDING=1.2e-16),
+}
+#: Query points x triangles per NumPy block.
+TWIN_BLOCK = 1 << 17
+FOUR_PI = 4.0 * np.pi
 
 
 def stretched_face_normals(cage, posed_vertices):
@@ -22,3 +73,399 @@ def stretched_face_normals(cage, posed_vertices):
     normal = np.cross(u2, v2)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     return stretch[:, None] * normal / np.where(length > 0, length, 1.0)
+
+
+def _dot(a, b):
+    return np.einsum("...k,...k->...", a, b)
+
+
+def triangle_constants(vertices, triangles):
+    """Per-triangle float64 constants: corners, edge vectors d_v = c_{v+1} - c_{v+2} and lengths,
+    unit normal N, twice the area, m_v = d_v x N and the Gram matrix G_uv = d_u . d_v."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    triangles = np.asarray(triangles, dtype=np.int64)
+    c = [vertices[triangles[:, k]] for k in range(3)]
+    d = np.stack([c[1] - c[2], c[2] - c[0], c[0] - c[1]], axis=1)
+    n = np.cross(c[1] - c[0], c[2] - c[0])
+    two_area = np.linalg.norm(n, axis=1)
+    normal = n / two_area[:, None]
+    return dict(corners=np.stack(c, axis=1), d=d, length=np.linalg.norm(d, axis=2), normal=normal,
+                two_area=two_area, m=np.cross(d, normal[:, None, :]), gram=np.einsum("fuk,fvk->fuv", d, d),
+                triangles=triangles, n_vertices=len(vertices))
+
+
+def _interior_terms(points, k, gradients):
+    """Per point and triangle: phi terms (p, F, 3), psi (p, F), and with ``gradients`` their
+    gradients (p, F, 3, 3) and (p, F, 3); also the solid angles / 4 pi and the nearness to an
+    edge or a corner (squared distance; 1e300 when not near)."""
+    e = k["corners"][None] - points[:, None, None, :]
+    r = np.linalg.norm(e, axis=3)
+    N = k["normal"][None]
+    h = _dot(N, e[:, :, 0])
+    a, b = e[:, :, [1, 2, 0]], e[:, :, [2, 0, 1]]
+    ra, rb = r[:, :, [1, 2, 0]], r[:, :, [2, 0, 1]]
+    D = _dot(a, b)
+    ab = ra * rb
+    cross = np.cross(a, b)
+    c2 = _dot(cross, cross)
+    L = k["length"][None]
+    R = ra + rb
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        P = np.where(D < 0, c2 / (ab - D), ab + D)
+        C = np.log1p(L * (R + L) / P) / (FOUR_PI * L)
+    div = r[..., 0] * r[..., 1] * r[..., 2] + D[..., 0] * r[..., 0] + D[..., 1] * r[..., 1] + D[..., 2] * r[..., 2]
+    omega = np.arctan2(k["two_area"][None] * h, div) / (2 * np.pi)
+    l = _dot(k["m"][None], b)                        # l_v = m_v . e_{v+2}
+    s = np.einsum("pfu,fuv->pfv", C, k["gram"])
+    inv2a = 1.0 / k["two_area"][None, :, None]
+    with np.errstate(invalid="ignore"):   # NaN only on an edge or a corner, finished later
+        phi = (h[..., None] * s - omega[..., None] * l) * inv2a
+        psi = -omega * h - np.sum(C * l, axis=2)
+    near = np.minimum(np.where(D < 0, c2 / (L * L), 1e300).min(axis=2), (r * r).min(axis=2))
+    out = dict(phi=phi, psi=psi, omega=omega, near=near)
+    if gradients:
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            K = cross * (R / (ab * P))[..., None]
+            gC = (a / ra[..., None] + b / rb[..., None]) / (FOUR_PI * P)[..., None]
+        g_omega = K.sum(axis=2) / FOUR_PI
+        m = k["m"][None]
+        gs = np.einsum("pfuk,fuv->pfvk", gC, k["gram"])
+        out["gphi"] = (-g_omega[:, :, None, :] * l[..., None] + omega[..., None, None] * m
+                       - N[:, :, None, :] * s[..., None] + h[..., None, None] * gs) * inv2a[..., None]
+        out["gpsi"] = (-g_omega * h[..., None] + omega[..., None] * N
+                       - np.sum(gC * l[..., None] - C[..., None] * m, axis=2))
+    return out
+
+
+def _corner_matrices(k):
+    F, V = len(k["triangles"]), k["n_vertices"]
+    return [sparse.csr_matrix((np.ones(F), (np.arange(F), k["triangles"][:, c])), shape=(F, V)) for c in range(3)]
+
+
+def _scatter(terms, corner_matrices):
+    """Sum per-triangle corner terms (p, F, 3) into per-vertex values (p, V)."""
+    return sum((cm.T @ terms[:, :, c].T).T for c, cm in enumerate(corner_matrices))
+
+
+def green_weights_numpy(points, vertices, triangles, *, gradients=False):
+    """Green coordinates in float64 (the NumPy twin of the kernel), inside and outside.
+
+    Parameters
+    ----------
+    points : (n, 3) ndarray of float64
+    vertices : (V, 3) ndarray of float64
+        Cage vertices, best in the same normalized frame as the points.
+    triangles : (F, 3) ndarray of int
+    gradients : bool
+
+    Returns
+    -------
+    phi : (n, V) ndarray, psi : (n, F) ndarray, gradients : (3, n, V) and (3, n, F) ndarrays or
+    None, None; inside : (n,) bool ndarray
+        In the frame of ``vertices`` (psi scales with length).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    k = triangle_constants(vertices, triangles)
+    phi, psi, gphi, gpsi, winding, near = _interior_numpy(points, k, gradients)
+    inside = winding > 0.5
+    finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, near < ON_CAGE ** 2)
+    return phi, psi, gphi, gpsi, inside
+
+
+def _interior_numpy(points, k, gradients):
+    n, V, F = len(points), k["n_vertices"], len(k["triangles"])
+    corner_matrices = _corner_matrices(k)
+    phi, psi = np.empty((n, V)), np.empty((n, F))
+    gphi = np.empty((3, n, V)) if gradients else None
+    gpsi = np.empty((3, n, F)) if gradients else None
+    winding, near = np.empty(n), np.empty(n)
+    block = max(1, TWIN_BLOCK // max(F, 1))
+    for start in range(0, n, block):
+        rows = slice(start, min(start + block, n))
+        t = _interior_terms(points[rows], k, gradients)
+        phi[rows] = _scatter(t["phi"], corner_matrices)
+        psi[rows] = t["psi"]
+        winding[rows] = t["omega"].sum(axis=1)
+        near[rows] = t["near"].min(axis=1)
+        if gradients:
+            for axis in range(3):
+                gphi[axis, rows] = _scatter(t["gphi"][..., axis], corner_matrices)
+                gpsi[axis, rows] = t["gpsi"][..., axis]
+    return phi, psi, gphi, gpsi, winding, near
+
+
+def nearest_faces(points, k):
+    """Per point: the face of the exterior rule (module docstring), the barycentric coordinates of
+    the point's projection on its plane (unclamped), and of its nearest point on it (clamped)."""
+    n = len(points)
+    face = np.empty(n, dtype=np.int64)
+    F = len(k["triangles"])
+    block = max(1, TWIN_BLOCK // max(F, 1))
+    for start in range(0, n, block):
+        p = points[start:start + block]
+        e = k["corners"][None] - p[:, None, None, :]                # (p, F, 3, 3)
+        h = _dot(k["normal"][None], e[:, :, 0])                     # positive on the inner side
+        alpha = -_dot(k["m"][None], e[:, :, [1, 2, 0]]) / k["two_area"][None, :, None]
+        inside_prism = np.all(alpha >= 0, axis=2)
+        # distances to the three edge segments c_{v+1} -> c_{v+2}
+        a, d = -e[:, :, [1, 2, 0]], k["d"][None]                    # x - c_{v+1}, c_{v+1} - c_{v+2}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.clip(-_dot(a, d) / (k["length"][None] ** 2), 0.0, 1.0)
+        seg = np.linalg.norm(a + s[..., None] * d, axis=3).min(axis=2)
+        dist = np.where(inside_prism, np.abs(h), seg)
+        dmin = dist.min(axis=1, keepdims=True)
+        tied = dist <= dmin * (1 + 1e-9) + 1e-300
+        face[start:start + block] = np.argmax(np.where(tied, -h, -np.inf), axis=1)
+    return face
+
+
+def _face_frame(points, k, face):
+    """alpha (m, 3) barycentric of the projection, alpha_4 (m,) outward signed distance, and their
+    gradients (m, 3, 3) and (m, 3)."""
+    c = k["corners"][face]
+    N = k["normal"][face]
+    m = k["m"][face]
+    inv2a = 1.0 / k["two_area"][face]
+    e = c - points[:, None, :]
+    alpha = -_dot(m, e[:, [1, 2, 0]]) * inv2a[:, None]
+    alpha4 = -_dot(N, e[:, 0])
+    return alpha, alpha4, m * inv2a[:, None, None], N
+
+
+def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=None):
+    """Add the exterior extension to the outside points and replace points on an edge or a corner
+    by their face's interpolation; in place on rows ``rows`` (default all) of the arrays.
+
+    ``phi``, ``psi`` are ``(n, V)``, ``(n, F)`` (or transposed views), ``gphi``/``gpsi``
+    ``(3, n, .)`` sequences or None; ``points`` are the points of those rows, in the same frame.
+    """
+    rows = np.arange(len(points)) if rows is None else np.asarray(rows)
+    outside = ~np.asarray(inside) | np.asarray(on_edge)
+    if not outside.any():
+        return
+    sel = np.flatnonzero(outside)
+    pts, target = points[sel], rows[sel]
+    face = nearest_faces(pts, k)
+    alpha, alpha4, galpha, gN = _face_frame(pts, k, face)
+    corners = k["triangles"][face]
+    on = np.asarray(on_edge)[sel]
+    if on.any():
+        # moved with its face: clamped barycentric coordinates of the nearest point, psi = 0
+        idx = target[on]
+        phi[idx] = 0.0
+        psi[idx] = 0.0
+        clamped = np.clip(alpha[on], 0.0, None)
+        alpha[on] = clamped / clamped.sum(axis=1, keepdims=True)
+        alpha4[on] = 0.0
+        if gphi is not None:
+            for axis in range(3):
+                gphi[axis][idx] = 0.0
+                gpsi[axis][idx] = 0.0
+    for c in range(3):
+        # a face's corners are distinct: plain fancy-index adds are safe per corner
+        phi[target, corners[:, c]] += alpha[:, c]
+    psi[target, face] += alpha4
+    if gphi is not None:
+        for axis in range(3):
+            for c in range(3):
+                gphi[axis][target, corners[:, c]] += galpha[:, c, axis]
+            gpsi[axis][target, face] += gN[:, axis]
+
+
+class _OpenCLGreen:
+    """The Green kernel bound to one cage on one device."""
+
+    def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None):
+        import pyopencl as cl
+
+        self.engine = engine
+        self.dtype = engine.check_dtype(dtype)
+        self.real = np.dtype(self.dtype).type
+        self.gradients = bool(gradients)
+        defines = dict(KERNEL_TOLERANCES[self.dtype])
+        if self.gradients:
+            defines["GRADIENTS"] = 1
+        self.program = engine.program("green", self.dtype, **defines)
+        self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.n_vertices, self.n_triangles = len(local_vertices), len(triangles)
+        blocks = 4 if self.gradients else 1
+        self.rows = blocks * (self.n_vertices + self.n_triangles)
+        self.psi_row = blocks * self.n_vertices
+        self.lanes = LANES[self.dtype]
+        itemsize = np.dtype(self.real).itemsize
+        self.chunk_points = engine.chunk_points(self.rows * itemsize + 3 * itemsize + 4, self.dtype)
+        k = triangle_constants(self.local_vertices, self.triangles)
+        constants = np.zeros((self.n_triangles, 24))
+        constants[:, 0:3] = k["normal"]
+        constants[:, 3] = k["two_area"]
+        constants[:, 4] = 1.0 / k["two_area"]
+        constants[:, 5] = np.abs(k["gram"]).max(axis=(1, 2))
+        constants[:, 8:17] = k["m"].reshape(-1, 9)
+        g = k["gram"]
+        constants[:, 17:23] = np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 2, 2], g[:, 0, 1], g[:, 0, 2], g[:, 1, 2]], axis=1)
+        mf = cl.mem_flags
+
+        def buffer(array, dtype, width=None):
+            array = np.asarray(array)
+            if width is not None:
+                padded = np.zeros(array.shape[:-1] + (width,), dtype=dtype)
+                padded[..., :array.shape[-1]] = array
+                array = padded
+            return cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                             hostbuf=np.ascontiguousarray(array, dtype=dtype))
+
+        self.vertices_buffer = buffer(self.local_vertices, self.real, 4)
+        self.triangles_buffer = buffer(self.triangles, np.int32, 4)
+        self.constants_buffer = buffer(constants, self.real)
+        edges, triangle_edges = triangle_edge_table(self.triangles)
+        self.n_edges = len(edges)
+        vector_bytes = itemsize * self.lanes
+        edge_values = 8 if self.gradients else 2
+        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
+        device = engine.device
+        fits = sum(self.local_bytes) <= device.local_mem_size
+        self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
+        if self.shared:
+            self.kernel = cl.Kernel(self.program, "green_coordinates_shared")
+            starts = self.triangles[:, [1, 2, 0]]          # edge v runs from corner v+1 to v+2
+            signed = np.where(starts == edges[triangle_edges, 0], triangle_edges, ~triangle_edges)
+            self.edges_buffer = buffer(edges, np.int32)
+            v = self.local_vertices
+            self.edge_lengths_buffer = buffer(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1), self.real)
+            self.triangle_edges_buffer = buffer(signed, np.int32, 4)
+        else:
+            self.kernel = cl.Kernel(self.program, "green_coordinates")
+            self.edge_lengths_buffer = buffer(k["length"], self.real, 4)
+        self.output = KernelOutput(engine)
+        self._precise = None
+
+    def evaluate(self, local_points, out, column):
+        """Interior coordinates of normalized points into columns ``column:column + m`` of ``out``
+        ``(rows, ncols)``; re-evaluates flagged points in float64. Returns a ``(m,)`` bool array:
+        the points within ON_CAGE of an edge or a corner (found by the twin), to finish on the host."""
+        import pyopencl as cl
+
+        count = len(local_points)
+        padded = lane_padded(count, self.lanes)
+        self.output.check(out, column, padded, self.lanes)
+        context, queue = self.engine.context, self.engine.queue
+        mf = cl.mem_flags
+        points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                  hostbuf=points_soa(local_points, self.lanes, self.real))
+        flags_buffer = cl.Buffer(context, mf.WRITE_ONLY, padded * 4)
+        target, stride, offset = self.output.target(out, column, padded, self.rows)
+        tail = (np.int32(padded), target, np.int32(stride), np.int32(offset), np.int32(self.psi_row),
+                flags_buffer)
+        if self.shared:
+            self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
+                        self.triangles_buffer, self.constants_buffer, self.edges_buffer,
+                        self.edge_lengths_buffer, self.triangle_edges_buffer, np.int32(self.n_vertices),
+                        np.int32(self.n_triangles), np.int32(self.n_edges), *tail,
+                        cl.LocalMemory(self.local_bytes[0]), cl.LocalMemory(self.local_bytes[1]))
+        else:
+            self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
+                        self.triangles_buffer, self.constants_buffer, self.edge_lengths_buffer,
+                        np.int32(self.n_vertices), np.int32(self.n_triangles), *tail)
+        flags = np.empty(padded, dtype=np.int32)
+        cl.enqueue_copy(queue, flags, flags_buffer)
+        self.output.finish(target, out, column, count, padded, self.rows)
+        flagged = np.flatnonzero(flags[:count])
+        self.flagged = flagged.size
+        on_edge = np.zeros(count, dtype=bool)
+        if flagged.size:
+            out[:, column + flagged], on_edge[flagged] = self._reevaluate(local_points[flagged])
+        return on_edge
+
+    def _reevaluate(self, local_points):
+        """float64 interior rows ``(rows, m)`` of flagged points: the float64 kernel where this one
+        is float32 and the device has float64, else the NumPy twin (interior part only; points on
+        an edge or corner are finished on the host)."""
+        if self.dtype == "float32" and self.engine.has_float64:
+            if self._precise is None:
+                self._precise = _OpenCLGreen(self.engine, self.local_vertices, self.triangles, "float64",
+                                             gradients=self.gradients)
+            storage = np.empty((self.rows, lane_padded(len(local_points), LANES["float64"])))
+            on_edge = self._precise.evaluate(local_points, storage, 0)
+            return storage[:, :len(local_points)], on_edge
+        k = triangle_constants(self.local_vertices, self.triangles)
+        phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
+        blocks = [phi.T] + ([g.T for g in gphi] if self.gradients else []) + \
+                 [psi.T] + ([g.T for g in gpsi] if self.gradients else [])
+        on_edge = near < ON_CAGE ** 2
+        stacked = np.vstack(blocks)
+        stacked[:, on_edge] = 0.0          # finished on the host (moved with the nearest face)
+        return stacked, on_edge
+
+
+def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
+    """Green coordinates of ``points`` with respect to ``cage`` (Lipman, Levin, Cohen-Or 2008),
+    inside and outside (module docstring: the exterior rule, points on the cage).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float64
+    cage : Cage
+    dtype : {"float32", "float64"}
+        Precision on the OpenCL device (``device="numpy"`` always computes in float64).
+    device : str or pyopencl.Device, optional
+        See :mod:`spacedeform.engine`; ``"numpy"`` selects the float64 NumPy twin.
+    progress : bool
+        Show a progress bar (only on a terminal).
+    gradients : bool
+        Also compute d(phi)/dx, d(phi)/dy, d(phi)/dz and the same of psi (for ``jacobians``).
+
+    Returns
+    -------
+    Coordinates
+        ``weights`` phi ``(n, V)`` (sum to one inside, zero plus the extension's barycentric
+        coordinates outside), ``face_weights`` psi ``(n, F)``, ``inside`` ``(n,)`` bool, and with
+        ``gradients`` ``gradients``/``face_gradients``. Matrices are transposed views of
+        coordinate-major storage, in ``dtype`` (float64 for ``device="numpy"``).
+    """
+    points = as_query_points(points)
+    engine = resolve_device(device)
+    used_dtype = "float64" if engine == NUMPY else engine.check_dtype(canonical_dtype(dtype))
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    triangles = cage.triangles
+    V, F, n = len(local_vertices), len(triangles), len(points)
+    blocks = 4 if gradients else 1
+    k = triangle_constants(local_vertices, triangles)
+    if engine == NUMPY:
+        storage = np.empty((blocks * (V + F), n))
+        chunk = max(1, 8 * TWIN_BLOCK // max(F, 1))
+        with progress_bar(n, "green coordinates", progress) as bar:
+            winding = np.empty(n)
+            near = np.empty(n)
+            for start in range(0, n, chunk):
+                stop = min(start + chunk, n)
+                phi, psi, gphi, gpsi, winding[start:stop], near[start:stop] = _interior_numpy(
+                    local_points[start:stop], k, gradients)
+                parts = [phi] + (list(gphi) if gradients else []) + [psi] + (list(gpsi) if gradients else [])
+                storage[:, start:stop] = np.hstack(parts).T
+                bar.update(stop - start)
+        on_edge = near < ON_CAGE ** 2
+    else:
+        kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients)
+        storage = np.empty((kernel.rows, lane_padded(n, kernel.lanes)), dtype=kernel.real)
+        chunk = min(kernel.chunk_points, lane_padded(n, kernel.lanes))
+        on_edge = np.zeros(n, dtype=bool)
+        with progress_bar(n, "green coordinates", progress) as bar:
+            for start in range(0, n, chunk):
+                stop = min(start + chunk, n)
+                on_edge[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
+                bar.update(stop - start)
+        winding = np.add.reduce(storage[:V, :n], axis=0, dtype=np.float64)
+    inside = winding > 0.5
+    views = [storage[b * V:(b + 1) * V, :n].T for b in range(blocks)]
+    face_views = [storage[blocks * V + b * F:blocks * V + (b + 1) * F, :n].T for b in range(blocks)]
+    finish_coordinates(local_points, k, views[0], face_views[0], views[1:] if gradients else None,
+                       face_views[1:] if gradients else None, inside, on_edge)
+    scale = cage.scale
+    face_views[0] *= scale         # psi scales with length; phi's gradients with 1 / length
+    for view in views[1:]:
+        view /= scale
+    return Coordinates(views[0], cage, "green", {"dtype": used_dtype}, face_weights=face_views[0],
+                       gradients=views[1:] if gradients else None,
+                       face_gradients=face_views[1:] if gradients else None, inside=inside)
+

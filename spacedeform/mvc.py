@@ -28,6 +28,7 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import LANES, NUMPY, canonical_dtype, resolve_device
+from .kernel_host import KernelOutput, lane_padded, points_soa
 from .progress import progress_bar
 
 #: Within this distance (cage sizes) of a vertex, or this angular gap of a face or edge
@@ -413,9 +414,8 @@ class _OpenCLMeanValue:
             name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
             self.kernel = cl.Kernel(self.program, name)
             self.triangle_edge_vectors_buffer = constant(triangle_edge_vectors, self.real)
-        self.host_memory = bool(device.type & cl.device_type.CPU)
+        self.output = KernelOutput(engine)
         self._precise = None
-        self._host = (None, None)
 
     def evaluate(self, local_points, out, column):
         """Weights of normalized points into columns ``column:column + m`` of ``out``: ``(V, ncols)``,
@@ -427,23 +427,17 @@ class _OpenCLMeanValue:
         import pyopencl as cl
 
         count = len(local_points)
-        padded = -(-count // self.lanes) * self.lanes
-        if (column % self.lanes or column + padded > out.shape[-1] or not out.flags.c_contiguous
-                or out.shape[:-1] != ((4,) if self.gradients else ()) + (self.n_vertices,)):
-            raise ValueError("weight storage must be C-contiguous with lane-aligned, padded columns")
-        soa = np.full((3, padded), 0.5, dtype=self.real)  # padding lanes: any point off the cage
-        soa[:, :count] = local_points.T
+        padded = lane_padded(count, self.lanes)
+        if out.shape[:-1] != ((4,) if self.gradients else ()) + (self.n_vertices,):
+            raise ValueError(f"weight storage must have shape {'(4, V, m)' if self.gradients else '(V, m)'}")
+        rows = out.reshape(-1, out.shape[-1])  # a view: (planes x V, m)
+        self.output.check(rows, column, padded, self.lanes)
         context, queue = self.engine.context, self.engine.queue
         mf = cl.mem_flags
-        points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=soa)
+        points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                  hostbuf=points_soa(local_points, self.lanes, self.real))
         flags_buffer = cl.Buffer(context, mf.WRITE_ONLY, padded * 4)
-        itemsize = np.dtype(self.real).itemsize
-        if self.host_memory and out.nbytes <= self.engine.device.max_mem_alloc_size:
-            weights_buffer = self._host_buffer(out)
-            stride, offset = out.shape[-1], column
-        else:
-            weights_buffer = cl.Buffer(context, mf.READ_WRITE, self.rows * self.n_vertices * padded * itemsize)
-            stride, offset = padded, 0
+        weights_buffer, stride, offset = self.output.target(rows, column, padded, len(rows))
         counts = (np.int32(self.n_vertices), np.int32(len(self.triangles)))
         layout = (np.int32(padded), weights_buffer, np.int32(stride), np.int32(offset), flags_buffer)
         if self.shared:
@@ -458,16 +452,7 @@ class _OpenCLMeanValue:
                         *counts, *layout)
         flags = np.empty(padded, dtype=np.int32)
         cl.enqueue_copy(queue, flags, flags_buffer)
-        if weights_buffer is self._host[1]:
-            mapped, _ = cl.enqueue_map_buffer(queue, weights_buffer, cl.map_flags.READ, 0,
-                                              out.shape, out.dtype)
-            del mapped  # unmapping makes the kernel's writes visible in host memory
-        else:
-            cl.enqueue_copy(queue, out, weights_buffer, buffer_origin=(0, 0),
-                            host_origin=(column * itemsize, 0),
-                            region=(count * itemsize, self.rows * self.n_vertices),
-                            buffer_pitches=(padded * itemsize,), host_pitches=(out.strides[-2],))
-        queue.finish()
+        self.output.finish(weights_buffer, rows, column, count, padded, len(rows))
         flagged = np.flatnonzero(flags[:count])
         if flagged.size:
             out[..., column + flagged] = self._reevaluate(local_points[flagged])
@@ -490,12 +475,3 @@ class _OpenCLMeanValue:
         if self.gradients:
             return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1)])
         return result.T
-
-    def _host_buffer(self, out):
-        """A device buffer over the host array ``out``, made once per array."""
-        import pyopencl as cl
-
-        if self._host[0] is not out:
-            flags = cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR
-            self._host = (out, cl.Buffer(self.engine.context, flags, hostbuf=out))
-        return self._host[1]

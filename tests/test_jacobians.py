@@ -146,7 +146,7 @@ def test_gradient_kernel_storage_paths(cage, host_memory):
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True)
-    kernel.host_memory = host_memory
+    kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 16, len(cage.vertices), "float64", gradients=True)
     kernel.evaluate(local_points, storage, 16)
     weights, gradients = mean_value_weights_numpy(local_points, local_vertices, cage.triangles, gradients=True)

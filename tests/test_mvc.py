@@ -104,7 +104,7 @@ def test_both_kernels_match_the_twin(shared, host_memory, dtype):
     local_points, local_vertices = normalized_cage_frame(cage, points)
     kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, dtype, shared=shared)
     assert kernel.shared == shared
-    kernel.host_memory = host_memory
+    kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 40, len(cage.vertices), dtype)
     kernel.evaluate(local_points[:200], storage, 0)
     kernel.evaluate(local_points[200:], storage, 208)

@@ -1,0 +1,130 @@
+// Harmonic coordinates: the grid Laplace solve (multigrid-preconditioned conjugate gradients).
+// Joshi, Meyer, DeRose, Green, Sanocki, "Harmonic coordinates for character articulation", SIGGRAPH 2007.
+//
+// Build options: -DREAL=float|double -DLANES=<vector width>.
+// One grid node holds LANES right-hand sides (cage vertices) as one explicit vector (realv), so
+// every operation works on LANES coordinate functions at once, with one mask test per node and
+// contiguous loads and stores. Node (i, j, k) of an (nx, ny, nz) grid is at ((k * ny + j) * nx + i).
+// mask: UNKNOWN marks the nodes solved for; every other node is a fixed value (a Dirichlet node,
+// or an exterior node nobody reads). Unknown nodes are never on the grid's border, so their six
+// neighbours always exist. Vectors other than the solution hold zeros at every node that is not
+// UNKNOWN, and the kernels write nothing there.
+//
+// Operator: the 7-point Laplacian without the 1/h^2 factor, A u = 6 u - sum of the 6 neighbours
+// (symmetric positive definite on the unknown nodes). On a coarse level of spacing 2h the same
+// stencil is used, so the coarse right-hand side is 4 R r (R: full weighting).
+
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+typedef CAT(REAL, LANES) realv;
+#define vloadv CAT(vload, LANES)
+#define vstorev CAT(vstore, LANES)
+#define UNKNOWN 2
+
+#define NODE(i, j, k) (((size_t)(k) * ny + (j)) * nx + (i))
+
+inline realv neighbour_sum(__global const REAL* u, size_t node, size_t sy, size_t sz) {
+    return vloadv(node - 1, u) + vloadv(node + 1, u) + vloadv(node - sy, u) + vloadv(node + sy, u)
+         + vloadv(node - sz, u) + vloadv(node + sz, u);
+}
+
+// q = A p at the unknown nodes.
+__kernel void laplacian(__global const REAL* p, __global REAL* q, __global const uchar* mask,
+                        int nx, int ny, int nz) {
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    size_t node = NODE(i, j, k);
+    if (mask[node] != UNKNOWN) return;
+    size_t sy = nx, sz = (size_t)nx * ny;
+    vstorev((REAL)6 * vloadv(node, p) - neighbour_sum(p, node, sy, sz), node, q);
+}
+
+// r = f - A u at the unknown nodes (f may be the same buffer for every call; u's fixed nodes count).
+__kernel void residual(__global const REAL* u, __global const REAL* f, __global REAL* r,
+                       __global const uchar* mask, int nx, int ny, int nz, int has_f) {
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    size_t node = NODE(i, j, k);
+    if (mask[node] != UNKNOWN) return;
+    size_t sy = nx, sz = (size_t)nx * ny;
+    realv value = neighbour_sum(u, node, sy, sz) - (REAL)6 * vloadv(node, u);
+    if (has_f) value += vloadv(node, f);
+    vstorev(value, node, r);
+}
+
+// One Gauss-Seidel half sweep over the nodes of one colour ((i + j + k) % 2 == colour):
+// u = (f + sum of neighbours) / 6. Work-item x covers every other node of a row.
+__kernel void smooth(__global REAL* u, __global const REAL* f, __global const uchar* mask,
+                     int nx, int ny, int nz, int colour) {
+    int j = get_global_id(1), k = get_global_id(2);
+    int i = 2 * get_global_id(0) + ((j + k + colour) & 1);
+    if (i >= nx) return;
+    size_t node = NODE(i, j, k);
+    if (mask[node] != UNKNOWN) return;
+    size_t sy = nx, sz = (size_t)nx * ny;
+    vstorev((vloadv(node, f) + neighbour_sum(u, node, sy, sz)) * (REAL)(1.0 / 6.0), node, u);
+}
+
+// Coarse right-hand side fc = 4 * full weighting of the fine residual r, at the coarse unknowns.
+// Coarse node (I, J, K) sits on fine node (2I, 2J, 2K); weights (2 - |dx|)(2 - |dy|)(2 - |dz|) / 64.
+__kernel void restrict_residual(__global const REAL* r, __global REAL* fc, __global const uchar* maskc,
+                                int nx, int ny, int nz, int cx, int cy, int cz) {
+    int I = get_global_id(0), J = get_global_id(1), K = get_global_id(2);
+    size_t coarse = ((size_t)K * cy + J) * cx + I;
+    if (maskc[coarse] != UNKNOWN) return;
+    realv sum = (realv)(0);
+    for (int dz = -1; dz <= 1; ++dz)
+        for (int dy = -1; dy <= 1; ++dy) {
+            size_t row = NODE(2 * I, 2 * J + dy, 2 * K + dz);
+            REAL w = (REAL)((2 - abs(dy)) * (2 - abs(dz)));
+            sum += w * (vloadv(row - 1, r) + (REAL)2 * vloadv(row, r) + vloadv(row + 1, r));
+        }
+    vstorev(sum * (REAL)(1.0 / 16.0), coarse, fc);
+}
+
+// u += trilinear interpolation of the coarse correction ec, at the fine unknowns.
+__kernel void prolong_add(__global const REAL* ec, __global REAL* u, __global const uchar* mask,
+                          int nx, int ny, int nz, int cx, int cy, int cz) {
+    int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    size_t node = NODE(i, j, k);
+    if (mask[node] != UNKNOWN) return;
+    int i0 = i >> 1, i1 = (i + 1) >> 1, j0 = j >> 1, j1 = (j + 1) >> 1, k0 = k >> 1, k1 = (k + 1) >> 1;
+    size_t sy = cx, sz = (size_t)cx * cy;
+    size_t a = k0 * sz, b = k1 * sz, c = j0 * sy, d = j1 * sy;
+    realv sum = vloadv(a + c + i0, ec) + vloadv(a + c + i1, ec) + vloadv(a + d + i0, ec) + vloadv(a + d + i1, ec)
+              + vloadv(b + c + i0, ec) + vloadv(b + c + i1, ec) + vloadv(b + d + i0, ec) + vloadv(b + d + i1, ec);
+    vstorev(vloadv(node, u) + sum * (REAL)0.125, node, u);
+}
+
+// x += alpha p, r -= alpha q (alpha per lane), at the unknown nodes (flat index).
+__kernel void update_solution(__global REAL* x, __global REAL* r, __global const REAL* p,
+                              __global const REAL* q, __global const REAL* alpha,
+                              __global const uchar* mask) {
+    size_t node = get_global_id(0);
+    if (mask[node] != UNKNOWN) return;
+    realv a = vloadv(0, alpha);
+    vstorev(vloadv(node, x) + a * vloadv(node, p), node, x);
+    vstorev(vloadv(node, r) - a * vloadv(node, q), node, r);
+}
+
+// p = z + beta p, at the unknown nodes.
+__kernel void update_direction(__global REAL* p, __global const REAL* z, __global const REAL* beta,
+                               __global const uchar* mask) {
+    size_t node = get_global_id(0);
+    if (mask[node] != UNKNOWN) return;
+    vstorev(vloadv(node, z) + vloadv(0, beta) * vloadv(node, p), node, p);
+}
+
+// Partial sums of a.b and a.c per lane: work-item g sums nodes g, g + G, g + 2G, ... (G work-items);
+// the host adds the G partial sums in double precision.
+__kernel void dot_pair(__global const REAL* a, __global const REAL* b, __global const REAL* c,
+                       __global REAL* partial, __global const uchar* mask, int n) {
+    size_t g = get_global_id(0), stride = get_global_size(0);
+    realv ab = (realv)(0), ac = (realv)(0);
+    for (size_t node = g; node < (size_t)n; node += stride) {
+        if (mask[node] != UNKNOWN) continue;
+        realv x = vloadv(node, a);
+        ab += x * vloadv(node, b);
+        ac += x * vloadv(node, c);
+    }
+    vstorev(ab, 2 * g, partial);
+    vstorev(ac, 2 * g + 1, partial);
+}

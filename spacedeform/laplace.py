@@ -1,0 +1,367 @@
+"""The grid Laplace solve of harmonic coordinates: multigrid-preconditioned conjugate gradients,
+in OpenCL (``kernels/harmonic.cl``) and in its NumPy twin, for many right-hand sides at once.
+
+Why this method. The system is the 7-point Laplacian on the unknown (interior) nodes of a box
+grid, with Dirichlet values on the boundary nodes: symmetric positive definite, one operator for
+all V cage vertices. A direct factorisation (what Blender's Mesh Deform does with SparseLU) costs
+O(N^2) memory and time in 3D and cannot run on the device; plain Jacobi or Gauss-Seidel needs
+O(N^(2/3)) sweeps. Geometric multigrid needs a number of iterations independent of the grid, but
+rediscretised coarse grids represent an irregular (embedded) domain badly near its boundary, so
+V-cycles alone lose their rate there. Used as the preconditioner of conjugate gradients, the
+V-cycle (red-black Gauss-Seidel, red then black before the coarse correction and black then red
+after: a symmetric operator) gives a robust 10-20 iterations for a 1e-6 relative residual at any
+resolution. Every kernel is a stencil or a vector update over nodes that each hold LANES
+right-hand sides as one vector, so the work is contiguous and vectorised; memory is five fine
+vectors of LANES values per node plus about a seventh of that for the coarse levels, whatever V.
+
+Stopping rule: every lane's recursive residual ``||b - A x|| <= tolerance * ||b||`` (2-norms
+over the unknown nodes). The reported residual is the same ratio recomputed from the solution.
+"""
+import numpy as np
+
+from .engine import LANES, NUMPY
+
+UNKNOWN = 2
+#: Fewest cells a coarse level may have along an axis.
+COARSEST_CELLS = 4
+#: Work-items of the dot-product kernel.
+DOT_ITEMS = 4096
+
+
+def multigrid_masks(unknown):
+    """Unknown-node masks of every level, finest first: a coarse node is unknown where the fine
+    node under it is; coarsening stops when an axis' cell count gets odd or below COARSEST_CELLS."""
+    masks = [np.ascontiguousarray(unknown, dtype=bool)]
+    while True:
+        cells = np.array(masks[-1].shape) - 1
+        if np.any(cells % 2) or np.any(cells // 2 < COARSEST_CELLS) or len(masks) >= 8:
+            break
+        masks.append(np.ascontiguousarray(masks[-1][::2, ::2, ::2]))
+    return masks
+
+
+def laplace_system(unknown, fixed_values):
+    """The grid system as SciPy matrices, for direct solves (tests, benchmarks).
+
+    Parameters
+    ----------
+    unknown : (nz, ny, nx) bool ndarray
+        Nodes solved for (never on the border).
+    fixed_values : (nz, ny, nx, m) ndarray
+        Values of the fixed nodes (those at unknown nodes are ignored).
+
+    Returns
+    -------
+    A : (u, u) sparse CSR matrix
+        7-point Laplacian (6 on the diagonal, -1 per unknown neighbour), in C order of the nodes.
+    B : (u, m) ndarray
+        Sums of the fixed neighbours' values.
+    index : (u,) ndarray of int64
+        Flat node index of each unknown.
+    """
+    from scipy import sparse
+
+    shape = unknown.shape
+    index = np.flatnonzero(unknown)
+    position = np.full(unknown.size, -1, dtype=np.int64)
+    position[index] = np.arange(len(index))
+    flat_values = fixed_values.reshape(unknown.size, -1).astype(np.float64)
+    strides = [1, shape[2], shape[1] * shape[2]]
+    rows, cols = [np.arange(len(index))], [np.arange(len(index))]
+    data = [np.full(len(index), 6.0)]
+    B = np.zeros((len(index), flat_values.shape[1]))
+    for stride in strides:
+        for sign in (-1, 1):
+            neighbour = index + sign * stride
+            inner = position[neighbour] >= 0
+            rows.append(np.flatnonzero(inner))
+            cols.append(position[neighbour[inner]])
+            data.append(np.full(inner.sum(), -1.0))
+            B[~inner] += flat_values[neighbour[~inner]]
+    A = sparse.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(len(index), len(index)))
+    return A, B, index
+
+
+class _NumpyBackend:
+    """Float64 NumPy twin of the kernels; vectors are (nz, ny, nx, lanes) arrays."""
+
+    def __init__(self, masks, lanes, real):
+        self.masks = masks
+        self.lanes = lanes
+        self.real = real
+        self.colours = []
+        for mask in masks:
+            k, j, i = np.indices(mask.shape)
+            parity = (i + j + k) % 2
+            self.colours.append([mask & (parity == c) for c in (0, 1)])
+
+    def vector(self, level):
+        return np.zeros(self.masks[level].shape + (self.lanes,), dtype=self.real)
+
+    def write(self, vector, values):
+        vector[...] = values.reshape(vector.shape)
+
+    def read(self, vector):
+        return vector.reshape(-1, self.lanes).copy()
+
+    def zero(self, vector):
+        vector[...] = 0
+
+    def copy(self, source, target):
+        target[...] = source
+
+    @staticmethod
+    def _neighbour_sum(u):
+        s = np.zeros_like(u)
+        c = s[1:-1, 1:-1, 1:-1]
+        c += u[1:-1, 1:-1, :-2] + u[1:-1, 1:-1, 2:] + u[1:-1, :-2, 1:-1] + u[1:-1, 2:, 1:-1]
+        c += u[:-2, 1:-1, 1:-1] + u[2:, 1:-1, 1:-1]
+        return s
+
+    def laplacian(self, level, p, q):
+        mask = self.masks[level]
+        q[mask] = (6 * p - self._neighbour_sum(p))[mask]
+
+    def residual(self, level, u, f, r):
+        mask = self.masks[level]
+        value = self._neighbour_sum(u) - 6 * u
+        if f is not None:
+            value += f
+        r[mask] = value[mask]
+
+    def smooth(self, level, u, f, colour):
+        where = self.colours[level][colour]
+        u[where] = ((f + self._neighbour_sum(u)) / 6)[where]
+
+    def restrict(self, level, r, fc):
+        a = r
+        for axis in range(3):
+            a = np.moveaxis(a, axis, 0)
+            a = np.concatenate([a[:1] * 0, a[1:-2:2] + 2 * a[2:-1:2] + a[3::2], a[:1] * 0])
+            a = np.moveaxis(a, 0, axis)
+        mask = self.masks[level + 1]
+        fc[mask] = (a / 16)[mask]
+
+    def prolong_add(self, level, ec, u):
+        a = ec
+        for axis in range(3):
+            a = np.moveaxis(a, axis, 0)
+            fine = np.empty((2 * len(a) - 1,) + a.shape[1:], dtype=a.dtype)
+            fine[0::2] = a
+            fine[1::2] = 0.5 * (a[:-1] + a[1:])
+            a = np.moveaxis(fine, 0, axis)
+        mask = self.masks[level - 1]
+        u[mask] += a[mask]
+
+    def update_solution(self, x, r, p, q, alpha):
+        mask = self.masks[0]
+        x[mask] += alpha * p[mask]
+        r[mask] -= alpha * q[mask]
+
+    def update_direction(self, p, z, beta):
+        mask = self.masks[0]
+        p[mask] = z[mask] + beta * p[mask]
+
+    def dot_pair(self, a, b, c):
+        mask = self.masks[0]
+        am = a[mask].astype(np.float64)
+        return np.einsum("nl,nl->l", am, b[mask]), np.einsum("nl,nl->l", am, c[mask])
+
+
+class _OpenCLBackend:
+    """The kernels of ``harmonic.cl`` on one device; vectors are device buffers."""
+
+    def __init__(self, engine, masks, dtype):
+        import pyopencl as cl
+
+        self.cl = cl
+        self.engine = engine
+        self.masks = masks
+        self.lanes = LANES[dtype]
+        self.real = np.dtype(dtype).type
+        self.program = engine.program("harmonic", dtype)
+        self.kernels = {name: cl.Kernel(self.program, name) for name in (
+            "laplacian", "residual", "smooth", "restrict_residual", "prolong_add",
+            "update_solution", "update_direction", "dot_pair")}
+        mf = cl.mem_flags
+        self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                       hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
+        self.dims = [tuple(np.int32(n) for n in m.shape[::-1]) for m in masks]  # nx, ny, nz
+        self.itemsize = np.dtype(self.real).itemsize
+        n = masks[0].size
+        self.dot_items = int(min(DOT_ITEMS, n))
+        self.partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.dot_items * self.lanes * self.itemsize)
+        self.scalar = [cl.Buffer(engine.context, mf.READ_ONLY, self.lanes * self.itemsize) for _ in range(2)]
+
+    @property
+    def queue(self):
+        return self.engine.queue
+
+    def vector(self, level):
+        buffer = self.cl.Buffer(self.engine.context, self.cl.mem_flags.READ_WRITE,
+                                self.masks[level].size * self.lanes * self.itemsize)
+        self.zero(buffer)
+        return buffer
+
+    def write(self, vector, values):
+        self.cl.enqueue_copy(self.queue, vector, np.ascontiguousarray(values, dtype=self.real))
+
+    def read(self, vector):
+        out = np.empty((self.masks[0].size, self.lanes), dtype=self.real)
+        self.cl.enqueue_copy(self.queue, out, vector)
+        return out
+
+    def zero(self, vector):
+        self.cl.enqueue_fill_buffer(self.queue, vector, self.real(0), 0, vector.size)
+
+    def copy(self, source, target):
+        self.cl.enqueue_copy(self.queue, target, source)
+
+    def _grid(self, level, half_x=False):
+        nx, ny, nz = (int(d) for d in self.dims[level])
+        return ((nx + 1) // 2 if half_x else nx, ny, nz)
+
+    def laplacian(self, level, p, q):
+        self.kernels["laplacian"](self.queue, self._grid(level), None, p, q, self.mask_buffers[level],
+                                  *self.dims[level])
+
+    def residual(self, level, u, f, r):
+        self.kernels["residual"](self.queue, self._grid(level), None, u, u if f is None else f, r,
+                                 self.mask_buffers[level], *self.dims[level], np.int32(f is not None))
+
+    def smooth(self, level, u, f, colour):
+        self.kernels["smooth"](self.queue, self._grid(level, half_x=True), None, u, f,
+                               self.mask_buffers[level], *self.dims[level], np.int32(colour))
+
+    def restrict(self, level, r, fc):
+        self.kernels["restrict_residual"](self.queue, self._grid(level + 1), None, r, fc,
+                                          self.mask_buffers[level + 1], *self.dims[level],
+                                          *self.dims[level + 1])
+
+    def prolong_add(self, level, ec, u):
+        self.kernels["prolong_add"](self.queue, self._grid(level - 1), None, ec, u,
+                                    self.mask_buffers[level - 1], *self.dims[level - 1], *self.dims[level])
+
+    def _set_scalar(self, k, values):
+        self.cl.enqueue_copy(self.queue, self.scalar[k], np.ascontiguousarray(values, dtype=self.real))
+        return self.scalar[k]
+
+    def update_solution(self, x, r, p, q, alpha):
+        self.kernels["update_solution"](self.queue, (self.masks[0].size,), None, x, r, p, q,
+                                        self._set_scalar(0, alpha), self.mask_buffers[0])
+
+    def update_direction(self, p, z, beta):
+        self.kernels["update_direction"](self.queue, (self.masks[0].size,), None, p, z,
+                                         self._set_scalar(1, beta), self.mask_buffers[0])
+
+    def dot_pair(self, a, b, c):
+        self.kernels["dot_pair"](self.queue, (self.dot_items,), None, a, b, c, self.partial,
+                                 self.mask_buffers[0], np.int32(self.masks[0].size))
+        partial = np.empty((self.dot_items, 2, self.lanes), dtype=self.real)
+        self.cl.enqueue_copy(self.queue, partial, self.partial)
+        sums = partial.astype(np.float64).sum(axis=0)
+        return sums[0], sums[1]
+
+
+class LaplaceSolver:
+    """Multigrid-preconditioned conjugate gradients for LANES right-hand sides at a time.
+
+    Parameters
+    ----------
+    unknown : (nz, ny, nx) bool ndarray
+        Nodes solved for; none on the grid's border. Cell counts ``shape - 1`` divisible by a
+        power of two give the multigrid its levels.
+    engine : Engine or "numpy"
+    dtype : {"float32", "float64"}
+        Device precision (the NumPy twin computes in float64).
+    tolerance : float
+        Relative residual at which every lane stops.
+    max_iterations : int
+    """
+
+    def __init__(self, unknown, engine, dtype, *, tolerance=1e-6, max_iterations=200):
+        self.masks = multigrid_masks(unknown)
+        self.tolerance = float(tolerance)
+        self.max_iterations = int(max_iterations)
+        if engine == NUMPY:
+            self.backend = _NumpyBackend(self.masks, LANES["float64"], np.float64)
+        else:
+            self.backend = _OpenCLBackend(engine, self.masks, dtype)
+        self.lanes = self.backend.lanes
+        self.levels = len(self.masks)
+        b = self.backend
+        self.x, self.r, self.p, self.q, self.z = (b.vector(0) for _ in range(5))
+        # per coarse level: correction u, right-hand side f, residual scratch
+        self.coarse = [(b.vector(level), b.vector(level), b.vector(level)) for level in range(1, self.levels)]
+        last = np.array(self.masks[-1].shape) - 1
+        #: symmetric red-black sweeps on the coarsest level (enough for its size)
+        self.coarsest_sweeps = int(2 * last.max())
+
+    @property
+    def level_shapes(self):
+        return [m.shape for m in self.masks]
+
+    def _vcycle(self, level, u, f, scratch):
+        """u = (approximate inverse of A) f, from u = 0; symmetric in f."""
+        b = self.backend
+        b.zero(u)
+        if level == self.levels - 1:
+            for _ in range(self.coarsest_sweeps):
+                b.smooth(level, u, f, 0)
+                b.smooth(level, u, f, 1)
+            b.smooth(level, u, f, 0)
+            return
+        b.smooth(level, u, f, 0)
+        b.smooth(level, u, f, 1)
+        b.residual(level, u, f, scratch)
+        uc, fc, sc = self.coarse[level]
+        b.restrict(level, scratch, fc)
+        self._vcycle(level + 1, uc, fc, sc)
+        b.prolong_add(level + 1, uc, u)
+        b.smooth(level, u, f, 1)
+        b.smooth(level, u, f, 0)
+
+    def solve(self, fixed_values):
+        """Solve for one batch.
+
+        Parameters
+        ----------
+        fixed_values : (nodes, lanes) ndarray
+            Values of the fixed nodes (zero at the unknown and exterior nodes), nodes in C order.
+
+        Returns
+        -------
+        values : (nodes, lanes) ndarray
+            The fixed values with the unknown nodes solved.
+        iterations : int
+        residual : (lanes,) ndarray of float64
+            Final relative residual per lane, recomputed from the solution (0 where b = 0).
+        """
+        b = self.backend
+        x, r, p, q, z = self.x, self.r, self.p, self.q, self.z
+        for vector in (r, p, q, z):
+            b.zero(vector)
+        b.write(x, fixed_values)
+        b.residual(0, x, None, r)                    # r = b - A x0, x0 = 0 at the unknowns
+        self._vcycle(0, z, r, q)
+        rz, rr = b.dot_pair(r, z, r)
+        norm_b = np.sqrt(rr)
+        target = self.tolerance * norm_b
+        b.copy(z, p)
+        iterations = 0
+        while np.any(np.sqrt(rr) > target) and iterations < self.max_iterations:
+            b.laplacian(0, p, q)
+            pq, _ = b.dot_pair(p, q, q)
+            alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=pq > 0)
+            b.update_solution(x, r, p, q, alpha)
+            self._vcycle(0, z, r, q)
+            rz_new, rr = b.dot_pair(r, z, r)
+            beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+            rz = rz_new
+            b.update_direction(p, z, beta)
+            iterations += 1
+        b.residual(0, x, None, r)
+        _, rr = b.dot_pair(r, r, r)
+        residual = np.divide(np.sqrt(rr), norm_b, out=np.zeros_like(norm_b), where=norm_b > 0)
+        return b.read(x), iterations, residual
