@@ -285,6 +285,8 @@ class _OpenCLGreen:
         defines = dict(KERNEL_TOLERANCES[self.dtype])
         if self.gradients:
             defines["GRADIENTS"] = 1
+        if self.dtype == "float32":
+            defines["FLOAT_ATAN2"] = 1
         self.program = engine.program("green", self.dtype, **defines)
         self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
