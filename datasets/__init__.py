@@ -6,6 +6,7 @@ shipped. The shared files are only referenced by SHA-256, see :func:`shared_file
 from .registry import SHARED_FILES, SharedFileError, sha256_of, shared_data_root, shared_file
 from .scan import SCAN_BOUNDS, posed_cage, scan_cage, synthetic_scan
 from .shapes import icosphere, uniform_ball
+from .volumes import fog_sphere, level_set_sphere, sample_volume, swirl_velocity, volume_cage
 
 __all__ = [
     "icosphere",
@@ -19,4 +20,9 @@ __all__ = [
     "shared_file",
     "shared_data_root",
     "sha256_of",
+    "fog_sphere",
+    "level_set_sphere",
+    "swirl_velocity",
+    "sample_volume",
+    "volume_cage",
 ]

@@ -92,6 +92,7 @@ inline real4 face_frame(real4 x, int f)
 #define PLANE_V0(P_) ((P_).z - (P_).y)
 #define PLANE_V1(P_) ((P_).z + (P_).y)
 
+#if !ITEMS
 inline void write_key(SCRATCH ulong *map, int pixel, ulong key)
 {
 #if ATOMICS
@@ -183,6 +184,8 @@ inline void raster_face(SCRATCH ulong *map, const int f, const uint triangle,
     }
 }
 
+#endif  // !ITEMS
+
 // Signed solid angle of the triangle (a, b, c) seen from the origin (Van Oosterom, Strackee).
 inline REAL solid_angle(real4 a, real4 b, real4 c, REAL det)
 {
@@ -200,6 +203,8 @@ inline real4 edge_cross(real4 p, real4 q, int ip, int iq)
     const real4 c = (real4)(cross(x.xyz, y.xyz), (REAL)0);
     return ip < iq ? c : -c;
 }
+
+#if !ITEMS
 
 #if ATOMICS
 inline void add_local_real(SCRATCH REAL *address, REAL value)
@@ -340,3 +345,288 @@ __kernel void positive_mean_value_weights(
         barrier(CLK_LOCAL_MEM_FENCE | CLK_GLOBAL_MEM_FENCE);
     }
 }
+
+#endif  // !ITEMS
+
+#if ITEMS
+// ---------------------------------------------------------------------------------------------
+// CPU decomposition (-DITEMS=1): one work-item per point, no barriers, no atomics.
+//
+// A fixed number of work-items loop over the points (p += global size); each owns a slab of
+// global scratch: a depth buffer (REAL q per pixel, larger = nearer, -1 = empty), an index
+// buffer (uint triangle per pixel) and M (one real4 per triangle). Per point:
+//   1. triangles in index order. A triangle whose three corners lie in the frustum of one cube
+//      face (the frustum is a convex cone, so the whole triangle does) is projected without
+//      clipping: its pixel box is that of the projected corners, widened by a pixel. Others are
+//      clipped against each face's frustum as in the work-group kernel. Within the box, each
+//      row is tested LANES pixels at a time (explicit vectors: edge functions, depth test,
+//      select-stores of depth and index). Only a strictly nearer hit replaces a pixel, so equal
+//      depths keep the smaller triangle index, as the keys of the work-group kernel and the
+//      twin's argmax do.
+//   2. each row of the index buffer is cut into runs of one triangle; a run adds the
+//      difference of two entries of a per-row prefix-sum table of m_p (host-built in float64,
+//      rounded once) to M[triangle]: the cost is per run, not per pixel.
+//   3. triangles with M != 0 scatter their three corner weights into the point's row (and
+//      clear M for the next point), which is then normalised.
+// The winding numbers come from a separate kernel (winding_numbers, LANES points per
+// work-item). Build options beyond the common ones: -DLANES, -DPREFIX=<RES + 1>,
+// -DDOUBLE_REAL=0|1.
+
+typedef CAT(REAL, LANES) realv;
+typedef CAT(uint, LANES) uintv;
+typedef CAT(int, LANES) intv;
+#define vloadv CAT(vload, LANES)
+#define vstorev CAT(vstore, LANES)
+#if DOUBLE_REAL
+#define UMASK(m) CAT(as_uint, LANES)(CAT(convert_int, LANES)(m))
+#else
+#define UMASK(m) CAT(as_uint, LANES)(m)
+#endif
+#define NO_TRIANGLE 0xFFFFFFFFu
+
+#if LANES == 16
+#define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#else
+#define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7))
+#endif
+
+// Cube face (0..5: +x, -x, +y, -y, +z, -z) whose frustum holds direction x (ties: lower axis).
+inline int dominant_face(real4 x)
+{
+    const REAL ax = fabs(x.x), ay = fabs(x.y), az = fabs(x.z);
+    if (ax >= ay && ax >= az) return x.x >= (REAL)0 ? 0 : 1;
+    if (ay >= az) return x.y >= (REAL)0 ? 2 : 3;
+    return x.z >= (REAL)0 ? 4 : 5;
+}
+
+// Test the pixels of rows j0..j1 and the LANES-pixel chunks holding columns i0..i1 of one
+// face's buffers. The edge-function test is exact per pixel centre whatever the box (a ray
+// passes it iff it hits the triangle), so the box needs no masks: it only bounds the work.
+// Q is (E0 + E1 + E2) / |det|, the depth q as a linear function of the direction.
+inline void raster_box(__global REAL *depth, __global uint *index, const uint triangle,
+                       const real4 E0, const real4 E1, const real4 E2, const real4 Q,
+                       const int i0, const int i1, const int j0, const int j1)
+{
+    const realv lane = LANE_INDEX;
+    const uintv id = (uintv)triangle;
+    const int ib0 = i0 - i0 % LANES;
+#ifdef PROFILE_NO_PIXELS
+    if (j0 >= 0) { depth[j0 * STRIDE + i0] += (REAL)1; return; }
+#endif
+    for (int j = j0; j <= j1; ++j) {
+        const REAL v = CENTRE(j);
+        const REAL a0 = E0.z + E0.y * v, a1 = E1.z + E1.y * v, a2 = E2.z + E2.y * v;
+        const REAL aq = Q.z + Q.y * v;
+        __global REAL *drow = depth + j * STRIDE;
+        __global uint *irow = index + j * STRIDE;
+        for (int ib = ib0; ib <= i1; ib += LANES) {
+            const realv u = ((REAL)2 * ((realv)((REAL)ib) + lane) + (REAL)1) * INV_RES - (REAL)1;  // CENTRE
+            const realv e0 = (realv)a0 + (realv)E0.x * u;
+            const realv e1 = (realv)a1 + (realv)E1.x * u;
+            const realv e2 = (realv)a2 + (realv)E2.x * u;
+            const realv q = (realv)aq + (realv)Q.x * u;
+            // rows start at multiples of LANES in LANES-aligned slabs: aligned vector accesses
+            __global realv *dslot = (__global realv *)(drow + ib);
+            __global uintv *islot = (__global uintv *)(irow + ib);
+            const realv old = *dslot;
+#define TAKE ((e0 >= (REAL)0) & (e1 >= (REAL)0) & (e2 >= (REAL)0) & (q > old))
+            *dslot = select(old, q, TAKE);
+            *islot = select(*islot, id, UMASK(TAKE));
+#undef TAKE
+        }
+    }
+}
+
+// Pixel range [k0, k1] (clamped to the face) of the pixel centres within [lo, hi] (rounded
+// outwards); false when empty.
+inline bool pixel_range(REAL lo, REAL hi, int *k0, int *k1)
+{
+    const REAL half_res = (REAL)0.5 * (REAL)RES;
+    const int a = (int)floor((fmax(lo, (REAL)-1) + (REAL)1) * half_res - (REAL)0.5);
+    const int b = (int)ceil((fmin(hi, (REAL)1) + (REAL)1) * half_res - (REAL)0.5);
+    *k0 = max(a, 0); *k1 = min(b, RES - 1);
+    return *k0 <= *k1;
+}
+
+// Rasterize (face-frame corners A, B, C) on one face: the box of the projected corners when
+// all three lie in front of the face's plane (the projection of the triangle is then the
+// triangle of the projections), else of the polygon clipped against the face's frustum.
+inline void raster_face_items(__global REAL *depth, __global uint *index, const uint triangle,
+                              const real4 A, const real4 B, const real4 C,
+                              const real4 E0, const real4 E1, const real4 E2, const real4 Q)
+{
+    if ((PLANE_U0(A) < 0 && PLANE_U0(B) < 0 && PLANE_U0(C) < 0) ||
+        (PLANE_U1(A) < 0 && PLANE_U1(B) < 0 && PLANE_U1(C) < 0) ||
+        (PLANE_V0(A) < 0 && PLANE_V0(B) < 0 && PLANE_V0(C) < 0) ||
+        (PLANE_V1(A) < 0 && PLANE_V1(B) < 0 && PLANE_V1(C) < 0))
+        return;
+    REAL umin, umax, vmin, vmax;
+    if (A.z > (REAL)1e-30 && B.z > (REAL)1e-30 && C.z > (REAL)1e-30) {
+        const REAL ua = A.x / A.z, ub = B.x / B.z, uc = C.x / C.z;
+        const REAL va = A.y / A.z, vb = B.y / B.z, vc = C.y / C.z;
+        umin = fmin(ua, fmin(ub, uc)); umax = fmax(ua, fmax(ub, uc));
+        vmin = fmin(va, fmin(vb, vc)); vmax = fmax(va, fmax(vb, vc));
+    } else {
+        real4 poly[8], clipped[8];
+        int count = 3;
+        poly[0] = A; poly[1] = B; poly[2] = C;
+        CLIP(PLANE_U0) CLIP(PLANE_U1) CLIP(PLANE_V0) CLIP(PLANE_V1)
+        if (count < 3) return;
+        umin = vmin = (REAL)1; umax = vmax = (REAL)-1;
+        for (int k = 0; k < count; ++k) {
+            const REAL w = poly[k].z;
+            if (w > (REAL)1e-30) {
+                const REAL u = poly[k].x / w, v = poly[k].y / w;
+                umin = fmin(umin, u); umax = fmax(umax, u);
+                vmin = fmin(vmin, v); vmax = fmax(vmax, v);
+            } else {  // the point itself (on the triangle): the whole face
+                umin = vmin = (REAL)-1; umax = vmax = (REAL)1;
+            }
+        }
+    }
+    int i0, i1, j0, j1;
+    if (!pixel_range(umin, umax, &i0, &i1) || !pixel_range(vmin, vmax, &j0, &j1)) return;
+    raster_box(depth, index, triangle, E0, E1, E2, Q, i0, i1, j0, j1);
+}
+
+// Face frame (u, v, w) -> world: x_axis = s w, x_{axis+1} = u, x_{axis+2} = v.
+inline real4 face_to_world(real4 r, int f)
+{
+    const int axis = f >> 1;
+    const REAL s = (f & 1) ? (REAL)-1 : (REAL)1;
+    real4 world;
+    world.x = axis == 0 ? s * r.z : (axis == 1 ? r.y : r.x);
+    world.y = axis == 1 ? s * r.z : (axis == 2 ? r.y : r.x);
+    world.z = axis == 2 ? s * r.z : (axis == 0 ? r.y : r.x);
+    world.w = (REAL)0;
+    return world;
+}
+
+__kernel void positive_mean_value_weights_items(
+    __global const real4 *points,       // n, normalized frame
+    __global const real4 *vertices,     // V
+    __global const int4 *triangles,     // F
+    __global const real4 *prefix_table, // RES x PREFIX face-frame prefix sums of m_p along rows
+    const int n_points, const int n_vertices, const int n_triangles,
+    const REAL facing,                  // +1 / -1: sign of det of front faces (0: no culling)
+    __global REAL *weights,             // n x V, point-major
+    __global uint *index_out,           // n x 6 RES^2 visible triangles (when keep_index)
+    const int keep_index,
+    __global REAL *depth_slab,          // MAP_PIXELS + LANES per work-item
+    __global uint *index_slab,          // MAP_PIXELS + LANES per work-item
+    __global real4 *moment_slab)        // F per work-item (zero on entry, left zero)
+{
+    const int item = get_global_id(0), items = get_global_size(0);
+    __global REAL *depth = depth_slab + (size_t)item * (MAP_PIXELS + LANES);
+    __global uint *index = index_slab + (size_t)item * (MAP_PIXELS + LANES);
+    __global real4 *moments = moment_slab + (size_t)item * n_triangles;
+    for (int point = item; point < n_points; point += items) {
+        const real4 eta = points[point];
+        for (int k = 0; k < MAP_PIXELS; k += LANES) {
+            vstorev((realv)(REAL)-1, 0, depth + k);
+            vstorev((uintv)NO_TRIANGLE, 0, index + k);
+        }
+
+        // 1. rasterization
+        for (int t = 0; t < n_triangles; ++t) {
+            const int4 tri = triangles[t];
+            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
+            const real4 e0 = edge_cross(b, c, tri.y, tri.z);
+            const REAL det = dot(a.xyz, e0.xyz);
+            // Back faces (det of the wrong sign for an interior point of the oriented cage) are
+            // never the nearest hit: the first crossing of a ray from inside leaves the cage.
+            if (det * facing < (REAL)0) continue;
+            const REAL scale2 = dot(a.xyz, a.xyz) * dot(b.xyz, b.xyz) * dot(c.xyz, c.xyz);
+            if (!(det * det > (REAL)1e-24 * scale2)) continue;  // seen edge-on: covers nothing
+            const real4 e1 = edge_cross(c, a, tri.z, tri.x);
+            const real4 e2 = edge_cross(a, b, tri.x, tri.y);
+            const REAL s = det > (REAL)0 ? (REAL)1 : (REAL)-1;
+            const real4 E0 = s * e0, E1 = s * e1, E2 = s * e2;
+            const real4 Q = (E0 + E1 + E2) * ((REAL)1 / fabs(det));
+            const uint id = (uint)t;
+            const int f = dominant_face(a);
+            if (f == dominant_face(b) && f == dominant_face(c)) {  // inside one frustum
+                raster_face_items(depth + f * FACE_PIXELS, index + f * FACE_PIXELS, id,
+                                  face_frame(a, f), face_frame(b, f), face_frame(c, f), face_frame(E0, f),
+                                  face_frame(E1, f), face_frame(E2, f), face_frame(Q, f));
+                continue;
+            }
+            for (int g = 0; g < 6; ++g)
+                raster_face_items(depth + g * FACE_PIXELS, index + g * FACE_PIXELS, id,
+                                  face_frame(a, g), face_frame(b, g), face_frame(c, g), face_frame(E0, g),
+                                  face_frame(E1, g), face_frame(E2, g), face_frame(Q, g));
+        }
+
+        // 2. integration: runs of one triangle per row, from the prefix sums
+#ifndef PROFILE_NO_INTEGRATION
+        for (int r = 0; r < 6 * RES; ++r) {
+            const int f = r / RES, j = r - f * RES;
+            __global const uint *row = index + f * FACE_PIXELS + j * STRIDE;
+            __global const real4 *prefix = prefix_table + j * PREFIX;
+            if (keep_index) {
+                __global uint *out = index_out + (size_t)point * (6 * RES * RES) + (f * RES + j) * RES;
+                for (int i = 0; i < RES; ++i) out[i] = row[i];
+            }
+            uint current = row[0];
+            int start = 0;
+            for (int i = 1; i <= RES; ++i) {
+                const uint t = i < RES ? row[i] : NO_TRIANGLE - 1;
+                if (t != current) {
+                    if (current != NO_TRIANGLE)
+                        moments[current] += face_to_world(prefix[i] - prefix[start], f);
+                    current = t;
+                    start = i;
+                }
+            }
+        }
+
+#endif
+        // 3. weights
+        __global REAL *out = weights + (size_t)point * n_vertices;
+        for (int v = 0; v < n_vertices; ++v) out[v] = (REAL)0;
+        REAL total = (REAL)0;
+        for (int t = 0; t < n_triangles; ++t) {
+            const real4 M = moments[t];
+            if (M.x == (REAL)0 && M.y == (REAL)0 && M.z == (REAL)0) continue;
+            moments[t] = (real4)(0);
+            const int4 tri = triangles[t];
+            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
+            const real4 bc = (real4)(cross(b.xyz, c.xyz), (REAL)0);
+            const REAL inv_det = (REAL)1 / dot(a.xyz, bc.xyz);
+            const REAL w0 = fmax(dot(bc.xyz, M.xyz) * inv_det, (REAL)0);
+            const REAL w1 = fmax(dot(cross(c.xyz, a.xyz), M.xyz) * inv_det, (REAL)0);
+            const REAL w2 = fmax(dot(cross(a.xyz, b.xyz), M.xyz) * inv_det, (REAL)0);
+            out[tri.x] += w0; out[tri.y] += w1; out[tri.z] += w2;
+            total += w0 + w1 + w2;
+        }
+        const REAL inv_total = total > (REAL)0 ? (REAL)1 / total : (REAL)0;
+        for (int v = 0; v < n_vertices; ++v) out[v] *= inv_total;
+    }
+}
+
+// Winding numbers (sum of signed solid angles / 4 pi), LANES points per work-item; points as
+// three coordinate arrays padded to a multiple of LANES.
+__kernel void winding_numbers(__global const REAL *points, const int n_padded,
+                              __global const real4 *vertices, __global const int4 *triangles,
+                              const int n_triangles, __global REAL *winding)
+{
+    const size_t g = get_global_id(0);
+    const realv px = vloadv(g, points), py = vloadv(g, points + n_padded), pz = vloadv(g, points + 2 * n_padded);
+    realv sum = (realv)(REAL)0;
+    for (int t = 0; t < n_triangles; ++t) {
+        const int4 tri = triangles[t];
+        const real4 A = vertices[tri.x], B = vertices[tri.y], C = vertices[tri.z];
+        const realv ax = A.x - px, ay = A.y - py, az = A.z - pz;
+        const realv bx = B.x - px, by = B.y - py, bz = B.z - pz;
+        const realv cx = C.x - px, cy = C.y - py, cz = C.z - pz;
+        const realv la = sqrt(ax * ax + ay * ay + az * az);
+        const realv lb = sqrt(bx * bx + by * by + bz * bz);
+        const realv lc = sqrt(cx * cx + cy * cy + cz * cz);
+        const realv det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
+        const realv ab = ax * bx + ay * by + az * bz, ac = ax * cx + ay * cy + az * cz;
+        const realv bc = bx * cx + by * cy + bz * cz;
+        sum += atan2(det, la * lb * lc + ab * lc + ac * lb + bc * la);
+    }
+    vstorev(sum * (REAL)(2.0 / (4.0 * 3.14159265358979323846)), g, winding);
+}
+#endif  // ITEMS

@@ -11,10 +11,11 @@ from .io import GeometryFileError, read, write
 from .green import green_coordinates
 from .harmonic import harmonic_coordinates
 from .mvc import mean_value_coordinates
+from .volume import Volume
 from .pmvc import positive_mean_value_coordinates
 
 __all__ = [
     "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
-    "GeometryFileError", "PointCloud", "PolygonSoup", "TriangleMesh", "bind", "deform",
+    "GeometryFileError", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "bind", "deform",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates", "read", "write", "__version__",
 ]

@@ -269,7 +269,16 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     attribute kept. Point-cloud normals, ``vectors`` (names of (n, 3) attributes transformed by
     the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
     Jacobian where the method has gradients; mesh normals are recomputed from the faces.
+
+    A :class:`~spacedeform.volume.Volume` is deformed by inverse mapping instead
+    (:func:`spacedeform.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
+    ``tolerance=`` and ``max_iterations=`` in ``options``).
     """
+    from .volume import Volume, deform_volume
+
+    if isinstance(geometry, Volume):
+        return deform_volume(geometry, cage, posed_cage, method, dtype=dtype, device=device,
+                             progress=progress, **options)
     coordinates_function, chunks = _method(method)
     cage = as_cage(cage)
     posed = posed_positions(cage, posed_cage)

@@ -60,6 +60,20 @@ def _deform(args):
     start = time.perf_counter()
     geometry = read(args.input)
     cage = as_cage(args.cage)
+    from .volume import Volume
+
+    if isinstance(geometry, Volume):
+        result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
+                        device=args.device, progress=not args.quiet, grids=args.grids,
+                        preserve_mass=args.preserve_mass, **_method_options(args))
+        write(args.output, result)
+        for report in result.report:
+            _say(args, str(report))
+        _say(args, f"deformed {len(geometry.grids)} grids of {args.input} with {args.method} "
+                   f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s")
+        return
+    if args.grids is not None or args.preserve_mass:
+        raise ValueError("--grids and --preserve-mass apply to volumes (.vdb input) only")
     result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
                     device=args.device, progress=not args.quiet, vectors=args.vectors,
                     distortion=args.distortion, **_method_options(args))
@@ -129,7 +143,12 @@ def build_parser():
     _add_engine_options(p)
     _add_quiet(p)
     _add_jacobian_options(p)
-    p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL)")
+    p.add_argument("--grids", type=lambda text: [name for name in text.split(",") if name], default=None,
+                   metavar="NAMES", help="volumes: comma-separated grids to deform (default: all; the "
+                                         "others are copied unchanged)")
+    p.add_argument("--preserve-mass", action="store_true",
+                   help="volumes: divide fog density by det J so that total mass is kept")
+    p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL, VDB)")
     p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")
     p.set_defaults(run=_deform)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-__all__ = ["run_demo", "before_after_picture"]
+__all__ = ["run_demo", "before_after_picture", "volume_demo"]
 
 
 def _cage_edges(triangles):
@@ -216,6 +216,16 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
                                                  cage_vertices, posed, cage_triangles, colour_by="distortion")
     t0 = step("picture", t0)
     print(f"picture: {paths['before_after']} ... {timings['picture']:.2f} s", flush=True)
+
+    try:
+        import pyopenvdb  # noqa: F401
+    except ImportError:
+        print("volume: skipped (OpenVDB's Python module is not installed)", flush=True)
+    else:
+        paths.update(volume_demo(outdir, device=device, dtype=dtype, progress=progress))
+        t0 = step("volume", t0)
+        print(f"volume: fog sphere deformed by its bent, twisted cage; fog_rest.vdb, fog_deformed.vdb, "
+              f"fog_before_after.png ... {timings['volume']:.2f} s", flush=True)
     timings["total"] = time.perf_counter() - start
     print(f"done in {timings['total']:.2f} s", flush=True)
     return {
@@ -226,3 +236,64 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
         "timings": timings,
         "paths": paths,
     }
+
+
+def _max_projection(grid, lo, size, axis=1):
+    array = np.zeros((size,) * 3, dtype=np.float32)
+    grid.copyToArray(array, ijk=tuple(int(v) for v in lo))
+    return array.max(axis=axis)
+
+
+def volume_demo(outdir, *, device=None, dtype="float32", progress=True, voxel_size=0.04):
+    """A generated fog volume (noise-modulated sphere, made with OpenVDB) deformed by a bent and
+    twisted icosphere cage; writes ``fog_rest.vdb``, ``fog_deformed.vdb`` and a before/after
+    picture of maximum projections, ``fog_before_after.png``. Returns the paths."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from spacedeform.binding import deform
+    from spacedeform.cage import Cage
+    from spacedeform.datasets import fog_sphere, volume_cage
+    from spacedeform.io import write
+    from spacedeform.volume import Volume
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    fog = fog_sphere(1.0, voxel_size)
+    vertices, triangles = volume_cage(fog, 2)
+    h = vertices[:, 2] / np.abs(vertices[:, 2]).max()
+    angle = 0.6 * h
+    posed = np.stack([np.cos(angle) * vertices[:, 0] - np.sin(angle) * vertices[:, 1] + 0.35 * h ** 2,
+                      np.sin(angle) * vertices[:, 0] + np.cos(angle) * vertices[:, 1],
+                      1.15 * vertices[:, 2]], axis=1)
+    rest = Volume([fog], {"creator": "spacedeform demo"})
+    deformed = deform(rest, Cage(vertices, triangles), posed, device=device, dtype=dtype, progress=progress)
+    print(deformed.report[0], flush=True)
+    paths = {"fog_rest": outdir / "fog_rest.vdb", "fog_deformed": outdir / "fog_deformed.vdb"}
+    write(paths["fog_rest"], rest)
+    write(paths["fog_deformed"], deformed)
+    size = int(np.ceil(3.2 / voxel_size))
+    lo = np.full(3, -size // 2)
+    fig = Figure(figsize=(10, 5), dpi=110)
+    FigureCanvasAgg(fig)
+    for k, (volume, title) in enumerate(((rest, "rest"), (deformed, "deformed"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        image = _max_projection(volume.grids[0], lo, size).T
+        extent = [lo[0] * voxel_size, (lo[0] + size) * voxel_size, lo[2] * voxel_size, (lo[2] + size) * voxel_size]
+        ax.imshow(image, origin="lower", cmap="inferno", extent=extent, vmin=0, vmax=1)
+        cage_points = vertices if k == 0 else posed
+        ax.plot(cage_points[:, 0], cage_points[:, 2], ".", color="c", markersize=2)
+        ax.set_title(f"{title}: maximum density along y ({volume.grids[0].activeVoxelCount():,} active voxels)")
+        ax.set_xlabel("x")
+        ax.set_ylabel("z")
+    fig.suptitle("spacedeform: fog volume deformed through its cage (inverse map, mean value coordinates)")
+    path = outdir / "fog_before_after.png"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    paths["fog_before_after"] = path
+    return paths

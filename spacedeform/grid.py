@@ -211,6 +211,52 @@ def distances_to_cage(points, cage):
     return out
 
 
+def closest_cage_points(points, cage):
+    """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``."""
+    n = len(points)
+    best = np.full(n, np.inf)
+    best_triangle = np.zeros(n, dtype=np.int64)
+    best_point = np.zeros((n, 3))
+    block = max(1, BLOCK // max(cage.n_triangles, 1))
+    a, b, c = (cage.vertices[cage.triangles[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    for start in range(0, n, block):
+        p = points[start:start + block, None, :]
+        candidates, lengths = [], []
+        for u, w in ((a, b), (b, c), (c, a)):
+            e = w - u
+            t = np.clip(np.einsum("ptk,tk->pt", p - u, e) / np.einsum("tk,tk->t", e, e), 0, 1)
+            q = u + t[..., None] * e
+            candidates.append(q)
+            lengths.append(np.linalg.norm(p - q, axis=2))
+        height = np.einsum("ptk,tk->pt", p - a, normal)
+        foot = p - height[..., None] * normal
+        inside = np.ones(height.shape, dtype=bool)
+        for u, w in ((a, b), (b, c), (c, a)):
+            inside &= np.einsum("ptk,tk->pt", np.cross(w - u, foot - u), normal) >= 0
+        candidates.append(foot)
+        lengths.append(np.where(inside, np.abs(height), np.inf))
+        lengths = np.stack(lengths)                                  # (4, P, T)
+        which = np.argmin(lengths, axis=0)                           # (P, T)
+        distance = np.take_along_axis(lengths, which[None], axis=0)[0]
+        tri = np.argmin(distance, axis=1)
+        rows = np.arange(len(p))
+        stacked = np.stack(candidates)                               # (4, P, T, 3)
+        best[start:start + len(p)] = distance[rows, tri]
+        best_triangle[start:start + len(p)] = tri
+        best_point[start:start + len(p)] = stacked[which[rows, tri], rows, tri]
+    corners = cage.vertices[cage.triangles[best_triangle]]           # (n, 3, 3)
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    r = best_point - corners[:, 0]
+    d11, d12, d22 = (np.einsum("ij,ij->i", x, y) for x, y in ((e1, e1), (e1, e2), (e2, e2)))
+    r1, r2 = np.einsum("ij,ij->i", r, e1), np.einsum("ij,ij->i", r, e2)
+    det = d11 * d22 - d12 * d12
+    beta, gamma = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+    bary = np.clip(np.stack([1 - beta - gamma, beta, gamma], axis=1), 0, None)
+    return best_triangle, bary / bary.sum(axis=1, keepdims=True), best
+
+
 def points_inside(grid, cell_labels, points, cage):
     """Which points lie inside the cage (or within ON_CAGE cage sizes of its surface).
 

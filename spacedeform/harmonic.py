@@ -12,17 +12,23 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import NUMPY, canonical_dtype, resolve_device
-from .grid import (FIXED, UNKNOWN, Grid, classify_cells, interpolation_matrices, locate, node_labels,
+from .grid import (FIXED, UNKNOWN, Grid, classify_cells, closest_cage_points, interpolation_matrices, locate, node_labels,
                    points_inside)
 from .laplace import LaplaceSolver
 from .mvc import mean_value_coordinates, mean_value_weights_numpy, normalized_cage_frame
 from .outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
 from .progress import progress_bar
 
+#: Every kept weight may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
+CORRECTION_FLOOR = 1e-3
 #: Largest relative change of a kept weight allowed by the row correction (else: sum only).
 CORRECTION_LIMIT = 0.5
 #: Boundary values missing linear precision by more than this (cage sizes) are re-evaluated.
 REPRODUCTION_CHECK = 1e-10
+#: Boundary nodes whose mean value coordinates go below minus this get hat functions instead.
+MVC_NEGATIVE_LIMIT = 0.05
+#: Vertices that carry most of the correction of those hat functions.
+LOCAL_VERTICES = 8
 #: Offset (cage sizes) of that re-evaluation.
 OFFSET_STEP = 1e-5
 #: Step of the finite differences giving MVC gradients outside the cage (cage sizes).
@@ -113,7 +119,7 @@ def sparse_weights(weights, gradients, points, cage, threshold):
     weights = sparse.csr_matrix(weights)
     if threshold <= 0:
         return weights, None if gradients is None else [sparse.csr_matrix(g) for g in gradients]
-    weights.data[weights.data < threshold] = 0
+    weights.data[np.abs(weights.data) < threshold] = 0
     weights.eliminate_zeros()
     weights.sort_indices()
     n, V = weights.shape
@@ -122,13 +128,15 @@ def sparse_weights(weights, gradients, points, cage, threshold):
     local_points, local_vertices = normalized_cage_frame(cage, points)
     d = local_vertices[col] - local_points[row]                   # (nnz, 3)
     w = weights.data.astype(np.float64)
-    K = _moment_matrices(w, d, row, n)
-    s, m = K[:, 0, 0], K[:, 0, 1:]
+    s = np.bincount(row, weights=w, minlength=n)
+    m = np.stack([np.bincount(row, weights=w * d[:, a], minlength=n) for a in range(3)], axis=1)
+    omega = np.abs(w) + CORRECTION_FLOOR
+    K = _moment_matrices(omega, d, row, n)
     rhs = np.concatenate([(1 - s)[:, None], -m], axis=1)
     lam = _solve_rows(K, rhs)
-    factor = 1 + lam[row, 0] + np.einsum("ij,ij->i", lam[row, 1:], d)
-    bad_rows = np.unique(row[np.abs(factor - 1) > CORRECTION_LIMIT])
-    corrected = w * factor
+    change = lam[row, 0] + np.einsum("ij,ij->i", lam[row, 1:], d)
+    bad_rows = np.unique(row[np.abs(change) > CORRECTION_LIMIT])
+    corrected = w + omega * change
     fallback = np.isin(row, bad_rows)
     if bad_rows.size:  # fall back to the sum alone for rows the affine factor would distort
         sums = np.bincount(row, weights=w, minlength=n)
@@ -139,7 +147,7 @@ def sparse_weights(weights, gradients, points, cage, threshold):
         return weights, None
     # gradients on the weights' pattern, corrected so that sum_i grad w_i = 0 and
     # sum_i grad w_i (v_i - x)^T = I (the derivatives of both reproduction identities)
-    K = _moment_matrices(corrected, d, row, n)
+    K = _moment_matrices(omega, d, row, n)
     out = []
     for axis, g in enumerate(gradients):
         raw_values = _on_pattern(sparse.csr_matrix(g), weights)
@@ -150,7 +158,7 @@ def sparse_weights(weights, gradients, points, cage, threshold):
                               e - np.stack([np.bincount(row, weights=values * d[:, a], minlength=n)
                                             for a in range(3)], axis=1)], axis=1)
         mu = _solve_rows(K, rhs)
-        values = values + corrected * (mu[row, 0] + np.einsum("ij,ij->i", mu[row, 1:], d))
+        values = values + omega * (mu[row, 0] + np.einsum("ij,ij->i", mu[row, 1:], d))
         if bad_rows.size:
             values[fallback] = raw_values[fallback]
         out.append(sparse.csr_matrix((values.astype(weights.dtype), weights.indices, weights.indptr),
@@ -206,7 +214,32 @@ def _boundary_values(grid, fixed_nodes, cage, engine):
         values[bad] = 0.5 * (
             mean_value_weights_numpy(local_points[bad] + offset, local_vertices, cage.triangles)
             + mean_value_weights_numpy(local_points[bad] - offset, local_vertices, cage.triangles))
-    return values
+    wild = np.flatnonzero(values.min(axis=1) < -MVC_NEGATIVE_LIMIT)
+    if wild.size:
+        values[wild] = _local_linear_values(positions[wild], cage)
+    return values, wild.size
+
+
+def _local_linear_values(positions, cage):
+    """Boundary values near the hat functions at the closest cage point, corrected to reproduce
+    the node exactly: the least change (weighted towards the nearest LOCAL_VERTICES vertices)
+    that restores the partition of unity and linear precision."""
+    triangle, bary, _ = closest_cage_points(positions, cage)
+    n, V = len(positions), cage.n_vertices
+    hat = np.zeros((n, V))
+    for k in range(3):
+        np.add.at(hat, (np.arange(n), cage.triangles[triangle, k]), bary[:, k])
+    local_vertices = (cage.vertices - cage.centre) / cage.scale
+    local = (positions - cage.centre) / cage.scale
+    distance = np.linalg.norm(local_vertices[None] - local[:, None], axis=2)        # (n, V)
+    reach = np.sort(distance, axis=1)[:, min(LOCAL_VERTICES, V) - 1]
+    omega = np.exp(-(distance / reach[:, None]) ** 2)
+    A = np.concatenate([np.ones((V, 1)), local_vertices], axis=1)                   # (V, 4)
+    target = np.concatenate([np.ones((n, 1)), local], axis=1)                       # (n, 4)
+    residual = target - hat @ A                                                     # (n, 4)
+    M = np.einsum("nv,va,vb->nab", omega, A, A)
+    lam = np.linalg.solve(M + 1e-14 * np.eye(4), residual[..., None])[..., 0]
+    return hat + omega * (lam @ A.T)
 
 
 def _mvc_gradients(points, cage):
@@ -248,11 +281,11 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     at most ``tolerance``. Memory: five grid vectors of LANES values, whatever V.
 
     **Weights.** Trilinear interpolation of the grid functions at the points; weights below
-    ``threshold`` are dropped (as Blender's Mesh Deform does, 1e-5) and each row corrected: the
-    kept weights are multiplied by an affine factor ``1 + a + b.(v_i - x)``, the one that restores
-    both the partition of unity and the reproduction of the point (Blender restores only the sum).
-    Signs and sparsity are kept; rows whose factor would move a weight by more than
-    CORRECTION_LIMIT relative are only rescaled to sum to one.
+    ``threshold`` in magnitude are dropped (as Blender's Mesh Deform does, 1e-5) and each row
+    corrected: every kept weight moves by ``(|w_i| + 1e-3) (a + b.(v_i - x))``, the least such change that
+    restores both the partition of unity and the reproduction of the point (Blender restores only
+    the sum). Signs and sparsity are kept; a row whose change would exceed CORRECTION_LIMIT
+    relative is only rescaled to sum to one.
 
     Parameters
     ----------
@@ -309,7 +342,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
 
     flat = nodes.ravel()
     fixed_nodes = np.flatnonzero(flat == FIXED)
-    boundary = _boundary_values(grid, fixed_nodes, cage, engine)
+    boundary, hat_nodes = _boundary_values(grid, fixed_nodes, cage, engine)
     solver = LaplaceSolver(nodes == UNKNOWN, engine, used_dtype, tolerance=tolerance,
                            max_iterations=max_iterations)
     lanes = solver.lanes
@@ -362,7 +395,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         "multigrid_levels": len(solver.masks),
         "iterations": int(sum(iterations)), "batch_iterations": [int(i) for i in iterations],
         "residual": residual, "unknown_nodes": int((flat == UNKNOWN).sum()),
-        "fixed_nodes": int(fixed_nodes.size),
+        "fixed_nodes": int(fixed_nodes.size), "hat_nodes": int(hat_nodes),
     }
     coordinates = Coordinates(weights, cage, "harmonic", parameters, gradients=grads, inside=inside,
                               fixed_points=fixed_points)

@@ -179,11 +179,30 @@ def _incidence(triangles, n_vertices):
     return np.ascontiguousarray(entries), start
 
 
-class _OpenCLPositiveMeanValue:
-    """The PMVC kernel bound to one cage, resolution and quadrature on one device."""
+def pixel_prefix_table(resolution, quadrature="midpoint"):
+    """Prefix sums ``(res, res + 1, 3)`` of the +w face's m_p along each row (entry i: pixels 0..i-1),
+    summed in float64: a run of pixels [i0, i1) of row j adds ``P[j, i1] - P[j, i0]``."""
+    table = pixel_table(resolution, quadrature)
+    prefix = np.zeros((resolution, resolution + 1, 3))
+    np.cumsum(table, axis=1, out=prefix[:, 1:])
+    return prefix
 
-    def __init__(self, engine, local_vertices, triangles, dtype, resolution, quadrature, *, group=None,
-                 local_map=None, defines=None):
+
+#: Kernel decompositions: one work-item per point (CPUs) or one work-group per point (GPUs).
+VARIANTS = ("items", "work-group")
+
+
+class _OpenCLPositiveMeanValue:
+    """The PMVC kernel bound to one cage, resolution and quadrature on one device.
+
+    ``variant``: ``"items"`` (one work-item per point with its cube map in a global scratch
+    slab, no barriers or atomics; the default on CPUs) or ``"work-group"`` (one work-group per
+    point, cube map in local memory, atomics when ``group > 1``; the default elsewhere).
+    ``group`` and ``local_map`` apply to the work-group variant.
+    """
+
+    def __init__(self, engine, local_vertices, triangles, dtype, resolution, quadrature, *, variant=None,
+                 group=None, local_map=None, cull=True, defines=None):
         import pyopencl as cl
 
         self.engine = engine
@@ -191,23 +210,14 @@ class _OpenCLPositiveMeanValue:
         self.real = np.dtype(self.dtype).type
         device = engine.device
         cpu = bool(device.type & cl.device_type.CPU)
-        self.group = group if group is not None else (1 if cpu else GPU_GROUP)
+        if variant is None:
+            variant = "items" if cpu and group is None and local_map is None else "work-group"
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, not {variant!r}")
+        self.variant = variant
         self.resolution = resolution
-        self.stride = -(-resolution // 8) * 8
         self.n_vertices, self.n_triangles = len(local_vertices), len(triangles)
         itemsize = np.dtype(self.real).itemsize
-        self.map_pixels = 6 * resolution * self.stride
-        self.scratch_bytes = (8 * self.map_pixels, 4 * itemsize * self.n_triangles)
-        fits = sum(self.scratch_bytes) + itemsize * self.group + 1024 <= device.local_mem_size
-        self.local_map = fits if local_map is None else (local_map and fits)
-        self.groups = max(1, device.max_compute_units) * (16 if cpu else 8)
-        atomics = self.group > 1
-        if atomics and self.dtype != "float32":
-            raise ValueError("the multi-work-item PMVC kernel (GPU) is float32 only")
-        self.program = engine.program("pmvc", self.dtype, RES=resolution, STRIDE=self.stride, GROUP=self.group,
-                                      LOCAL_MAP=int(self.local_map), ATOMICS=int(atomics),
-                                      **(defines or {}))
-        self.kernel = cl.Kernel(self.program, "positive_mean_value_weights")
         mf = cl.mem_flags
         context = engine.context
 
@@ -218,6 +228,47 @@ class _OpenCLPositiveMeanValue:
         v4[:, :3] = local_vertices
         t4 = np.zeros((self.n_triangles, 4), dtype=np.int32)
         t4[:, :3] = triangles
+        # chunk: weights (V reals), a point and a winding number per point, within the max allocation
+        self.chunk_points = max(1, min(int(device.max_mem_alloc_size), 256 * 2**20) //
+                                ((self.n_vertices + 5) * itemsize))
+        if variant == "items":
+            # front faces seen from inside: det > 0 for an outward-oriented cage (positive volume)
+            volume = np.einsum("td,td->", v4[t4[:, 0], :3].astype(np.float64),
+                               np.cross(v4[t4[:, 1], :3].astype(np.float64), v4[t4[:, 2], :3].astype(np.float64)))
+            self.facing = float(np.sign(volume)) if cull else 0.0
+            self.lanes = 16 if self.dtype == "float32" else 8
+            self.stride = -(-resolution // self.lanes) * self.lanes
+            self.map_pixels = 6 * resolution * self.stride
+            self.items = max(1, device.max_compute_units) * 16
+            self.program = engine.program("pmvc", self.dtype, RES=resolution, STRIDE=self.stride,
+                                          PREFIX=resolution + 1, ITEMS=1, GROUP=1, LOCAL_MAP=0, ATOMICS=0,
+                                          DOUBLE_REAL=int(self.dtype == "float64"), **(defines or {}))
+            self.kernel = cl.Kernel(self.program, "positive_mean_value_weights_items")
+            self.winding_kernel = cl.Kernel(self.program, "winding_numbers")
+            prefix = np.zeros((resolution, resolution + 1, 4), dtype=self.real)
+            prefix[..., :3] = pixel_prefix_table(resolution, quadrature)
+            self.v4, self.t4 = buffer(v4), buffer(t4)
+            self.buffers = [self.v4, self.t4, buffer(prefix)]
+            slab = self.map_pixels + self.lanes
+            self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
+                            cl.Buffer(context, mf.READ_WRITE, self.items * slab * 4)]
+            moments = np.zeros((self.items * max(1, self.n_triangles), 4), dtype=self.real)
+            self.scratch.append(cl.Buffer(context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=moments))
+            return
+        self.group = group if group is not None else (1 if cpu else GPU_GROUP)
+        self.stride = -(-resolution // 8) * 8
+        self.map_pixels = 6 * resolution * self.stride
+        self.scratch_bytes = (8 * self.map_pixels, 4 * itemsize * self.n_triangles)
+        fits = sum(self.scratch_bytes) + itemsize * self.group + 1024 <= device.local_mem_size
+        self.local_map = fits if local_map is None else (local_map and fits)
+        self.groups = max(1, device.max_compute_units) * (16 if cpu else 8)
+        atomics = self.group > 1
+        if atomics and self.dtype != "float32":
+            raise ValueError("the multi-work-item PMVC kernel (GPU) is float32 only")
+        self.program = engine.program("pmvc", self.dtype, RES=resolution, STRIDE=self.stride, GROUP=self.group,
+                                      LOCAL_MAP=int(self.local_map), ATOMICS=int(atomics), ITEMS=0,
+                                      **(defines or {}))
+        self.kernel = cl.Kernel(self.program, "positive_mean_value_weights")
         table = np.zeros((resolution, self.stride, 4), dtype=self.real)
         table[:, :resolution, :3] = pixel_table(resolution, quadrature)
         entries, start = _incidence(np.asarray(triangles, dtype=np.int64), self.n_vertices)
@@ -226,9 +277,6 @@ class _OpenCLPositiveMeanValue:
             self.scratch = [cl.LocalMemory(self.scratch_bytes[0]), cl.LocalMemory(self.scratch_bytes[1])]
         else:
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.groups * b) for b in self.scratch_bytes]
-        # chunk: weights (V reals), a point and a winding number per point, within the max allocation
-        self.chunk_points = max(1, min(int(device.max_mem_alloc_size), 256 * 2**20) //
-                                ((self.n_vertices + 5) * itemsize))
 
     def evaluate(self, local_points, keep_index=False):
         """``(weights (m, V), winding (m,), index (m, 6 res^2) or None)`` of normalized points."""
@@ -243,16 +291,33 @@ class _OpenCLPositiveMeanValue:
         weights = np.empty((count, self.n_vertices), dtype=self.real)
         winding = np.empty(count, dtype=self.real)
         weights_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, weights.nbytes))
-        winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, winding.nbytes))
         index_size = count * 6 * self.resolution ** 2 if keep_index else 1
         index_buffer = cl.Buffer(context, mf.WRITE_ONLY, 4 * index_size)
-        groups = min(self.groups, count)
-        self.kernel(queue, (groups * self.group,), (self.group,), points_buffer, *self.buffers,
-                    np.int32(count), np.int32(self.n_vertices), np.int32(self.n_triangles),
-                    weights_buffer, winding_buffer, index_buffer, np.int32(bool(keep_index)),
-                    *self.scratch, cl.LocalMemory(np.dtype(self.real).itemsize * self.group))
+        if self.variant == "items":
+            padded = -(-count // self.lanes) * self.lanes
+            soa = np.zeros((3, padded), dtype=self.real)
+            soa[:, :count] = local_points.T
+            soa_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=soa)
+            winding_padded = np.empty(padded, dtype=self.real)
+            winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, winding_padded.nbytes)
+            self.winding_kernel(queue, (padded // self.lanes,), None, soa_buffer, np.int32(padded), self.v4,
+                                self.t4, np.int32(self.n_triangles), winding_buffer)
+            items = min(self.items, count)
+            self.kernel(queue, (items,), (1,), points_buffer, *self.buffers,
+                        np.int32(count), np.int32(self.n_vertices), np.int32(self.n_triangles),
+                        self.real(self.facing),
+                        weights_buffer, index_buffer, np.int32(bool(keep_index)), *self.scratch)
+            cl.enqueue_copy(queue, winding_padded, winding_buffer)
+            winding[:] = winding_padded[:count]
+        else:
+            winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, winding.nbytes))
+            groups = min(self.groups, count)
+            self.kernel(queue, (groups * self.group,), (self.group,), points_buffer, *self.buffers,
+                        np.int32(count), np.int32(self.n_vertices), np.int32(self.n_triangles),
+                        weights_buffer, winding_buffer, index_buffer, np.int32(bool(keep_index)),
+                        *self.scratch, cl.LocalMemory(np.dtype(self.real).itemsize * self.group))
+            cl.enqueue_copy(queue, winding, winding_buffer)
         cl.enqueue_copy(queue, weights, weights_buffer)
-        cl.enqueue_copy(queue, winding, winding_buffer)
         index = None
         if keep_index:
             index = np.empty(index_size, dtype=np.uint32)

@@ -76,14 +76,19 @@ def test_convex_cage_converges_to_mvc():
     assert errors[-1] < 3e-5, errors
 
 
-def test_kernel_against_ray_casting_twin():
+@pytest.mark.parametrize("variant", ["items", "work-group"])
+def test_kernel_against_ray_casting_twin(variant):
+    """Both decompositions (one work-item per point, the CPU default; one work-group per point,
+    the GPU default, here with one work-item) against the twin."""
     engine = opencl()
-    for cage, res in ((ico(), 8), (concave(), 8), (concave(), 13)):
+    for cage, res in ((ico(), 8), (concave(), 8), (concave(), 13), (concave(), 32)):
         points = inside_points(cage, 6, seed=5)
         local_points, local_vertices = normalized_cage_frame(cage, points)
         twin, twin_index = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles,
                                                              resolution=res, return_index=True)
-        kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res, "midpoint")
+        kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res, "midpoint",
+                                          variant=variant)
+        assert kernel.variant == variant
         weights, winding, index = kernel.evaluate(local_points, keep_index=True)
         assert (index == twin_index).mean() > 0.999
         assert np.all(index >= 0)  # every pixel sees the closed cage
@@ -93,21 +98,40 @@ def test_kernel_against_ray_casting_twin():
         assert np.allclose(winding, 1, atol=1e-4)
 
 
-@pytest.mark.parametrize("variant", ["work-group", "global-scratch", "float64", "moment"])
+def test_default_variant_by_device_type():
+    engine, cage = opencl(), concave()
+    kernel = _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint")
+    assert kernel.variant == "items"  # a CPU device
+    assert _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint",
+                                    group=4).variant == "work-group"
+    with pytest.raises(ValueError, match="variant must be one of"):
+        _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint", variant="tiles")
+
+
+@pytest.mark.parametrize("variant", ["work-group", "work-group-1", "global-scratch", "float64",
+                                     "work-group-float64", "no-culling", "moment", "work-group-moment"])
 def test_kernel_variants_agree(variant):
-    """The GPU decomposition (work-items over triangles, then pixels, with atomics), the global
-    scratch fallback, float64 and the exact pixel moments, all on the CPU device."""
+    """Against the default CPU kernel (one work-item per point, back faces culled): the GPU
+    decomposition (work-items over triangles, then pixels, with atomics), the same with one
+    work-item per group, its global scratch fallback, float64 (both), no back-face culling and
+    the exact pixel moments (both), all on the CPU device."""
     engine, cage = opencl(), concave()
     points = inside_points(cage, 8, seed=7)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     base = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", 16, "midpoint")
+    assert base.variant == "items" and base.facing != 0
     reference, _, reference_index = base.evaluate(local_points, keep_index=True)
-    options = {"work-group": dict(group=8), "global-scratch": dict(local_map=False)}.get(variant, {})
-    dtype = "float64" if variant == "float64" else "float32"
-    quadrature = "moment" if variant == "moment" else "midpoint"
+    options = {"work-group": dict(variant="work-group", group=8),
+               "work-group-1": dict(variant="work-group", group=1),
+               "global-scratch": dict(variant="work-group", local_map=False),
+               "work-group-float64": dict(variant="work-group"),
+               "work-group-moment": dict(variant="work-group"),
+               "no-culling": dict(cull=False)}.get(variant, {})
+    dtype = "float64" if variant.endswith("float64") else "float32"
+    quadrature = "moment" if variant.endswith("moment") else "midpoint"
     kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, dtype, 16, quadrature, **options)
     weights, _, index = kernel.evaluate(local_points, keep_index=True)
-    if variant == "moment":
+    if quadrature == "moment":
         twin = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles, resolution=16,
                                                  quadrature="moment")
         assert weights.min() >= 0 and np.abs(weights - twin).max() < 1e-4

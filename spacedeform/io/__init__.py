@@ -15,6 +15,7 @@ ext     read as                                write accepts
 .obj    TriangleMesh                           TriangleMesh, PolygonSoup
 .off    TriangleMesh                           TriangleMesh, PolygonSoup
 .stl    PolygonSoup                            PolygonSoup, TriangleMesh (binary STL)
+.vdb    Volume (float and vec3s grids)         Volume
 ======  =====================================  ==========================================
 
 ``read(path, kind="soup")`` reads a mesh file as a PolygonSoup, ``kind="mesh"`` welds an STL
@@ -33,14 +34,14 @@ __all__ = ["read", "write", "GeometryFileError", "atomic_output", "SUPPORTED_EXT
 
 
 def _formats():
-    from . import las, obj, off, pcd, ply, stl, xyz
+    from . import las, obj, off, pcd, ply, stl, vdb, xyz
     return {
         ".ply": ply, ".pcd": pcd, ".xyz": xyz, ".las": las, ".laz": las,
-        ".obj": obj, ".off": off, ".stl": stl,
+        ".obj": obj, ".off": off, ".stl": stl, ".vdb": vdb,
     }
 
 
-SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl")
+SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl", ".vdb")
 _KINDS = (None, "cloud", "mesh", "soup")
 
 

@@ -1,0 +1,761 @@
+"""OpenVDB volumes deformed through a cage, by inverse mapping.
+
+A deformed volume is sampled at its own voxels: every output voxel centre ``y`` (deformed space,
+the grid's own index space and transform) needs the rest-space point ``x`` with ``f(x) = y``,
+where ``f`` is the cage deformation (coordinates w.r.t. the rest cage applied to the posed cage).
+The input grid is then sampled at ``x``. Per grid, the stages are:
+
+1. **Active region.** The input's leaf nodes and active tiles are found by probing the tree
+   (one accessor probe per internal node, then per leaf position inside the nodes that have
+   children: work per leaf, never per voxel). The corners and centres of those leaves are mapped
+   forward by ``f``; each leaf's image box, widened by a margin (1 voxel for the trilinear
+   support, plus twice the deviation of the mapped centre from the mean of the mapped corners,
+   a measure of the map's curvature over the leaf), marks the output leaves to evaluate.
+2. **Inverse map.** On a lattice of every 4th voxel of those output leaves, ``x`` is found by
+   Newton's method with the exact Jacobians (the gradients of the rest-cage coordinates at
+   ``x``), from the first guess "coordinates of ``y`` w.r.t. the posed cage, applied to the rest
+   cage". Lattice cells whose rest-space image touches no input leaf are dropped (their voxels
+   keep the background). At the voxels of the remaining cells, ``x`` and the inverse Jacobian
+   are interpolated trilinearly from the cell's nodes, then refined by Newton steps with that
+   inverse Jacobian (exact at the nodes) and, for voxels still above the tolerance after a few,
+   with the exact Jacobian at the voxel. A voxel is converged when its residual ``|f(x) - y|``,
+   measured in output voxels, is below ``tolerance`` (default 0.01 voxel). Voxels that do not
+   converge within ``max_iterations``, and voxels whose ``x`` lies outside the rest cage, get
+   the background and are counted in the report.
+3. **Sampling**: trilinear in the input's index space (OpenVDB's ``BoxSampler``: voxel centres at
+   integer index coordinates, values of active and inactive voxels and tiles alike), from dense
+   blocks of 32³ (+1) voxels copied out of the tree only where samples fall.
+4. **Values**: fog with ``preserve_mass=True`` is divided by ``det J`` of the forward map;
+   vec3s grids are transformed by ``J`` (``J^-T``, normalised where asked, for covariant
+   vector types); output voxels are active where their value differs from the background; the
+   tree is pruned.
+5. **Level sets** are rebuilt as narrow bands with the input's half width and class: the
+   warped values are sign-flood-filled, meshed at the zero crossing and the mesh converted back
+   into a signed distance field (OpenVDB's mesh round trip).
+
+Names, grid classes, vector types, transforms, per-grid and file metadata survive.
+"""
+import inspect
+import time
+import warnings
+
+import numpy as np
+
+__all__ = ["Volume", "GridReport", "deform_volume", "VolumeError", "OutsideCageWarning"]
+
+#: Output leaf size (voxels per axis) and lattice spacing of the inverse map.
+LEAF = 8
+LATTICE = 4
+#: Dense blocks copied out of the input tree for sampling, and written into the output tree.
+BLOCK = 32
+#: Points per call of the coordinate function (bounds the weight matrices held at once).
+CHUNK = 1 << 16
+GRADIENT_CHUNK = 1 << 14
+#: Newton steps with the interpolated inverse Jacobian before exact Jacobians are computed.
+CHORD_STEPS = 3
+
+
+class VolumeError(ValueError):
+    """A volume or grid that cannot be deformed (unsupported grid type or transform, ...)."""
+
+
+class OutsideCageWarning(UserWarning):
+    """Active voxels of the input lie outside the rest cage."""
+
+
+def _vdb():
+    from .io.vdb import _import_openvdb
+    return _import_openvdb()
+
+
+def grid_kind(grid):
+    """``"float"`` or ``"vec3s"`` for the grid types spacedeform handles, else a VolumeError."""
+    vdb = _vdb()
+    if isinstance(grid, vdb.FloatGrid):
+        return "float"
+    if isinstance(grid, vdb.Vec3SGrid):
+        return "vec3s"
+    raise VolumeError(f"grid {getattr(grid, 'name', '?')!r} has type {type(grid).__name__}; spacedeform "
+                      f"handles FloatGrid and Vec3SGrid only")
+
+
+class Volume:
+    """The grids of a .vdb file and the file's metadata.
+
+    Attributes
+    ----------
+    grids : list of pyopenvdb.FloatGrid or pyopenvdb.Vec3SGrid
+    metadata : dict
+        File-level metadata (e.g. ``creator``).
+    source : str or None
+        The file it was read from.
+    report : list of GridReport or None
+        Set on the result of :func:`deform_volume`: what happened to each grid.
+    """
+
+    def __init__(self, grids, metadata=None, *, source=None):
+        self.grids = list(grids)
+        for grid in self.grids:
+            grid_kind(grid)
+        self.metadata = dict(metadata or {})
+        self.source = source
+        self.report = None
+
+    @property
+    def names(self):
+        return [grid.name for grid in self.grids]
+
+    def __getitem__(self, name):
+        for grid in self.grids:
+            if grid.name == name:
+                return grid
+        raise KeyError(f"no grid named {name!r}; the volume has {self.names}")
+
+    def __len__(self):
+        return len(self.grids)
+
+    def __iter__(self):
+        return iter(self.grids)
+
+    def __repr__(self):
+        parts = [f"{g.name!r}: {type(g).__name__} {g.gridClass}, {g.activeVoxelCount()} active"
+                 for g in self.grids]
+        return f"Volume({'; '.join(parts)})"
+
+
+class GridReport:
+    """What the deformation did to one grid; ``str()`` gives a one-paragraph summary."""
+
+    def __init__(self, name, kind, grid_class):
+        self.name, self.kind, self.grid_class = name, kind, grid_class
+        self.deformed = True
+        self.input_active = 0
+        self.input_leaves = 0
+        self.active_outside_cage = 0
+        self.output_leaves = 0
+        self.lattice_nodes = 0
+        self.evaluated = 0
+        self.converged = 0
+        self.not_converged = 0
+        self.outside_cage = 0
+        self.max_residual = 0.0
+        self.tolerance = 0.0
+        self.evaluations = 0
+        self.output_active = 0
+        self.timings = {}
+
+    def as_dict(self):
+        return dict(vars(self))
+
+    def __str__(self):
+        if not self.deformed:
+            return f"grid {self.name!r} ({self.kind}, {self.grid_class}): copied unchanged (not selected)"
+        stages = ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
+        return (f"grid {self.name!r} ({self.kind}, {self.grid_class}): {self.input_active:,} active voxels in, "
+                f"{self.output_active:,} out; {self.evaluated:,} voxels evaluated in {self.output_leaves:,} "
+                f"leaves ({self.lattice_nodes:,} lattice nodes), {self.converged:,} converged to "
+                f"{self.tolerance:g} voxel (max residual {self.max_residual:.2g}), {self.not_converged:,} not "
+                f"converged, {self.outside_cage:,} outside the rest cage (background); "
+                f"{self.active_outside_cage:,} input active voxels outside the rest cage; {stages}")
+
+
+# --------------------------------------------------------------------------- transforms
+
+def affine_of(grid):
+    """``(A, b)``: world = A @ index + b, for the grid's (linear) transform."""
+    transform = grid.transform
+    if not transform.isLinear:
+        raise VolumeError(f"grid {grid.name!r} has a non-linear transform ({transform.typeName}); "
+                          f"spacedeform handles linear (affine) transforms only")
+    origin = np.array(transform.indexToWorld((0.0, 0.0, 0.0)), dtype=np.float64)
+    columns = [np.array(transform.indexToWorld(tuple(e)), dtype=np.float64) - origin for e in np.eye(3)]
+    matrix = np.stack(columns, axis=1)
+    if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix)) < 1e-300:
+        raise VolumeError(f"grid {grid.name!r} has a singular transform")
+    return matrix, origin
+
+
+# --------------------------------------------------------------------------- the map f
+
+class CageMap:
+    """The deformation ``f`` of a cage method, evaluated chunk by chunk, with its Jacobians."""
+
+    def __init__(self, cage, posed, method, *, dtype, device, options):
+        from .binding import _method
+
+        self.function, _ = _method(method)
+        self.method = method
+        self.cage, self.posed = cage, posed
+        self.dtype, self.device = dtype, device
+        parameters = inspect.signature(self.function).parameters
+        self.has_gradients = "gradients" in parameters
+        self.options = dict(options)
+        if "outside" in parameters and "outside" not in self.options:
+            # inside-only methods: points outside the cage get background anyway; MVC keeps the
+            # map defined there, so that the forward image and Newton's iterates can cross it
+            self.options["outside"] = "mvc"
+        self.options.pop("gradients", None)
+        self.evaluations = 0
+
+    def _coordinates(self, points, gradients):
+        extra = {"gradients": True} if gradients else {}
+        return self.function(points, self.cage, dtype=self.dtype, device=self.device, progress=False,
+                             **self.options, **extra)
+
+    def __call__(self, points, jacobians=False):
+        """``f(points)`` ``(n, 3)``, and with ``jacobians`` also ``J (n, 3, 3)``."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        n = len(points)
+        moved = np.empty((n, 3))
+        result = np.empty((n, 3, 3)) if jacobians else None
+        self.evaluations += n
+        if n == 0:
+            return (moved, result) if jacobians else moved
+        exact = jacobians and self.has_gradients
+        step = GRADIENT_CHUNK if exact else CHUNK
+        for start in range(0, n, step):
+            rows = slice(start, min(start + step, n))
+            coordinates = self._coordinates(points[rows], exact)
+            moved[rows] = coordinates.deform(self.posed)
+            if exact:
+                result[rows] = coordinates.jacobians(self.posed)
+        if jacobians and not exact:
+            result[:] = self._finite_difference_jacobians(points)
+        return (moved, result) if jacobians else moved
+
+    def _finite_difference_jacobians(self, points):
+        """Central differences, for methods without gradients (1e-4 cage sizes)."""
+        h = 1e-4 * self.cage.scale
+        columns = []
+        for axis in range(3):
+            e = np.zeros(3)
+            e[axis] = h
+            columns.append((self(points + e) - self(points - e)) / (2 * h))
+        return np.stack(columns, axis=2)
+
+    def posed_guess(self, targets):
+        """First guess of f^-1: coordinates of the targets w.r.t. the posed cage, applied to the rest cage
+        (the targets themselves where the posed cage is not a valid cage)."""
+        from .cage import Cage, CageError
+
+        try:
+            posed_cage = Cage(self.posed, self.cage.triangles)
+        except CageError:
+            return np.array(targets, dtype=np.float64)
+        guess = np.empty((len(targets), 3))
+        for start in range(0, len(targets), CHUNK):
+            rows = slice(start, min(start + CHUNK, len(targets)))
+            coordinates = self.function(targets[rows], posed_cage, dtype=self.dtype, device=self.device,
+                                        progress=False, **self.options)
+            guess[rows] = coordinates.deform(self.cage.vertices)
+        return guess
+
+
+# --------------------------------------------------------------------------- active region
+
+def _occupied_leaves(grid):
+    """Origins ``(n, 3)`` int64 of the grid's leaf-sized blocks that hold a leaf node or an active tile.
+
+    One accessor probe per internal node of the second level (128³ voxels) inside the active
+    bounding box, and one per leaf position inside the nodes that have children.
+    """
+    dims = grid.nodeLog2Dims()
+    leaf = 1 << dims[-1]
+    if leaf != LEAF or len(dims) < 2:
+        raise VolumeError(f"grid {grid.name!r} has tree configuration {dims}; spacedeform handles 5-4-3 trees")
+    node = leaf << dims[-2]
+    if grid.activeVoxelCount() == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    lo, hi = (np.array(c, dtype=np.int64) for c in grid.evalActiveVoxelBoundingBox())
+    accessor = grid.getConstAccessor()
+    node_lo, node_hi = np.floor_divide(lo, node) * node, np.floor_divide(hi, node) * node
+    steps = np.arange(0, node, leaf)
+    inner = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    origins = []
+    for i in range(node_lo[0], node_hi[0] + 1, node):
+        for j in range(node_lo[1], node_hi[1] + 1, node):
+            for k in range(node_lo[2], node_hi[2] + 1, node):
+                depth = accessor.getValueDepth((i, j, k))
+                if depth <= 1:  # background, or a tile covering the whole node (or more)
+                    if depth >= 0 and accessor.isValueOn((i, j, k)):
+                        origins.append(np.array([i, j, k]) + inner)
+                    continue
+                keep = []
+                for offset in inner:
+                    ijk = (int(i + offset[0]), int(j + offset[1]), int(k + offset[2]))
+                    d = accessor.getValueDepth(ijk)
+                    if d == 3 or (d >= 0 and accessor.isValueOn(ijk)):
+                        keep.append(ijk)
+                if keep:
+                    origins.append(np.array(keep, dtype=np.int64))
+    if not origins:
+        return np.zeros((0, 3), dtype=np.int64)
+    origins = np.concatenate(origins).astype(np.int64)
+    # clip to the active bounding box (tiles may extend past it)
+    inside = np.all((origins + leaf > lo) & (origins <= hi), axis=1)
+    return origins[inside]
+
+
+_CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.int64)
+
+
+def _box_keys(lo, hi):
+    """Unique integer keys ``(m, 3)`` of all cells ``lo <= key <= hi`` of a set of boxes (inclusive)."""
+    lo, hi = np.asarray(lo, dtype=np.int64), np.asarray(hi, dtype=np.int64)
+    span = np.maximum(hi - lo + 1, 0)
+    count = span.prod(axis=1)
+    owner = np.repeat(np.arange(len(lo)), count)
+    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    sy, sz = span[owner, 1], span[owner, 2]
+    offsets = np.stack([local // (sy * sz), (local // sz) % sy, local % sz], axis=1)
+    return np.unique(lo[owner] + offsets, axis=0)
+
+
+def _linear_keys(keys):
+    keys = np.asarray(keys, dtype=np.int64) + (1 << 20)
+    return (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+
+
+# --------------------------------------------------------------------------- sampling
+
+class BlockSampler:
+    """Trilinear samples of a grid at index-space points (OpenVDB's BoxSampler), from dense blocks
+    of ``BLOCK + 1`` voxels per axis copied out of the tree where samples fall."""
+
+    def __init__(self, grid, kind):
+        self.grid = grid
+        self.kind = kind
+        self.shape = (BLOCK + 1,) * 3 + ((3,) if kind == "vec3s" else ())
+        self.copies = 0
+
+    def __call__(self, index_points):
+        n = len(index_points)
+        width = 3 if self.kind == "vec3s" else 1
+        out = np.empty((n, width), dtype=np.float64)
+        if n == 0:
+            return out if width == 3 else out[:, 0]
+        base = np.floor(index_points).astype(np.int64)
+        frac = index_points - base
+        keys = np.floor_divide(base, BLOCK)
+        linear = _linear_keys(keys)
+        order = np.argsort(linear, kind="stable")
+        unique, starts = np.unique(linear[order], return_index=True)
+        ends = np.append(starts[1:], n)
+        block = np.empty(self.shape, dtype=np.float32)
+        for s, e in zip(starts, ends):
+            rows = order[s:e]
+            origin = keys[rows[0]] * BLOCK
+            self.grid.copyToArray(block, ijk=tuple(int(v) for v in origin))
+            self.copies += 1
+            local = base[rows] - origin
+            f = frac[rows]
+            values = block.reshape(-1, width) if width == 3 else block.reshape(-1, 1)
+            stride = np.array([(BLOCK + 1) ** 2, BLOCK + 1, 1])
+            flat = local @ stride
+            acc = np.zeros((len(rows), width))
+            for corner in _CORNERS:
+                weight = np.prod(np.where(corner == 1, f, 1.0 - f), axis=1)
+                acc += weight[:, None] * values[flat + corner @ stride]
+            out[rows] = acc
+        return out if width == 3 else out[:, 0]
+
+
+def _write_blocks(grid, ijk, values, background, kind):
+    """Scatter voxel values at integer index coordinates into ``grid`` by dense blocks;
+    voxels equal to the background stay inactive."""
+    if len(ijk) == 0:
+        return
+    keys = np.floor_divide(ijk, BLOCK)
+    linear = _linear_keys(keys)
+    order = np.argsort(linear, kind="stable")
+    _, starts = np.unique(linear[order], return_index=True)
+    ends = np.append(starts[1:], len(ijk))
+    shape = (BLOCK,) * 3 + ((3,) if kind == "vec3s" else ())
+    block = np.empty(shape, dtype=np.float32)
+    tolerance = (0.0, 0.0, 0.0) if kind == "vec3s" else 0.0
+    for s, e in zip(starts, ends):
+        rows = order[s:e]
+        origin = keys[rows[0]] * BLOCK
+        block[...] = background
+        local = ijk[rows] - origin
+        block[local[:, 0], local[:, 1], local[:, 2]] = values[rows]
+        grid.copyFromArray(block, ijk=tuple(int(v) for v in origin), tolerance=tolerance)
+
+
+# --------------------------------------------------------------------------- one grid
+
+def _matvec(matrices, vectors):
+    """``M v`` for stacks ``(n, 3, 3)`` and ``(n, 3)`` (faster than einsum or matmul for 3x3)."""
+    return (matrices[:, :, 0] * vectors[:, :1] + matrices[:, :, 1] * vectors[:, 1:2]
+            + matrices[:, :, 2] * vectors[:, 2:])
+
+
+def _solve(jacobians, residuals):
+    """Newton steps ``J^-1 r`` (zero where J is singular)."""
+    step = np.zeros_like(residuals)
+    det = np.linalg.det(jacobians)
+    ok = np.abs(det) > 1e-300
+    if ok.any():
+        step[ok] = np.linalg.solve(jacobians[ok], residuals[ok][:, :, None])[:, :, 0]
+    return step
+
+
+def _inverse(jacobians):
+    out = np.zeros_like(jacobians)
+    ok = np.abs(np.linalg.det(jacobians)) > 1e-300
+    out[ok] = np.linalg.inv(jacobians[ok])
+    return out
+
+
+def _newton(fmap, targets, x, to_voxels, tolerance, iterations, jacobian_inverse=None, chord_steps=0):
+    """Refine ``x`` towards ``f(x) = targets``: ``chord_steps`` steps with the given inverse Jacobians,
+    then exact Newton steps. Returns ``x``, ``J`` at the last exact evaluation (or None where
+    none was made), converged mask, residual (voxels)."""
+    n = len(targets)
+    x = np.array(x, dtype=np.float64)
+    converged = np.zeros(n, dtype=bool)
+    residual = np.full(n, np.inf)
+    jac = np.full((n, 3, 3), np.nan)
+    active = np.arange(n)
+    for iteration in range(iterations):
+        if active.size == 0:
+            break
+        exact = iteration >= chord_steps or jacobian_inverse is None
+        if exact:
+            fx, j = fmap(x[active], jacobians=True)
+            jac[active] = j
+        else:
+            fx = fmap(x[active])
+        r = fx - targets[active]
+        norm = np.linalg.norm(r @ to_voxels.T, axis=1)
+        residual[active] = norm
+        done = norm < tolerance
+        converged[active[done]] = True
+        keep = ~done
+        if exact:
+            step = _solve(j[keep], r[keep])
+        else:
+            step = _matvec(jacobian_inverse(active[keep]), r[keep])
+        # a step longer than 8 voxels is cut back (Newton far from the root)
+        length = np.linalg.norm(step @ to_voxels.T, axis=1)
+        step *= np.minimum(1.0, 8.0 / np.maximum(length, 1e-300))[:, None]
+        x[active[keep]] -= step
+        active = active[keep]
+    return x, jac, converged, residual
+
+
+def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False):
+    """The grid deformed by ``fmap`` (a :class:`CageMap`), and its :class:`GridReport`."""
+    from .outside import inside_cage
+
+    vdb = _vdb()
+    kind = grid_kind(grid)
+    report = GridReport(grid.name, kind, grid.gridClass)
+    report.tolerance = tolerance
+    level_set = kind == "float" and grid.gridClass == "level set"
+    background = np.array(grid.background, dtype=np.float64)
+    A, b = affine_of(grid)
+    A_inv = np.linalg.inv(A)
+    to_index = lambda world: (world - b) @ A_inv.T  # noqa: E731
+    to_world = lambda index: index @ A.T + b  # noqa: E731
+    cage = fmap.cage
+    t0 = time.perf_counter()
+    report.input_active = grid.activeVoxelCount()
+
+    # 1. active region: input leaves mapped forward
+    leaves = _occupied_leaves(grid)
+    report.input_leaves = len(leaves)
+    corner_index = (leaves[:, None, :] + _CORNERS[None] * LEAF - 0.5).reshape(-1, 3)
+    centre_index = leaves + (LEAF - 1) / 2.0
+    corner_keys, corner_inverse = np.unique(corner_index, axis=0, return_inverse=True)
+    corner_world = to_world(corner_keys)
+    mapped = to_index(fmap(np.concatenate([corner_world, to_world(centre_index)])))
+    mapped_corners = mapped[:len(corner_keys)][corner_inverse.reshape(-1)].reshape(-1, 8, 3)
+    mapped_centres = mapped[len(corner_keys):]
+    bend = np.abs(mapped_centres - mapped_corners.mean(axis=1)).max(axis=1)
+    margin = (1.0 + 2.0 * bend)[:, None]
+    lo = np.floor_divide(np.ceil(mapped_corners.min(axis=1) - margin).astype(np.int64), LEAF)
+    hi = np.floor_divide(np.floor(mapped_corners.max(axis=1) + margin).astype(np.int64), LEAF)
+    out_leaves = _box_keys(lo, hi) * LEAF if len(leaves) else np.zeros((0, 3), dtype=np.int64)
+    report.output_leaves = len(out_leaves)
+
+    # input voxels outside the rest cage: leaves with a corner outside are checked voxel by voxel
+    if len(leaves):
+        corner_inside = inside_cage(corner_world, cage)[corner_inverse.reshape(-1)].reshape(-1, 8)
+        partial = np.flatnonzero(~corner_inside.all(axis=1))
+        if partial.size:
+            report.active_outside_cage = _count_outside(grid, kind, leaves[partial], background, to_world, cage)
+    report.timings["active region"] = time.perf_counter() - t0
+    if report.active_outside_cage:
+        warnings.warn(f"grid {grid.name!r}: {report.active_outside_cage} active voxels lie outside the rest "
+                      f"cage; output voxels that map there get the background", OutsideCageWarning,
+                      stacklevel=3)
+
+    # 2. inverse map on the lattice, then at the voxels of the cells that can see input leaves
+    t0 = time.perf_counter()
+    steps = np.arange(0, LEAF, LATTICE)
+    cell_offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+    cells = (out_leaves[:, None, :] + cell_offsets[None]).reshape(-1, 3)
+    node_coords = (cells[:, None, :] + _CORNERS[None] * LATTICE).reshape(-1, 3)
+    nodes, node_of = np.unique(node_coords, axis=0, return_inverse=True)
+    node_of = node_of.reshape(-1, 8)
+    report.lattice_nodes = len(nodes)
+    node_targets = to_world(nodes.astype(np.float64))
+    guess = fmap.posed_guess(node_targets)
+    node_x, node_j, node_ok, _ = _newton(fmap, node_targets, guess, A_inv, tolerance, max_iterations)
+    missing = np.isnan(node_j).any(axis=(1, 2))
+    if missing.any():  # Jacobians where Newton stopped before evaluating one (never, in practice)
+        node_j[missing] = fmap(node_x[missing], jacobians=True)[1]
+    # cells whose rest-space image touches an input leaf
+    cell_x = to_index(node_x)[node_of]  # (cells, 8, 3) input index coordinates
+    lo = np.floor_divide(np.floor(cell_x.min(axis=1) - 1.0).astype(np.int64), LEAF)
+    hi = np.floor_divide(np.ceil(cell_x.max(axis=1) + 1.0).astype(np.int64), LEAF)
+    leaf_set = _linear_keys(np.floor_divide(leaves, LEAF))
+    touches = np.zeros(len(cells), dtype=bool)
+    wide = np.any(hi - lo > 2, axis=1)
+    touches[wide] = True  # big rest-space cells (strong compression): kept
+    for corner in np.ndindex(3, 3, 3):
+        key = lo + np.array(corner)
+        valid = ~wide & np.all(key <= hi, axis=1)
+        touches[valid] |= np.isin(_linear_keys(key[valid]), leaf_set)
+    touches &= np.isfinite(cell_x).all(axis=(1, 2))
+    cells, node_of = cells[touches], node_of[touches]
+    voxel_offsets = np.stack(np.meshgrid(*(np.arange(LATTICE),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    ijk = (cells[:, None, :] + voxel_offsets[None]).reshape(-1, 3)
+    t = voxel_offsets / LATTICE
+    weights = np.prod(np.where(_CORNERS[None] == 1, t[:, None, :], 1.0 - t[:, None, :]), axis=2)  # (64, 8)
+    node_jinv = _inverse(node_j)
+
+    def interpolate(values):
+        gathered = values[node_of]  # (cells, 8, ...)
+        return np.einsum("vc,nc...->nv...", weights, gathered).reshape((-1,) + values.shape[1:])
+
+    def interpolate_rows(values, rows):
+        """``interpolate(values)[rows]`` without interpolating the other voxels."""
+        cell, voxel = np.divmod(rows, len(voxel_offsets))
+        gathered = values[node_of[cell]]  # (m, 8, ...)
+        w = weights[voxel]
+        return np.einsum("mc,mc...->m...", w, gathered)
+
+    x0 = interpolate(node_x)
+    jinv0 = lambda rows: interpolate_rows(node_jinv, rows)  # noqa: E731
+    targets = to_world(ijk.astype(np.float64))
+    report.evaluated = len(ijk)
+    x, exact_j, ok, residual = _newton(fmap, targets, x0, A_inv, tolerance, max_iterations,
+                                       jacobian_inverse=jinv0, chord_steps=CHORD_STEPS)
+    report.converged = int(ok.sum())
+    report.not_converged = int((~ok).sum())
+    report.max_residual = float(residual[ok].max()) if ok.any() else 0.0
+    report.timings["inverse map"] = time.perf_counter() - t0
+
+    # 3. sampling (voxels whose x is outside the rest cage, tested where a cell node is outside)
+    t0 = time.perf_counter()
+    sampler = BlockSampler(grid, kind)
+    sample_at = to_index(x[ok])
+    # within a tenth of the tolerance of a voxel centre, sample at the centre: identities and
+    # whole-voxel motions come out exact instead of picking up 1e-5 of the neighbours
+    nearest = np.round(sample_at)
+    snap = np.all(np.abs(sample_at - nearest) < 0.1 * tolerance, axis=1)
+    sample_at[snap] = nearest[snap]
+    values = sampler(sample_at)
+    single = values.astype(np.float32) != background.astype(np.float32)  # as stored
+    differs = single if kind == "float" else np.any(single, axis=1)
+    # outside the rest cage: cells with all nodes' x outside are taken as outside, cells with
+    # some inside and some outside are tested voxel by voxel (only voxels with content)
+    inside_count = _nodes_inside(nodes, node_x, cage)[node_of].sum(axis=1)
+    per_voxel = len(voxel_offsets)
+    mixed = np.repeat((inside_count > 0) & (inside_count < 8), per_voxel)[ok] & differs
+    outside = np.repeat(inside_count == 0, per_voxel)[ok] & differs
+    if mixed.any():
+        rows = np.flatnonzero(mixed)
+        outside[rows[~inside_cage(x[ok][rows], cage)]] = True
+    values[outside] = background
+    report.outside_cage = int(outside.sum())
+    needs_j = kind == "vec3s" or (preserve_mass and not level_set)
+    if needs_j:
+        rows = np.flatnonzero(ok)
+        j_ok = interpolate_rows(node_j, rows)
+        have_exact = ~np.isnan(exact_j[rows]).any(axis=(1, 2))
+        j_ok[have_exact] = exact_j[rows][have_exact]
+    if kind == "float" and preserve_mass and not level_set:
+        det = np.linalg.det(j_ok)
+        values = np.where(det > 0, values / np.where(det > 0, det, 1.0), background)
+    elif kind == "vec3s":
+        vector_type = grid.vectorType
+        if vector_type in ("covariant", "covariant normalize"):
+            carried = _matvec(np.swapaxes(_inverse(j_ok), 1, 2), values)
+            if vector_type == "covariant normalize":
+                length = np.linalg.norm(carried, axis=1, keepdims=True)
+                carried = np.where(length > 0, carried / np.where(length > 0, length, 1.0), carried)
+        else:
+            carried = _matvec(j_ok, values)
+        values = np.where(np.all(values == background, axis=1, keepdims=True), values, carried)
+    report.timings["sampling"] = time.perf_counter() - t0
+
+    # 4. the output grid
+    out = type(grid)()
+    out.background = grid.background
+    out.transform = grid.transform.deepCopy()
+    out.name = grid.name
+    out.gridClass = grid.gridClass
+    if kind == "vec3s":
+        out.vectorType = grid.vectorType
+    _write_blocks(out, ijk[ok], values, background, kind)
+    if level_set:
+        t0 = time.perf_counter()
+        out = _rebuild_level_set(out, grid, background)
+        report.timings["level-set rebuild"] = time.perf_counter() - t0
+    out.prune(tolerance=(0.0, 0.0, 0.0) if kind == "vec3s" else 0.0)
+    _copy_metadata(grid, out)
+    out.saveFloatAsHalf = grid.saveFloatAsHalf
+    report.output_active = out.activeVoxelCount()
+    report.evaluations = fmap.evaluations
+    return out, report
+
+
+def _nodes_inside(nodes, node_x, cage):
+    """Which lattice nodes' ``x`` lie inside the rest cage: exactly (winding numbers) at the leaf
+    corners, then at the nodes of the leaves whose corners disagree; the nodes of a leaf whose
+    corners agree take their answer."""
+    from .outside import inside_cage
+
+    corner = np.all(nodes % LEAF == 0, axis=1)
+    result = np.zeros(len(nodes), dtype=bool)
+    result[corner] = inside_cage(node_x[corner], cage)
+    leaf_of = np.floor_divide(nodes, LEAF)
+    keys = _linear_keys(leaf_of)
+    # the corners of each node's leaf
+    agree = np.ones(len(nodes), dtype=bool)
+    answer = np.zeros(len(nodes), dtype=bool)
+    corner_keys = _linear_keys(nodes[corner])
+    order = np.argsort(corner_keys)
+    sorted_keys = corner_keys[order]
+    votes = np.zeros((len(nodes), 2), dtype=np.int64)
+    for c in _CORNERS:
+        key = _linear_keys((leaf_of + c) * LEAF)
+        at = np.clip(np.searchsorted(sorted_keys, key), 0, len(sorted_keys) - 1)
+        found = sorted_keys[at] == key
+        flag = result[corner][order][at]
+        votes[found, 0] += flag[found]
+        votes[found, 1] += 1
+    known = votes[:, 1] == 8
+    agree = known & ((votes[:, 0] == 0) | (votes[:, 0] == 8))
+    answer = votes[:, 0] == 8
+    rest = ~corner & ~agree
+    result[rest] = inside_cage(node_x[rest], cage)
+    result[~corner & agree] = answer[~corner & agree]
+    del keys
+    return result
+
+
+def _count_outside(grid, kind, leaves, background, to_world, cage):
+    """Active (non-background) voxels of these leaves that lie outside the rest cage."""
+    from .outside import inside_cage
+
+    shape = (LEAF,) * 3 + ((3,) if kind == "vec3s" else ())
+    block = np.empty(shape, dtype=np.float32)
+    offsets = np.stack(np.meshgrid(*(np.arange(LEAF),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    points = []
+    for origin in leaves:
+        grid.copyToArray(block, ijk=tuple(int(v) for v in origin))
+        flat = block.reshape(LEAF ** 3, -1)
+        live = np.any(flat != background, axis=1)
+        if live.any():
+            points.append(origin + offsets[live])
+    if not points:
+        return 0
+    points = np.concatenate(points).astype(np.float64)
+    return int((~inside_cage(to_world(points), cage)).sum())
+
+
+def _rebuild_level_set(warped, grid, background):
+    """A narrow-band level set with the input's half width from warped signed values (mesh round trip)."""
+    vdb = _vdb()
+    warped.signedFloodFill()
+    points, triangles, quads = warped.convertToPolygons(isovalue=0.0, adaptivity=0.0)
+    voxel = float(np.mean(grid.transform.voxelSize()))
+    half_width = float(background) / voxel
+    rebuilt = vdb.FloatGrid.createLevelSetFromPolygons(points, triangles=triangles, quads=quads,
+                                                       transform=grid.transform.deepCopy(),
+                                                       halfWidth=half_width)
+    rebuilt.name = grid.name
+    rebuilt.gridClass = grid.gridClass
+    return rebuilt
+
+
+#: Metadata that OpenVDB writes itself (file statistics) or that the grid object carries.
+_OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
+
+
+def _copy_metadata(source, target):
+    for key, value in dict(source.metadata).items():
+        if key.startswith("file_") or key in _OWN_METADATA:
+            continue
+        try:
+            target[key] = value
+        except (TypeError, ValueError):  # a metadata type the Python module cannot set
+            pass
+
+
+# --------------------------------------------------------------------------- the volume
+
+def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserve_mass=False, tolerance=0.01,
+                  max_iterations=12, dtype="float32", device=None, progress=True, **options):
+    """``volume`` deformed from ``cage`` to ``posed_cage`` by inverse mapping (see the module docstring).
+
+    Parameters
+    ----------
+    volume : Volume
+    cage : Cage or path
+    posed_cage : Cage, (V, 3) array_like or path
+    method : str
+        A key of :data:`spacedeform.binding.METHODS`.
+    grids : sequence of str, optional
+        Names of the grids to deform (default: all); the others are copied unchanged.
+    preserve_mass : bool
+        Divide fog density (float grids that are not level sets) by ``det J`` of the forward map.
+    tolerance : float
+        Residual ``|f(x) - y|`` at which a voxel's inverse map has converged, in output voxels.
+    max_iterations : int
+        Newton steps at most per voxel.
+    dtype, device, progress, **options
+        As for :func:`spacedeform.deform`; ``options`` go to the coordinate method.
+
+    Returns
+    -------
+    Volume
+        With ``report``: a :class:`GridReport` per grid.
+    """
+    from .binding import as_cage, posed_positions
+
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a Volume, not {type(volume).__name__}")
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive number of voxels, got {tolerance}")
+    cage = as_cage(cage)
+    posed = posed_positions(cage, posed_cage)
+    names = volume.names
+    selected = names if grids is None else list(grids)
+    unknown = [name for name in selected if name not in names]
+    if unknown:
+        raise ValueError(f"grids {unknown} are not in the volume, which has {names}")
+    fmap = CageMap(cage, posed, method, dtype=dtype, device=device, options=options)
+    out_grids, reports = [], []
+    for grid in volume.grids:
+        if grid.name not in selected:
+            copy = grid.deepCopy()
+            report = GridReport(grid.name, grid_kind(grid), grid.gridClass)
+            report.deformed = False
+            out_grids.append(copy)
+            reports.append(report)
+            continue
+        start = fmap.evaluations
+        fmap.evaluations = 0
+        deformed, report = deform_grid(grid, fmap, tolerance=tolerance, max_iterations=max_iterations,
+                                       preserve_mass=preserve_mass, progress=progress)
+        fmap.evaluations += start
+        out_grids.append(deformed)
+        reports.append(report)
+    result = Volume(out_grids, volume.metadata, source=None)
+    result.report = reports
+    return result

@@ -1,0 +1,240 @@
+"""OpenVDB volumes deformed through a cage by inverse mapping (spacedeform.volume, spacedeform.io.vdb)."""
+import os
+import shutil
+import subprocess
+import warnings
+
+import numpy as np
+import pytest
+
+pyopenvdb = pytest.importorskip("pyopenvdb")
+
+import spacedeform as sd  # noqa: E402
+from spacedeform.binding import METHODS  # noqa: E402
+from spacedeform.cli import main  # noqa: E402
+from spacedeform.datasets import fog_sphere, level_set_sphere, swirl_velocity, volume_cage  # noqa: E402
+from spacedeform.io.vdb import VolumeFileError  # noqa: E402
+from spacedeform.volume import OutsideCageWarning, Volume  # noqa: E402
+
+from conftest import shared_data  # noqa: E402
+
+VOXEL = 0.1
+
+
+def dense(grid, lo=-16, size=32):
+    shape = (size,) * 3 + ((3,) if isinstance(grid, pyopenvdb.Vec3SGrid) else ())
+    array = np.zeros(shape, dtype=np.float32)
+    grid.copyToArray(array, ijk=(lo, lo, lo))
+    return array
+
+
+def cage_for(grid, subdivisions=1):
+    vertices, triangles = volume_cage(grid, subdivisions)
+    return sd.Cage(vertices, triangles), vertices
+
+
+def deform(grid, posed_of, **kwargs):
+    cage, vertices = cage_for(grid)
+    return sd.deform(Volume([grid]), cage, posed_of(vertices), progress=False, **kwargs)
+
+
+def rotation(axis, angle):
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+@pytest.fixture(scope="module")
+def fog():
+    return fog_sphere(1.0, VOXEL)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_identity_cage_keeps_values(fog, method):
+    out = deform(fog, lambda v: v, method=method)
+    report = out.report[0]
+    assert report.not_converged == 0 and report.outside_cage == 0
+    np.testing.assert_allclose(dense(out.grids[0]), dense(fog), atol=1e-6)
+    assert out.grids[0].name == "density" and out.grids[0].gridClass == "fog volume"
+    assert out.grids[0]["generator"] == "spacedeform.datasets.fog_sphere"
+
+
+def test_whole_voxel_translation_shifts_exactly(fog):
+    out = deform(fog, lambda v: v + np.array([2, -1, 3]) * VOXEL)
+    a, b = dense(fog), dense(out.grids[0])
+    np.testing.assert_allclose(b[5:29, 2:26, 6:30], a[3:27, 3:27, 3:27], atol=1e-6)
+    assert a[3:27, 3:27, 3:27].sum() == pytest.approx(a.sum())  # the slice holds the whole sphere
+    assert out.grids[0].activeVoxelCount() == fog.activeVoxelCount()
+
+
+def test_fractional_translation_is_trilinear(fog):
+    shift = np.array([0.3, -0.55, 0.125])
+    out = deform(fog, lambda v: v + shift * VOXEL)
+    a, b = dense(fog), dense(out.grids[0])
+    # output voxel y samples the input at y - shift (index space): trilinear from the array
+    ijk = np.stack(np.meshgrid(*(np.arange(2, 30),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = ijk - shift
+    base = np.floor(x).astype(int)
+    f = x - base
+    expected = np.zeros(len(x))
+    for corner in np.ndindex(2, 2, 2):
+        c = np.array(corner)
+        w = np.prod(np.where(c == 1, f, 1 - f), axis=1)
+        expected += w * a[tuple((base + c).T)]
+    np.testing.assert_allclose(b[tuple(ijk.T)], expected, atol=2e-5)
+
+
+def zero_crossing(grid):
+    points, triangles, quads = grid.convertToPolygons(isovalue=0.0, adaptivity=0.0)
+    return points
+
+
+def check_level_set(grid, half_width=3.0):
+    assert grid.gridClass == "level set"
+    assert grid.background == pytest.approx(half_width * VOXEL, rel=1e-6)
+    lo, hi = grid.evalMinMax()
+    assert -grid.background - 1e-6 <= lo and hi <= grid.background + 1e-6
+    accessor = grid.getConstAccessor()
+    assert accessor.getValue((0, 0, 0)) < 0  # interior sign-filled
+
+
+def test_level_set_sphere_under_rotation_stays_a_sphere():
+    grid = level_set_sphere(1.0, VOXEL)
+    out = deform(grid, lambda v: v @ rotation(2, 0.4).T @ rotation(0, 0.3).T)
+    rebuilt = out.grids[0]
+    check_level_set(rebuilt)
+    radius = np.linalg.norm(zero_crossing(rebuilt), axis=1)
+    assert np.abs(radius - 1.0).max() < 0.5 * VOXEL
+    assert rebuilt.name == "surface"
+
+
+def test_level_set_under_non_uniform_motion_matches_the_deformed_surface():
+    from scipy.spatial import cKDTree
+
+    grid = level_set_sphere(1.0, VOXEL)
+    cage, vertices = cage_for(grid)
+    posed = vertices * np.array([1.3, 0.9, 1.0]) + 0.25 * vertices[:, [0]] * vertices[:, [2]] * [0, 0, 1]
+    out = sd.deform(Volume([grid]), cage, posed, progress=False)
+    check_level_set(out.grids[0])
+    # the analytic sphere, densely sampled and mapped forward by the same cage deformation
+    rng = np.random.default_rng(1)
+    directions = rng.normal(size=(40_000, 3))
+    sphere = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    surface = sd.deform(sphere, cage, posed, progress=False)
+    distance, _ = cKDTree(surface).query(zero_crossing(out.grids[0]))
+    assert distance.max() < VOXEL
+
+
+def test_preserve_mass_under_scaling(fog):
+    scale = 1.3
+    plain = deform(fog, lambda v: v * scale)
+    kept = deform(fog, lambda v: v * scale, preserve_mass=True)
+    mass = lambda g: dense(g, -24, 48).astype(np.float64).sum()  # noqa: E731 (same voxel volume)
+    assert mass(kept.grids[0]) == pytest.approx(mass(fog), rel=0.01)
+    assert mass(plain.grids[0]) == pytest.approx(mass(fog) * scale ** 3, rel=0.02)
+
+
+def test_vector_grid_is_rotated():
+    grid = swirl_velocity(1.0, VOXEL)
+    R = rotation(0, 0.6)
+    out = deform(grid, lambda v: v @ R.T)
+    b = dense(out.grids[0])
+    ijk = np.stack(np.meshgrid(*(np.arange(8, 24),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    y = (ijk - 16) * VOXEL
+    x = y @ R  # R^T y
+    r2 = np.sum(x ** 2, axis=1)
+    swirl = np.stack([-x[:, 1], x[:, 0], np.full(len(x), 0.2)], 1) * np.clip(1 - r2, 0, None)[:, None]
+    inside = r2 < 0.7
+    np.testing.assert_allclose(b[tuple(ijk[inside].T)], (swirl @ R.T)[inside], atol=0.02)
+    assert out.grids[0].vectorType == "contravariant relative"
+
+
+def test_cage_not_enclosing_the_active_region_warns_and_clears(fog):
+    cage_vertices, triangles = volume_cage(fog, 1, padding=0.4)
+    cage = sd.Cage(cage_vertices, triangles)
+    with pytest.warns(OutsideCageWarning, match=r"\d+ active voxels lie outside the rest cage"):
+        out = sd.deform(Volume([fog]), cage, cage_vertices, progress=False)
+    report = out.report[0]
+    assert report.active_outside_cage > 0 and report.outside_cage > 0
+    assert out.grids[0].activeVoxelCount() < fog.activeVoxelCount()
+    assert str(report).count("outside the rest cage") == 2
+
+
+def test_read_write_round_trip(tmp_path, fog):
+    volume = Volume([fog, level_set_sphere(0.5, VOXEL), swirl_velocity(0.5, VOXEL)], {"creator": "test"})
+    path = tmp_path / "v.vdb"
+    sd.write(path, volume)
+    back = sd.read(path)
+    assert back.names == ["density", "surface", "vel"]
+    assert back.metadata["creator"] == "test"
+    np.testing.assert_array_equal(dense(back["density"]), dense(fog))
+    assert [f for f in os.listdir(tmp_path)] == ["v.vdb"]
+
+
+def test_double_grid_is_refused_with_name_and_type(tmp_path):
+    path = shared_data("vdb/smoke_double_dense.vdb")
+    with pytest.raises(VolumeFileError, match=r"grid 'density' has type Tree_double_5_4_3"):
+        sd.read(path)
+    out = tmp_path / "out.vdb"
+    assert main(["deform", "--cage", str(tmp_path / "c.obj"), "--posed", str(tmp_path / "c.obj"),
+                 "--quiet", str(path), str(out)]) == 1
+    assert not out.exists()
+
+
+def test_truncated_and_foreign_files_are_refused(tmp_path):
+    data = shared_data("vdb/smoke.vdb").read_bytes()
+    for name, content in (("cut.vdb", data[:len(data) // 2]), ("head.vdb", data[:40]), ("text.vdb", b"hello\n")):
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(VolumeFileError, match="truncated|not an OpenVDB file"):
+            sd.read(path)
+
+
+def _vdb_print(path):
+    tool = shutil.which("vdb_print")
+    if tool is None:
+        pytest.skip("vdb_print (libopenvdb-tools) not installed")
+    return subprocess.run([tool, "-l", str(path)], capture_output=True, text=True, check=True).stdout
+
+
+@pytest.mark.parametrize("name, grid, kind", [
+    ("vdb/sphere.vdb", "ls_sphere", "float"),
+    ("vdb/zeno_vel_VDB_bound_v02.vdb", "vel", "vec3s"),
+    ("vdb/smoke.vdb", "density", "float"),
+])
+def test_real_files_deform_write_read_back(tmp_path, name, grid, kind):
+    volume = sd.read(shared_data(name))
+    source = volume[grid]
+    vertices, triangles = volume_cage(source, 1)
+    cage = sd.Cage(vertices, triangles)
+    centre = vertices.mean(axis=0)
+    posed = centre + (vertices - centre) @ (rotation(2, 0.2) * 1.1).T
+    out = sd.deform(volume, cage, posed, progress=False)
+    report = out.report[0]
+    assert report.not_converged == 0 and report.output_active > 0.5 * report.input_active
+    path = tmp_path / "out.vdb"
+    sd.write(path, out)
+    back = sd.read(path)
+    assert back.names == [grid] and back.metadata == volume.metadata
+    assert back[grid].gridClass == source.gridClass
+    assert back[grid].transform.voxelSize() == pytest.approx(source.transform.voxelSize())
+    assert back[grid].activeVoxelCount() == out[grid].activeVoxelCount()
+    listing = _vdb_print(path)
+    assert grid in listing and kind in listing
+
+
+def test_cli_deforms_selected_grids_with_preserve_mass(tmp_path, fog, capsys):
+    volume = Volume([fog, swirl_velocity(1.0, VOXEL)], {"creator": "test"})
+    source, out = tmp_path / "in.vdb", tmp_path / "out.vdb"
+    sd.write(source, volume)
+    vertices, triangles = volume_cage(fog, 1)
+    for name, v in (("rest.obj", vertices), ("posed.obj", vertices * 1.2)):
+        sd.write(tmp_path / name, sd.TriangleMesh(v, triangles))
+    assert main(["deform", "--cage", str(tmp_path / "rest.obj"), "--posed", str(tmp_path / "posed.obj"),
+                 "--grids", "density", "--preserve-mass", str(source), str(out)]) == 0
+    assert "grid 'density'" in capsys.readouterr().err
+    back = sd.read(out)
+    assert dense(back["density"], -24, 48).sum() == pytest.approx(dense(fog, -24, 48).sum(), rel=0.01)
+    np.testing.assert_array_equal(dense(back["vel"]), dense(volume["vel"]))  # not selected: unchanged
