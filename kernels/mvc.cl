@@ -365,6 +365,61 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         out_z = (si * gi##z + sj * gj##z + sk * gk##z) * f + h * uiz - c * inv_det * ddet_z; \
     }
 
+// Shared by both gradient kernels: clear the gradient planes; one triangle's weights and
+// gradients from its corners (u, 1/d) and edges (EDGE_GRADIENT's outputs) and normal n, with
+//   grad det = grad(n . u_a) idb idc + nu (grad idb idc + idb grad idc),
+//   grad(n . u_a) = (u_a nu - n) / d_a, grad(1/d) = u / d^2;
+// then the weights and gradients of the normalised coordinates: (grad w^ - w grad T) / T.
+#define BEGIN_GRADIENTS                                                                   \
+    const size_t plane = (size_t)n_vertices * stride;                                     \
+    for (int v = 0; v < n_vertices; ++v)                                                  \
+        for (int k = 1; k < 4; ++k)                                                       \
+            vstorev((realv)(REAL)0, 0, w + v * stride + k * plane);                       \
+    realv total_x = (realv)(REAL)0, total_y = (realv)(REAL)0, total_z = (realv)(REAL)0;
+
+#define ADD_TRIANGLE_GRADIENT(normal)                                                                                \
+    {                                                                                                                \
+        const real4 n = (normal);                                                                                    \
+        const realv nu = n.x * ax + n.y * ay + n.z * az;                                                             \
+        const realv det = nu * idb * idc;                                                                            \
+        smallest_gap = fmin(smallest_gap, PI_R - (REAL)0.5 * (t0 + t1 + t2));                                        \
+        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, fabs(det) > (REAL)1e-37);                        \
+        const realv bc = idb * idc, nb = nu * idb * idb * idc, nc = nu * idb * idc * idc;                            \
+        const realv ddet_x = (ax * nu - n.x) * ida * bc + nb * bx + nc * cx;                                         \
+        const realv ddet_y = (ay * nu - n.y) * ida * bc + nb * by + nc * cy;                                         \
+        const realv ddet_z = (az * nu - n.z) * ida * bc + nb * bz + nc * cz;                                         \
+        NUMERATOR(w0, e0, G0, L0, L1, L2, q1, qm1_1, q2, qm1_2)                                                      \
+        NUMERATOR(w1, e1, G1, L1, L2, L0, q2, qm1_2, q0, qm1_0)                                                      \
+        NUMERATOR(w2, e2, G2, L2, L0, L1, q0, qm1_0, q1, qm1_1)                                                      \
+        NUMERATOR_PARTIALS(s00, s01, s02, dG0, L0, L1, L2, q1, qm1_1, dq1, q2, qm1_2, dq2)                           \
+        NUMERATOR_PARTIALS(s11, s12, s10, dG1, L1, L2, L0, q2, qm1_2, dq2, q0, qm1_0, dq0)                           \
+        NUMERATOR_PARTIALS(s22, s20, s21, dG2, L2, L0, L1, q0, qm1_0, dq0, q1, qm1_1, dq1)                           \
+        realv w0x, w0y, w0z, w1x, w1y, w1z, w2x, w2y, w2z;                                                           \
+        CORNER_GRADIENT(w0, w0, ida, ax, ay, az, s00, g0, s01, g1, s02, g2, w0x, w0y, w0z);                          \
+        CORNER_GRADIENT(w1, w1, idb, bx, by, bz, s11, g1, s12, g2, s10, g0, w1x, w1y, w1z);                          \
+        CORNER_GRADIENT(w2, w2, idc, cx, cy, cz, s22, g2, s20, g0, s21, g1, w2x, w2y, w2z);                          \
+        roundoff += (e0 * ida + e1 * idb + e2 * idc) * fabs(inv_det) +                                               \
+                    (fabs(w0 * ida) + fabs(w1 * idb) + fabs(w2 * idc)) * n.w * fabs(inv_det) * bc * fabs(inv_det);   \
+        const realv v0 = w0 * ida * inv_det, v1 = w1 * idb * inv_det, v2 = w2 * idc * inv_det;                       \
+        total += v0 + v1 + v2;                                                                                       \
+        total_x += w0x + w1x + w2x; total_y += w0y + w1y + w2y; total_z += w0z + w1z + w2z;                          \
+        ACCUMULATE(ia, v0, w0x, w0y, w0z)                                                                            \
+        ACCUMULATE(ib, v1, w1x, w1y, w1z)                                                                            \
+        ACCUMULATE(ic, v2, w2x, w2y, w2z)                                                                            \
+    }
+
+#define END_GRADIENTS                                                                       \
+    const realv inv_total = (REAL)1 / total;                                                \
+    for (int v = 0; v < n_vertices; ++v) {                                                  \
+        __global REAL *r = w + v * stride;                                                  \
+        const realv wv = vloadv(0, r) * inv_total;                                          \
+        vstorev(wv, 0, r);                                                                  \
+        vstorev((vloadv(0, r + plane) - wv * total_x) * inv_total, 0, r + plane);           \
+        vstorev((vloadv(0, r + 2 * plane) - wv * total_y) * inv_total, 0, r + 2 * plane);   \
+        vstorev((vloadv(0, r + 3 * plane) - wv * total_z) * inv_total, 0, r + 3 * plane);   \
+    }                                                                                       \
+    FLAG_POINTS
+
 __kernel void mean_value_weights_gradients(
     __global const REAL *points, __global const REAL *vertices, __global const int *triangles,
     __global const REAL *normals, __global const REAL *triangle_edge_vectors,
@@ -373,11 +428,7 @@ __kernel void mean_value_weights_gradients(
     const int weight_stride, const int column_offset, __global int *near_cage)
 {
     BEGIN_POINTS
-    const size_t plane = (size_t)n_vertices * stride;
-    for (int v = 0; v < n_vertices; ++v)
-        for (int k = 1; k < 4; ++k)
-            vstorev((realv)(REAL)0, 0, w + v * stride + k * plane);
-    realv total_x = (realv)(REAL)0, total_y = (realv)(REAL)0, total_z = (realv)(REAL)0;
+    BEGIN_GRADIENTS
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
         realv ax, ay, az, ida, da, bx, by, bz, idb, db, cx, cy, cz, idc, dc;
@@ -393,45 +444,54 @@ __kernel void mean_value_weights_gradients(
                       t1, q1, qm1_1, G1, L1, dq1, dG1, g1x, g1y, g1z);
         EDGE_GRADIENT(ax, ay, az, da, ida, bx, by, bz, db, idb, vload4(3 * t + 2, triangle_edge_vectors),
                       t2, q2, qm1_2, G2, L2, dq2, dG2, g2x, g2y, g2z);
-        const real4 n = vload4(t, normals);
-        const realv nu = n.x * ax + n.y * ay + n.z * az;
-        const realv det = nu * idb * idc;
-        smallest_gap = fmin(smallest_gap, PI_R - (REAL)0.5 * (t0 + t1 + t2));
-        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, fabs(det) > (REAL)1e-37);
-        // grad det = grad(n . u_a) idb idc + nu (grad idb idc + idb grad idc),
-        // grad(n . u_a) = (u_a nu - n) / d_a, grad(1/d) = u / d^2
-        const realv bc = idb * idc, nb = nu * idb * idb * idc, nc = nu * idb * idc * idc;
-        const realv ddet_x = (ax * nu - n.x) * ida * bc + nb * bx + nc * cx;
-        const realv ddet_y = (ay * nu - n.y) * ida * bc + nb * by + nc * cy;
-        const realv ddet_z = (az * nu - n.z) * ida * bc + nb * bz + nc * cz;
-        NUMERATOR(w0, e0, G0, L0, L1, L2, q1, qm1_1, q2, qm1_2)
-        NUMERATOR(w1, e1, G1, L1, L2, L0, q2, qm1_2, q0, qm1_0)
-        NUMERATOR(w2, e2, G2, L2, L0, L1, q0, qm1_0, q1, qm1_1)
-        NUMERATOR_PARTIALS(s00, s01, s02, dG0, L0, L1, L2, q1, qm1_1, dq1, q2, qm1_2, dq2)
-        NUMERATOR_PARTIALS(s11, s12, s10, dG1, L1, L2, L0, q2, qm1_2, dq2, q0, qm1_0, dq0)
-        NUMERATOR_PARTIALS(s22, s20, s21, dG2, L2, L0, L1, q0, qm1_0, dq0, q1, qm1_1, dq1)
-        realv w0x, w0y, w0z, w1x, w1y, w1z, w2x, w2y, w2z;
-        CORNER_GRADIENT(w0, w0, ida, ax, ay, az, s00, g0, s01, g1, s02, g2, w0x, w0y, w0z);
-        CORNER_GRADIENT(w1, w1, idb, bx, by, bz, s11, g1, s12, g2, s10, g0, w1x, w1y, w1z);
-        CORNER_GRADIENT(w2, w2, idc, cx, cy, cz, s22, g2, s20, g0, s21, g1, w2x, w2y, w2z);
-        roundoff += (e0 * ida + e1 * idb + e2 * idc) * fabs(inv_det) +
-                    (fabs(w0 * ida) + fabs(w1 * idb) + fabs(w2 * idc)) * n.w * fabs(inv_det) * bc * fabs(inv_det);
-        const realv v0 = w0 * ida * inv_det, v1 = w1 * idb * inv_det, v2 = w2 * idc * inv_det;
-        total += v0 + v1 + v2;
-        total_x += w0x + w1x + w2x; total_y += w0y + w1y + w2y; total_z += w0z + w1z + w2z;
-        ACCUMULATE(ia, v0, w0x, w0y, w0z)
-        ACCUMULATE(ib, v1, w1x, w1y, w1z)
-        ACCUMULATE(ic, v2, w2x, w2y, w2z)
+        ADD_TRIANGLE_GRADIENT(vload4(t, normals))
     }
-    // weights and gradients of the normalised coordinates: (grad w^ - w grad T) / T
-    const realv inv_total = (REAL)1 / total;
+    END_GRADIENTS
+}
+
+#define EDGE_GRADIENT_VALUES 10  // theta, q, q - 1, G, L, dq, dG, grad a^2 (3)
+
+// CPUs: corners and edges (with their derivatives) computed once each into local memory.
+__kernel void mean_value_weights_gradients_shared(
+    __global const REAL *points, __global const REAL *vertices, __global const int *triangles,
+    __global const REAL *normals, __global const int *edges, __global const REAL *edge_vectors,
+    __global const int *triangle_edges, const int n_vertices, const int n_triangles, const int n_edges,
+    const int n_padded, __global REAL *weights, const int weight_stride, const int column_offset,
+    __global int *near_cage, __local realv *corner_data, __local realv *edge_data)
+{
+    BEGIN_POINTS
+    BEGIN_GRADIENTS
     for (int v = 0; v < n_vertices; ++v) {
-        __global REAL *r = w + v * stride;
-        const realv wv = vloadv(0, r) * inv_total;
-        vstorev(wv, 0, r);
-        vstorev((vloadv(0, r + plane) - wv * total_x) * inv_total, 0, r + plane);
-        vstorev((vloadv(0, r + 2 * plane) - wv * total_y) * inv_total, 0, r + 2 * plane);
-        vstorev((vloadv(0, r + 3 * plane) - wv * total_z) * inv_total, 0, r + 3 * plane);
+        __local realv *c = corner_data + CORNER_VALUES * v;
+        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
     }
-    FLAG_POINTS
+    for (int e = 0; e < n_edges; ++e) {
+        const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];
+        const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
+        __local realv *o = edge_data + EDGE_GRADIENT_VALUES * e;
+        EDGE_GRADIENT(j[0], j[1], j[2], j[4], j[3], k[0], k[1], k[2], k[4], k[3], vload4(e, edge_vectors),
+                      o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9]);
+    }
+    for (int t = 0; t < n_triangles; ++t) {
+        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
+        const __local realv *A = corner_data + CORNER_VALUES * ia;
+        const __local realv *B = corner_data + CORNER_VALUES * ib;
+        const __local realv *C = corner_data + CORNER_VALUES * ic;
+        const realv ax = A[0], ay = A[1], az = A[2], ida = A[3];
+        const realv bx = B[0], by = B[1], bz = B[2], idb = B[3];
+        const realv cx = C[0], cy = C[1], cz = C[2], idc = C[3];
+        // the edge opposite corner k, oriented from corner k+1 to k+2 in EDGE_GRADIENT: grad a^2
+        // and every other edge value are symmetric in the two corners
+        const __local realv *E0 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t];
+        const __local realv *E1 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 1];
+        const __local realv *E2 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 2];
+        const realv t0 = E0[0], q0 = E0[1], qm1_0 = E0[2], G0 = E0[3], L0 = E0[4], dq0 = E0[5], dG0 = E0[6];
+        const realv g0x = E0[7], g0y = E0[8], g0z = E0[9];
+        const realv t1 = E1[0], q1 = E1[1], qm1_1 = E1[2], G1 = E1[3], L1 = E1[4], dq1 = E1[5], dG1 = E1[6];
+        const realv g1x = E1[7], g1y = E1[8], g1z = E1[9];
+        const realv t2 = E2[0], q2 = E2[1], qm1_2 = E2[2], G2 = E2[3], L2 = E2[4], dq2 = E2[5], dG2 = E2[6];
+        const realv g2x = E2[7], g2y = E2[8], g2z = E2[9];
+        ADD_TRIANGLE_GRADIENT(vload4(t, normals))
+    }
+    END_GRADIENTS
 }

@@ -42,6 +42,10 @@ KERNEL_TOLERANCES = {
 }
 #: Query points x triangles evaluated per NumPy block.
 TWIN_BLOCK = 1 << 20
+#: The shared-corner kernels keep their corners and edges in local memory when those fit in
+#: about a CPU core's L2 cache; beyond, recomputing them per triangle is faster (measured: the
+#: gradient kernel with a 642-vertex cage, 1.4 MiB of local data, 1.3x slower shared).
+SHARED_BYTES = 1 << 20
 #: Where the twin takes one-sided derivatives of points on the cage (cage sizes inside).
 INSIDE_STEP = 1e-6
 #: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
@@ -359,7 +363,7 @@ class _OpenCLMeanValue:
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False):
         """``shared``: force the shared-corner kernel on (True) or off (False); default by device.
-        ``gradients``: the kernel that also writes the weights' gradients (never shared)."""
+        ``gradients``: the kernel that also writes the weights' gradients."""
         import pyopencl as cl
 
         self.engine = engine
@@ -399,19 +403,19 @@ class _OpenCLMeanValue:
         self.triangles_buffer = constant(triangles, np.int32)
         self.normals_buffer = constant(normals, self.real)
         vector_bytes = itemsize * self.lanes
-        self.local_bytes = (5 * vector_bytes * self.n_vertices, 5 * vector_bytes * self.n_edges)
+        edge_values = 10 if gradients else 5  # EDGE_GRADIENT_VALUES, EDGE_VALUES in mvc.cl
+        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
         device = engine.device
-        fits = sum(self.local_bytes) <= device.local_mem_size
+        fits = sum(self.local_bytes) <= min(device.local_mem_size, SHARED_BYTES)
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
-        self.shared = self.shared and not gradients
+        name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
         if self.shared:
-            self.kernel = cl.Kernel(self.program, "mean_value_weights_shared")
+            self.kernel = cl.Kernel(self.program, name + "_shared")
             self.edges_buffer = cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                           hostbuf=np.ascontiguousarray(edges, dtype=np.int32))
             self.edge_vectors_buffer = constant(v[edges[:, 0]] - v[edges[:, 1]], self.real)
             self.triangle_edges_buffer = constant(triangle_edges, np.int32)
         else:
-            name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
             self.kernel = cl.Kernel(self.program, name)
             self.triangle_edge_vectors_buffer = constant(triangle_edge_vectors, self.real)
         self.output = KernelOutput(engine)

@@ -137,15 +137,18 @@ def test_cli_distortion_attribute(tmp_path, cage):
     assert np.all(np.isfinite(out.attributes["jacobian_det"]))
 
 
-@pytest.mark.parametrize("host_memory", [True, False])
-def test_gradient_kernel_storage_paths(cage, host_memory):
-    """The gradient kernel writing into host memory (CPUs) or a device buffer read back (GPUs)."""
+@pytest.mark.parametrize("shared,host_memory", [(True, True), (False, True), (False, False)])
+def test_gradient_kernel_storage_paths(cage, shared, host_memory):
+    """The gradient kernels, shared-corner (CPUs) and plain (any device), writing into host memory
+    (CPUs) or into a device buffer read back (GPUs)."""
     from spacedeform.engine import resolve_device
     from spacedeform.mvc import _OpenCLMeanValue, weight_storage
 
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True)
+    kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True,
+                              shared=shared)
+    assert kernel.shared == shared
     kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 16, len(cage.vertices), "float64", gradients=True)
     kernel.evaluate(local_points, storage, 16)
