@@ -26,6 +26,12 @@ translations whatever the weights' rounding (float32: about 1e-7 cage sizes in p
 so a bound shape is reproduced bit-exactly until the cage moves. Both are recorded in the
 parameters, so binding files keep them.
 
+Kernel decompositions (``_OpenCLPositiveMeanValue(variant=...)``, chosen by device type):
+``"items"`` on CPUs (one work-item per point, explicit 16-pixel vectors, back faces culled,
+integration by runs and prefix sums, winding numbers from a vectorised kernel) and
+``"work-group"`` on GPUs (one work-group per point, local-memory cube map, atomics); see
+``kernels/pmvc.cl``.
+
 Only points inside the cage have coordinates; the ``outside=`` policies are those of
 :mod:`spacedeform.outside`. Points are expressed about the cage's centre and in units of its
 size before they reach the kernel (:func:`spacedeform.mvc.normalized_cage_frame`).
@@ -41,7 +47,7 @@ from .progress import progress_bar
 
 RESOLUTIONS = (8, 128)
 QUADRATURES = ("midpoint", "moment")
-#: Work-items per work-group on GPUs (one on CPUs, where the 8-wide vectors are the SIMD).
+#: Work-items per work-group of the work-group variant on GPUs (one when forced on a CPU).
 GPU_GROUP = 64
 #: Points of one NumPy twin block (rays x triangles per point are the cost).
 TWIN_POINTS = 1
