@@ -53,6 +53,11 @@ typedef CAT(REAL, 4) real4;
 
 #define PI_R ((REAL)3.14159265358979323846)
 
+// A triangle counts as coplanar with the point (and contributes nothing, as in the paper) when
+// n . u_a is within rounding of zero: otherwise rounding noise divided by a det of the size of
+// rounding gives contributions of any size to points in the plane of a face, outside it.
+#define COPLANAR(nu, norm) (fabs(nu) > (REAL)(16 * ROUNDING) * (norm))
+
 // One corner: unit direction u, 1/d and d.
 #define CORNER(V, ux, uy, uz, inv_d, d)                                \
     {                                                                  \
@@ -87,7 +92,9 @@ inline realv asin_ratio(realv z, realv m)
 
 // One edge between corners j and k with exact edge vector delta = v_j - v_k:
 //   u_j - u_k = (delta - u_k (d_j - d_k)) / d_j,  d_j - d_k = delta . (e_j + e_k) / (d_j + d_k),
-// then a^2 = |u_j - u_k|^2 / 4 and the quantities above.
+// then a = |u_j - u_k| / 2 = sin(theta/2), b = |u_j + u_k| / 2 = cos(theta/2) (not sqrt(1 - a^2),
+// which loses half the digits near theta = pi: points on or next to an edge), and the
+// quantities above.
 #define EDGE(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) \
     {                                                                  \
         const real4 dl = (delta);                                      \
@@ -98,7 +105,9 @@ inline realv asin_ratio(realv z, realv m)
                     chord_z = (dl.z - ukz * gap) * inv_dj;              \
         const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y + \
                                             chord_z * chord_z), (REAL)1); \
-        const realv a = sqrt(a2), b = sqrt((REAL)1 - a2);              \
+        const realv sum_x = ujx + ukx, sum_y = ujy + uky, sum_z = ujz + ukz; \
+        const realv a = sqrt(a2);                                      \
+        const realv b = fmin((REAL)0.5 * sqrt(sum_x * sum_x + sum_y * sum_y + sum_z * sum_z), (REAL)1); \
         const realv m = fmin(a, b), z = m * m;                         \
         const realv P = asin_ratio(z, m);                              \
         const realv asin_m = m + m * z * P;                            \
@@ -135,11 +144,11 @@ inline realv asin_ratio(realv z, realv m)
 #define ADD_TRIANGLE(normal)                                                           \
     {                                                                                  \
         const real4 n = (normal);                                                      \
-        const realv det = (n.x * ax + n.y * ay + n.z * az) * idb * idc;                \
+        const realv nu = n.x * ax + n.y * ay + n.z * az;                               \
+        const realv det = nu * idb * idc;                                              \
         const realv inv_bc = idb * idc;                                                \
         smallest_gap = fmin(smallest_gap, PI_R - (REAL)0.5 * (t0 + t1 + t2));          \
-        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det,                    \
-                                     fabs(det) > (REAL)1e-37);                         \
+        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, COPLANAR(nu, n.w));  \
         NUMERATOR(w0, e0, G0, L0, L1, L2, q1, qm1_1, q2, qm1_2)                         \
         NUMERATOR(w1, e1, G1, L1, L2, L0, q2, qm1_2, q0, qm1_0)                         \
         NUMERATOR(w2, e2, G2, L2, L0, L1, q0, qm1_0, q1, qm1_1)                         \
@@ -308,7 +317,9 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
                     chord_z = (dl.z - ukz * gap) * inv_dj;                                 \
         const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y +        \
                                             chord_z * chord_z), (REAL)1);                  \
-        const realv a = sqrt(a2), b = sqrt((REAL)1 - a2);                                 \
+        const realv sum_x = ujx + ukx, sum_y = ujy + uky, sum_z = ujz + ukz;              \
+        const realv a = sqrt(a2);                                                         \
+        const realv b = fmin((REAL)0.5 * sqrt(sum_x * sum_x + sum_y * sum_y + sum_z * sum_z), (REAL)1); \
         const realv m = fmin(a, b), z = m * m;                                            \
         const realv P = asin_ratio(z, m);                                                 \
         const realv asin_m = m + m * z * P;                                               \
@@ -383,7 +394,7 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         const realv nu = n.x * ax + n.y * ay + n.z * az;                                                             \
         const realv det = nu * idb * idc;                                                                            \
         smallest_gap = fmin(smallest_gap, PI_R - (REAL)0.5 * (t0 + t1 + t2));                                        \
-        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, fabs(det) > (REAL)1e-37);                        \
+        const realv inv_det = select((realv)(REAL)0, (REAL)1 / det, COPLANAR(nu, n.w));                             \
         const realv bc = idb * idc, nb = nu * idb * idb * idc, nc = nu * idb * idc * idc;                            \
         const realv ddet_x = (ax * nu - n.x) * ida * bc + nb * bx + nc * cx;                                         \
         const realv ddet_y = (ay * nu - n.y) * ida * bc + nb * by + nc * cy;                                         \

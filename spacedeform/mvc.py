@@ -96,12 +96,12 @@ def mean_value_weights_numpy(points, vertices, triangles, *, gradients=False):
     return (weights, derivatives) if gradients else weights
 
 
-def _edge_terms(half_chord2, derivatives=False):
+def _edge_terms(half_chord2, half_sum, derivatives=False):
     """theta, q = theta / sin(theta), q - 1, G = theta sin(theta) - l^2 and L = 1 - cos(theta) of
-    edges from a^2 = (l / 2)^2, the small ones without cancellation (as ``EDGE`` in mvc.cl); with
+    edges from a^2 = (l / 2)^2 = sin^2(theta/2) and cos(theta/2), the small ones without cancellation (as ``EDGE`` in mvc.cl); with
     ``derivatives``, also dq/da^2 and dG/da^2 (as ``EDGE_GRADIENT``)."""
     a2 = np.minimum(half_chord2, 1.0)
-    a, b = np.sqrt(a2), np.sqrt(1.0 - a2)
+    a, b = np.sqrt(a2), np.minimum(half_sum, 1.0)
     m = np.minimum(a, b)
     z = m * m
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -153,7 +153,8 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
         gap = _dot(delta[None], offsets[:, corners[j]] + offsets[:, corners[k]]) / (dj + dk)
         chord = (delta[None] - u[k] * gap[:, :, None]) / dj[:, :, None]
         a2 = 0.25 * np.sum(chord ** 2, axis=2)
-        terms = _edge_terms(a2, derivatives=gradients)
+        half_sum = 0.5 * np.linalg.norm(u[j] + u[k], axis=2)  # cos(theta/2), exact near theta = pi
+        terms = _edge_terms(a2, half_sum, derivatives=gradients)
         if not gradients:
             return terms
         spread = gap * inv_d[j] * inv_d[k]
@@ -167,7 +168,9 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
     normals = np.cross(vertices[corners[1]] - vertices[corners[0]], vertices[corners[2]] - vertices[corners[0]])
     nu = _dot(normals[None], u[0])
     det = nu * inv_d[1] * inv_d[2]
-    inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=np.abs(det) > 1e-300)
+    # coplanar with the point (to rounding): no contribution, as COPLANAR in mvc.cl
+    noncoplanar = np.abs(nu) > 16 * np.finfo(float).eps / 2 * np.linalg.norm(normals, axis=1)[None]
+    inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=noncoplanar)
     if gradients:
         dq, dG, grad_a2 = (tuple(e[i] for e in edges) for i in range(5, 8))
         grad_det = ((u[0] * nu[:, :, None] - normals[None]) * (inv_d[0] * inv_d[1] * inv_d[2])[:, :, None]

@@ -244,3 +244,19 @@ def test_many_chunks_equal_one(monkeypatch):
     monkeypatch.setattr(engine, "CHUNK_BYTES", 100 * (len(cage.vertices) + 4) * 4)
     chunked = mean_value_coordinates(points, cage, progress=False).weights
     np.testing.assert_array_equal(whole, chunked)
+
+
+@pytest.mark.parametrize("device,dtype,atol", [("numpy", "float64", 1e-9), (None, "float64", 1e-9),
+                                               (None, "float32", 1e-5)])
+def test_points_in_the_plane_of_a_face_outside_it(device, dtype, atol):
+    """Rounding must not turn a face coplanar with the point into a contribution of any size."""
+    cage = concave_cage()
+    rng = np.random.default_rng(20)
+    faces = rng.choice(len(cage.triangles), 30)
+    corners = cage.vertices[cage.triangles[faces]]
+    centroid = corners.mean(axis=1)
+    edge = corners[:, 1] - corners[:, 0]
+    points = centroid + rng.uniform(2.0, 6.0, size=(30, 1)) * edge  # in the face's plane, beyond it
+    coordinates = mean_value_coordinates(points, cage, dtype=dtype, device=device, progress=False)
+    np.testing.assert_allclose(coordinates.deform(cage.vertices), points, atol=atol * cage.scale)
+    np.testing.assert_allclose(coordinates.weights.sum(axis=1), 1.0, atol=atol)

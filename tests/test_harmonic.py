@@ -1,0 +1,380 @@
+"""Harmonic coordinates: invariants, the solve against direct and FEM solves, the grid's cell
+classification on awkward cages, outside policies, gradients, keep_grid and bindings."""
+import numpy as np
+import pytest
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
+
+import spacedeform as sd
+from conftest import shared_data
+from spacedeform.datasets import icosphere, uniform_ball
+from spacedeform.engine import resolve_device
+from spacedeform.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, UNKNOWN, Grid, classify_cells,
+                              interpolation_matrices, node_labels)
+from spacedeform.harmonic import MVC_NEGATIVE_LIMIT, _boundary_values
+from spacedeform.laplace import LaplaceSolver, laplace_system
+
+REAL_CAGES = {
+    "horse": "cages-mvc-horse/Horse_2_Cage.obj",
+    "bunny": "cages-tri-misc/bunny-cage-robust.obj",
+    "hand": "cages-tri-misc/hand_bones_bounding-proxy.obj",
+    "bar": "cages-gc-bar/bar_cage_3d.obj",
+}
+QUIET = dict(progress=False)
+
+
+def ico_cage(subdivisions=1, radius=1.3):
+    return sd.Cage(*icosphere(subdivisions, radius))
+
+
+def box_cage(lo, hi):
+    """An axis-aligned box (outward triangles)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])])
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    t = [tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))]
+    return sd.Cage.oriented(v, t)
+
+
+def u_cage(gap):
+    """A U: two arms 1 x 0.6 x 1 joined at the bottom, facing each other across ``gap``."""
+    xs = [0.0, 1.0, 1.0 + gap, 2.0 + gap]
+    ys = [0.0, 0.6]
+    zs = [0.0, 0.4, 1.4]
+    grid = {(i, j, k): n for n, (i, j, k) in enumerate(
+        (i, j, k) for k in range(3) for j in range(2) for i in range(4))}
+    v = np.array([[xs[i], ys[j], zs[k]] for (i, j, k) in grid])
+    solid = {(i, k) for i in range(3) for k in range(1)} | {(0, 1), (2, 1)}   # (x cell, z cell)
+    triangles = []
+
+    def face(corners):
+        a, b, c, d = (grid[x] for x in corners)
+        triangles.extend([(a, b, c), (a, c, d)])
+
+    for (i, k) in solid:
+        for j in range(1):
+            # faces of the block (i, j, k) that border empty space
+            if (i - 1, k) not in solid:
+                face([(i, 0, k), (i, 0, k + 1), (i, 1, k + 1), (i, 1, k)])
+            if (i + 1, k) not in solid:
+                face([(i + 1, 0, k), (i + 1, 1, k), (i + 1, 1, k + 1), (i + 1, 0, k + 1)])
+            if (i, k - 1) not in solid:
+                face([(i, 0, k), (i, 1, k), (i + 1, 1, k), (i + 1, 0, k)])
+            if (i, k + 1) not in solid:
+                face([(i, 0, k + 1), (i + 1, 0, k + 1), (i + 1, 1, k + 1), (i, 1, k + 1)])
+            face([(i, 0, k), (i + 1, 0, k), (i + 1, 0, k + 1), (i, 0, k + 1)])
+            face([(i, 1, k), (i, 1, k + 1), (i + 1, 1, k + 1), (i + 1, 1, k)])
+    used = np.unique(triangles)
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    return sd.Cage.oriented(v[used], remap[np.array(triangles)])
+
+
+def inside_points(cage, n, rng, shrink=1.0):
+    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    candidates = centre + shrink * (rng.uniform(lo, hi, size=(30 * n, 3)) - centre)
+    from spacedeform.outside import inside_cage
+    return candidates[inside_cage(candidates, cage)][:n]
+
+
+def random_affine(rng):
+    return rng.normal(size=(3, 3)) + 2 * np.eye(3), rng.normal(size=3)
+
+
+def load_real(name):
+    return sd.Cage.load(shared_data(REAL_CAGES[name]))
+
+
+def check_affine(coordinates, points, cage, rng, tol=1e-5):
+    A, t = random_affine(rng)
+    posed = cage.vertices @ A.T + t
+    moved = coordinates.deform(posed)
+    size = np.linalg.norm(posed.max(axis=0) - posed.min(axis=0))
+    error = np.abs(moved - (points @ A.T + t)).max() / size
+    assert error < tol, error
+    return error
+
+
+# --- invariants --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("resolution", [32, 64])
+def test_icosphere_invariants_and_affine_reproduction(resolution):
+    rng = np.random.default_rng(0)
+    cage = ico_cage(1)
+    points = uniform_ball(1500, 1.05, seed=2)
+    raw = sd.harmonic_coordinates(points, cage, resolution=resolution, threshold=0, keep_grid=True, **QUIET)
+    W = raw.weights
+    assert sparse.issparse(W) and W.shape == (len(points), cage.n_vertices)
+    assert np.abs(np.asarray(W.sum(axis=1)).ravel() - 1).max() < 1e-5
+    assert W.min() > -1e-6
+    check_affine(raw, points, cage, rng)           # raw interpolated values: the solve itself
+    # at the grid: nodes inside the cage (solved ones), partition of unity, signs, linear precision
+    grid = raw.grid
+    unknown = np.flatnonzero(grid.node_labels.ravel() == UNKNOWN)
+    G = grid.values[unknown].toarray()
+    assert np.abs(G.sum(axis=1) - 1).max() < 1e-5
+    assert G.min() > -1e-5
+    positions = grid.grid.node_positions(unknown)
+    assert np.abs(G @ cage.vertices - positions).max() < 1e-5 * cage.scale
+    # thresholded weights: sparse, non-negative, exact partition of unity and point reproduction
+    coords = sd.harmonic_coordinates(points, cage, resolution=resolution, **QUIET)
+    assert coords.weights.data.min() >= 1e-5
+    assert np.abs(np.asarray(coords.weights.sum(axis=1)).ravel() - 1).max() < 1e-6
+    check_affine(coords, points, cage, rng, tol=1e-6)
+    p = coords.parameters
+    assert p["resolution"] == resolution and p["iterations"] > 0 and p["residual"] <= 1e-5
+    assert np.all(coords.inside)
+
+
+@pytest.mark.parametrize("name", sorted(REAL_CAGES))
+def test_real_cages_affine_reproduction(name):
+    rng = np.random.default_rng(1)
+    cage = load_real(name)
+    points = inside_points(cage, 400, rng)
+    raw = sd.harmonic_coordinates(points, cage, resolution=32, threshold=0, **QUIET)
+    assert np.abs(np.asarray(raw.weights.sum(axis=1)).ravel() - 1).max() < 1e-5
+    # MVC boundary values of concave cages dip below zero near the surface, down to the limit
+    # below which the boundary node gets hat functions instead (losing linear precision there)
+    assert raw.weights.min() > -2 * MVC_NEGATIVE_LIMIT
+    check_affine(raw, points, cage, rng)
+    coords = sd.harmonic_coordinates(points, cage, resolution=32, **QUIET)
+    assert np.abs(coords.weights.data).min() > 0
+    check_affine(coords, points, cage, rng, tol=1e-6)
+
+
+def test_real_cage_64():
+    rng = np.random.default_rng(2)
+    cage = load_real("bar")
+    points = inside_points(cage, 500, rng)
+    check_affine(sd.harmonic_coordinates(points, cage, resolution=64, threshold=0, **QUIET), points, cage, rng)
+
+
+def test_symmetric_cage_gives_symmetric_weights():
+    cage = ico_cage(1)
+    mirrored = cage.vertices * [-1, 1, 1]
+    order = np.array([np.argmin(np.linalg.norm(cage.vertices - m, axis=1)) for m in mirrored])
+    assert np.allclose(cage.vertices[order], mirrored)
+    points = uniform_ball(300, 1.0, seed=5)
+    both = np.vstack([points, points * [-1, 1, 1]])
+    W = sd.harmonic_coordinates(both, cage, resolution=24, threshold=0, **QUIET).weights.toarray()
+    # w_{sigma(i)}(sigma(x)) = w_i(x)
+    np.testing.assert_allclose(W[300:][:, order], W[:300], atol=2e-6)
+
+
+# --- the solve -----------------------------------------------------------------------------------
+
+def _small_system(resolution=12, subdivisions=1):
+    cage = ico_cage(subdivisions)
+    grid = Grid.around(cage, resolution)
+    nodes = node_labels(classify_cells(grid, cage))
+    fixed = np.flatnonzero(nodes.ravel() == FIXED)
+    values = np.zeros((grid.n_nodes, cage.n_vertices))
+    values[fixed] = _boundary_values(grid, fixed, cage, "numpy")[0]
+    return cage, grid, nodes, values
+
+
+@pytest.mark.parametrize("device, dtype, tol", [(None, "float32", 1e-5), (None, "float64", 1e-9),
+                                                ("numpy", "float64", 1e-9)])
+def test_solve_matches_direct_sparse_solve(device, dtype, tol):
+    cage, grid, nodes, values = _small_system()
+    unknown = nodes == UNKNOWN
+    A, B, index = laplace_system(unknown, values.reshape(nodes.shape + (-1,)))
+    direct = spsolve(A.tocsc(), B)
+    engine = resolve_device(device)
+    if engine != "numpy" and dtype == "float64" and not engine.has_float64:
+        pytest.skip("device without float64")
+    solver = LaplaceSolver(unknown, engine, dtype, tolerance=1e-7 if dtype == "float32" else 1e-11)
+    lanes = solver.lanes
+    batch = np.zeros((grid.n_nodes, lanes))
+    batch[:, :lanes] = values[:, :lanes]
+    solved, iterations, residual = solver.solve(batch)
+    assert iterations < 40 and residual.max() < (1e-5 if dtype == "float32" else 1e-10)
+    np.testing.assert_allclose(solved[index], direct[:, :lanes], atol=tol)
+    fixed = nodes.ravel() == FIXED
+    np.testing.assert_array_equal(solved[fixed], batch[fixed].astype(solved.dtype))
+
+
+def test_numpy_twin_matches_opencl():
+    cage = ico_cage(1)
+    points = uniform_ball(200, 1.0, seed=3)
+    a = sd.harmonic_coordinates(points, cage, resolution=16, threshold=0, device="numpy", **QUIET)
+    b = sd.harmonic_coordinates(points, cage, resolution=16, threshold=0, dtype="float32", **QUIET)
+    np.testing.assert_allclose(a.weights.toarray(), b.weights.toarray(), atol=1e-5)
+
+
+def test_agrees_with_finite_elements_on_a_tetrahedral_mesh():
+    """Linear FEM (libigl's harmonic) on a Delaunay tetrahedralisation of the (convex) cage's
+    interior: its boundary faces are the cage's triangles, so both solve the same problem."""
+    igl = pytest.importorskip("igl")
+    from scipy.spatial import Delaunay
+
+    cage = ico_cage(1)
+    interior = uniform_ball(2500, 1.3 * 0.93, seed=7)
+    vertices = np.vstack([cage.vertices, interior])
+    tets = Delaunay(vertices).simplices.astype(np.int64)
+    boundary = np.arange(cage.n_vertices, dtype=np.int64)
+    fem = igl.harmonic(vertices, tets, boundary, np.eye(cage.n_vertices), 1)
+    queries = interior[np.linalg.norm(interior, axis=1) < 1.0][:300]
+    rows = cage.n_vertices + np.flatnonzero(np.linalg.norm(interior, axis=1) < 1.0)[:300]
+    grid = sd.harmonic_coordinates(queries, cage, resolution=32, threshold=0, **QUIET).weights.toarray()
+    difference = np.abs(grid - fem[rows])
+    # both discretisation errors are O(h^2) here (grid h = 0.08, tet edges about 0.15)
+    assert difference.max() < 0.06, difference.max()
+    assert difference.mean() < 2e-3, difference.mean()
+
+
+# --- cell classification ---------------------------------------------------------------------
+
+def test_face_on_grid_plane():
+    cage = box_cage([0, 0, 0], [2.0, 1.0, 1.0])
+    grid = Grid.around(cage, 16)
+    q = grid.index_coordinates(cage.vertices)
+    assert np.allclose(q, np.round(q))                       # every face lies on a grid plane
+    cells = classify_cells(grid, cage)
+    nodes = node_labels(cells)
+    lo, hi = np.round(q.min(axis=0)).astype(int), np.round(q.max(axis=0)).astype(int)
+    # the interior is exactly the cells strictly inside, minus the layer touching the faces
+    expected = np.zeros(cells.shape, dtype=bool)
+    expected[lo[2] + 1:hi[2] - 1, lo[1] + 1:hi[1] - 1, lo[0] + 1:hi[0] - 1] = True
+    np.testing.assert_array_equal(cells == INTERIOR, expected)
+    # nodes on the faces are fixed, cells on both sides of each face are boundary
+    assert np.all(nodes[lo[2], lo[1]:hi[1] + 1, lo[0]:hi[0] + 1] == FIXED)
+    assert cells[lo[2] - 1, lo[1] + 2, lo[0] + 2] == BOUNDARY and cells[lo[2], lo[1] + 2, lo[0] + 2] == BOUNDARY
+    points = np.array([[1.0, 0.5, 0.5], [0.0, 0.5, 0.5], [1.0, 0.5, 1.0], [1.0, 0.5, 1.0 + 1e-3]])
+    coords = sd.harmonic_coordinates(points, cage, resolution=16, outside="fixed", **QUIET)
+    np.testing.assert_array_equal(coords.inside, [True, True, True, False])
+    rng = np.random.default_rng(3)
+    inner = inside_points(cage, 300, rng)
+    check_affine(sd.harmonic_coordinates(inner, cage, resolution=16, **QUIET), inner, cage, rng)
+
+
+def test_thin_part_does_not_leak():
+    # a slab a third of a cell thick, off the grid planes
+    cage = box_cage([0, 0, 0.37], [2.0, 2.0, 0.37 + 2.0 / 16 / 3])
+    grid = Grid.around(cage, 16)
+    cells = classify_cells(grid, cage)
+    assert not np.any(cells == INTERIOR)
+    # every grid-border cell is exterior, and the exterior surrounds the slab on both sides
+    assert np.all(cells[0] == EXTERIOR) and np.all(cells[-1] == EXTERIOR)
+    points = np.array([[1.0, 1.0, 0.37 + 1.0 / 48], [0.5, 1.5, 0.375]])
+    coords = sd.harmonic_coordinates(points, cage, resolution=16, **QUIET)
+    assert np.all(coords.inside)
+    assert np.all(np.isfinite(coords.weights.data))
+    np.testing.assert_allclose(coords.deform(cage.vertices * 2), points * 2, atol=1e-6)
+
+
+def test_narrow_gap_does_not_leak():
+    h = 2.0 / 32
+    cage = u_cage(gap=0.3 * h)
+    grid = Grid.around(cage, 32)
+    cells = classify_cells(grid, cage)
+    nodes = node_labels(cells)
+    # no interior cell or unknown node in the gap between the arms (x in [1, 1 + gap], z > 0.4)
+    k0 = grid.index_coordinates([[1.0, 0.3, 0.5]])[0]
+    k1 = grid.index_coordinates([[1.0 + 0.3 * h, 0.3, 1.4]])[0]
+    i0, i1 = int(np.floor(k0[0])), int(np.floor(k1[0]))
+    z0, z1 = int(np.floor(k0[2])) + 1, int(np.floor(k1[2]))
+    assert not np.any(cells[z0:z1, :, i0:i1 + 1] == INTERIOR)
+    assert not np.any(nodes[z0:z1, :, i0:i1 + 1] == UNKNOWN)
+    # both arms still have interior cells (two arms, one interior component through the base)
+    from scipy import ndimage
+    assert ndimage.label(cells == INTERIOR)[1] == 1
+    gap_point = np.array([[1.0 + 0.15 * h, 0.3, 1.0]])
+    coords = sd.harmonic_coordinates(gap_point, cage, resolution=32, outside="fixed", **QUIET)
+    assert not coords.inside[0]
+    # arm points: coordinates reproduce affine motions
+    rng = np.random.default_rng(4)
+    inner = inside_points(cage, 300, rng)
+    check_affine(sd.harmonic_coordinates(inner, cage, resolution=32, **QUIET), inner, cage, rng)
+
+
+# --- outside policies -------------------------------------------------------------------------
+
+def test_outside_policies():
+    cage = ico_cage(1)
+    points = np.vstack([uniform_ball(50, 1.0, seed=1), [[2.0, 0, 0], [0, 1.4, 0.1], [0, 0, 5.0]]])
+    with pytest.raises(ValueError, match=r"3 of 53 points lie outside.*\[50, 51, 52\]"):
+        sd.harmonic_coordinates(points, cage, resolution=16, **QUIET)
+    rng = np.random.default_rng(5)
+    A, t = random_affine(rng)
+    posed = cage.vertices @ A.T + t
+    fixed = sd.harmonic_coordinates(points, cage, resolution=16, outside="fixed", gradients=True, **QUIET)
+    np.testing.assert_array_equal(fixed.inside, [True] * 50 + [False] * 3)
+    moved = fixed.deform(posed)
+    np.testing.assert_allclose(moved[50:], points[50:])
+    np.testing.assert_allclose(moved[:50], points[:50] @ A.T + t, atol=1e-5)
+    assert fixed.weights[50:].nnz == 0
+    np.testing.assert_allclose(fixed.jacobians(posed)[50:], np.broadcast_to(np.eye(3), (3, 3, 3)))
+    mvc = sd.harmonic_coordinates(points, cage, resolution=16, outside="mvc", gradients=True, **QUIET)
+    reference = sd.mean_value_coordinates(points[50:], cage, **QUIET).weights
+    np.testing.assert_allclose(mvc.weights[50:].toarray(), reference, atol=1e-6)
+    np.testing.assert_allclose(mvc.deform(posed), points @ A.T + t, atol=1e-5)
+    np.testing.assert_allclose(mvc.jacobians(posed), np.broadcast_to(A, (53, 3, 3)), atol=1e-3)
+    with pytest.raises(ValueError, match="outside must be one of"):
+        sd.harmonic_coordinates(points, cage, outside="clamp", **QUIET)
+
+
+# --- gradients, kept grid, bindings ---------------------------------------------------------
+
+def test_gradients_match_finite_differences_of_the_field():
+    cage = ico_cage(1)
+    points = uniform_ball(100, 1.0, seed=6)
+    coords = sd.harmonic_coordinates(points, cage, resolution=16, threshold=0, gradients=True,
+                                     keep_grid=True, **QUIET)
+    grid = coords.grid
+    step = 1e-4
+    for axis in range(3):
+        offset = np.zeros(3)
+        offset[axis] = step
+        plus = grid.coordinates(points + offset, threshold=0).weights.toarray()
+        minus = grid.coordinates(points - offset, threshold=0).weights.toarray()
+        np.testing.assert_allclose(coords.gradients[axis].toarray(), (plus - minus) / (2 * step), atol=1e-3)
+    # Jacobians of an affine pose are its matrix, with thresholded weights and corrected gradients
+    A, t = random_affine(np.random.default_rng(7))
+    thresholded = sd.harmonic_coordinates(points, cage, resolution=16, gradients=True, **QUIET)
+    np.testing.assert_allclose(thresholded.jacobians(cage.vertices @ A.T + t),
+                               np.broadcast_to(A, (100, 3, 3)), atol=1e-5)
+
+
+def test_kept_grid_lookup_equals_bind():
+    cage = ico_cage(1)
+    points = uniform_ball(200, 1.0, seed=8)
+    coords = sd.harmonic_coordinates(points, cage, resolution=16, keep_grid=True, gradients=True, **QUIET)
+    again = coords.grid.coordinates(points, gradients=True)
+    assert np.all(again.inside)
+    np.testing.assert_allclose(again.weights.toarray(), coords.weights.toarray(), atol=5e-5)
+    far = coords.grid.coordinates(np.array([[0, 0, 9.0]]))
+    assert not far.inside[0] and far.weights.nnz == 0
+
+
+def test_bind_save_load(tmp_path):
+    cage = ico_cage(1)
+    points = uniform_ball(300, 1.0, seed=9)
+    binding = sd.bind(points, cage, method="harmonic", resolution=16, progress=False)
+    path = tmp_path / "h.binding.npz"
+    binding.save(path)
+    loaded = sd.Binding.load(path, geometry=points)
+    assert loaded.method == "harmonic" and sparse.issparse(loaded.coordinates.weights)
+    assert loaded.coordinates.parameters["resolution"] == 16
+    posed = cage.vertices * 1.5
+    np.testing.assert_allclose(loaded.apply(posed), binding.apply(posed))
+    np.testing.assert_allclose(binding.apply(posed), points * 1.5, atol=1e-5)
+
+
+def test_bad_arguments():
+    cage = ico_cage(1)
+    with pytest.raises(ValueError, match="resolution"):
+        sd.harmonic_coordinates(np.zeros((1, 3)), cage, resolution=2, **QUIET)
+    with pytest.raises(ValueError, match="tolerance"):
+        sd.harmonic_coordinates(np.zeros((1, 3)), cage, tolerance=0, **QUIET)
+
+
+def test_interpolation_partition():
+    cage = ico_cage(1)
+    grid = Grid.around(cage, 8)
+    points = uniform_ball(50, 1.0, seed=1)
+    T, dT = interpolation_matrices(grid, points, gradients=True)
+    np.testing.assert_allclose(np.asarray(T.sum(axis=1)).ravel(), 1)
+    for d in dT:
+        np.testing.assert_allclose(np.asarray(d.sum(axis=1)).ravel(), 0, atol=1e-12)
