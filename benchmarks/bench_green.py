@@ -1,0 +1,81 @@
+"""Green coordinates bind beside MVC, with and without gradients, on the MVC benchmark's cases.
+
+100,000 points in the unit ball, icosphere cages of radius 1.3 with 42, 162 and 642 vertices,
+float32 on the default OpenCL device. All binds of one cage are timed in turn (best of the
+repeats), so that they share the machine's conditions. Targets (issue 3): Green float32 at least
+0.8x MVC's triangle-point throughput; with gradients, at most 3x the cost of the bind without.
+
+    python benchmarks/bench_green.py [--quick] [--json PATH]
+"""
+import argparse
+import datetime
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_mvc import best_times_interleaved, machine_info, versions, write_json  # noqa: E402
+
+import spacedeform as sd  # noqa: E402
+from spacedeform.datasets import icosphere, uniform_ball  # noqa: E402
+from spacedeform.engine import resolve_device  # noqa: E402
+
+SUBDIVISIONS = (1, 2, 3)
+TARGETS = {"green_over_mvc": 0.8, "green_gradients_over_green": 3.0}
+
+
+def bench_cage(subdivisions, points, repeats):
+    cage = sd.Cage(*icosphere(subdivisions, 1.3))
+    binds = {
+        "mvc": lambda: sd.mean_value_coordinates(points, cage, progress=False),
+        "mvc_gradients": lambda: sd.mean_value_coordinates(points, cage, gradients=True, progress=False),
+        "green": lambda: sd.green_coordinates(points, cage, progress=False),
+        "green_gradients": lambda: sd.green_coordinates(points, cage, gradients=True, progress=False),
+    }
+    for function in (sd.mean_value_coordinates, sd.green_coordinates):  # build the programs first
+        for gradients in (False, True):
+            function(points[:64], cage, gradients=gradients, progress=False)
+    seconds = dict(zip(binds, best_times_interleaved(list(binds.values()), repeats)))
+    evaluations = len(points) * len(cage.triangles)
+    row = {"cage_vertices": len(cage.vertices), "cage_triangles": len(cage.triangles), "points": len(points),
+           "seconds": seconds, "triangle_points_per_s": {k: evaluations / v for k, v in seconds.items()}}
+    row["green_over_mvc"] = seconds["mvc"] / seconds["green"]
+    row["green_gradients_over_green"] = seconds["green_gradients"] / seconds["green"]
+    row["mvc_gradients_over_mvc"] = seconds["mvc_gradients"] / seconds["mvc"]
+    return row
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="10,000 points, 2 repeats")
+    parser.add_argument("--json", default=None, help="output (default benchmarks/results/bench_green-<date>.json)")
+    arguments = parser.parse_args()
+    n, repeats = (10_000, 2) if arguments.quick else (100_000, 3)
+    engine = resolve_device(None)
+    points = uniform_ball(n, 1.0, seed=0)
+    started = datetime.datetime.now().astimezone()
+    result = {"benchmark": "bench_green", "command": " ".join(["python"] + sys.argv),
+              "started": started.isoformat(timespec="seconds"), "machine": machine_info(),
+              "device": engine.name, "versions": versions(engine, False), "points": n, "repeats": repeats,
+              "rows": [bench_cage(k, points, repeats) for k in SUBDIVISIONS]}
+    result["targets"] = {
+        name: {"target": target, "worst": (min if name == "green_over_mvc" else max)(r[name] for r in result["rows"])}
+        for name, target in TARGETS.items()}
+    for name, entry in result["targets"].items():
+        entry["met"] = entry["worst"] >= entry["target"] if name == "green_over_mvc" else entry["worst"] <= entry["target"]
+    print(f"{'V':>5} {'MVC tri.pt/s':>13} {'Green':>10} {'Green/MVC':>10} {'Green grad/Green':>17} "
+          f"{'MVC grad/MVC':>13}")
+    for r in result["rows"]:
+        rate = r["triangle_points_per_s"]
+        print(f"{r['cage_vertices']:>5} {rate['mvc']:>13.3g} {rate['green']:>10.3g} {r['green_over_mvc']:>10.2f} "
+              f"{r['green_gradients_over_green']:>17.2f} {r['mvc_gradients_over_mvc']:>13.2f}")
+    for name, entry in result["targets"].items():
+        print(f"target {name}: worst {entry['worst']:.2f} against {entry['target']} -> "
+              f"{'met' if entry['met'] else 'NOT met'}")
+    path = arguments.json or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                          f"bench_green-{started.date().isoformat()}.json")
+    write_json(result, path)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
