@@ -1,6 +1,7 @@
 """Benchmark: deform ``smoke.vdb`` (1.05 M active voxels) through a 162-vertex cage, by inverse mapping.
 
-For MVC (and Green coordinates when ``"green"`` is in METHODS): total time and per stage (active
+For MVC, MVC with ``preserve_mass`` (``mvc+mass``: exact J at every voxel) and Green coordinates
+(when ``"green"`` is in METHODS), best of ``--repeats``: total time and per stage (active
 region, inverse map, sampling, level-set rebuild where it applies, write) and peak memory (VmHWM
 restarted before each run). Reference, in the same run: one MVC bind (float32) of as many points
 as the grid has active voxels, and of as many as the deformation evaluated. Target: the whole
@@ -63,10 +64,31 @@ def bind_seconds(points, cage, repeats=2):
     return best
 
 
+def gradient_chunks_seconds(points, cage, repeats=2):
+    """MVC with gradients of the points, chunk by chunk (mean_value_weight_chunks, as the volume
+    deformation uses them: weights and gradients applied to a posed cage, never all held)."""
+    from spacedeform.mvc import mean_value_weight_chunks
+
+    offsets = (cage.vertices - cage.centre).astype(np.float32)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for chunk in mean_value_weight_chunks(points, cage, progress=False, gradients=True):
+            chunk.weights @ offsets
+            for gradient in chunk.gradients:
+                gradient @ offsets
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default=None)
-    parser.add_argument("--methods", default=",".join(m for m in ("mvc", "green") if m in METHODS))
+    default = [m for m in ("mvc", "mvc+mass", "green") if m.split("+")[0] in METHODS]
+    parser.add_argument("--methods", default=",".join(default),
+                        help="methods; '+mass' runs with preserve_mass (exact J at every voxel)")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per method, interleaved with the "
+                        "reference bind; best of each")
     args = parser.parse_args()
     engine = resolve_device(None)
     volume = sd.read(smoke_path())
@@ -81,25 +103,32 @@ def main():
     sd.mean_value_coordinates(rng.uniform(lo, hi, (64, 3)), cage, progress=False)  # build the program
     sd.mean_value_coordinates(rng.uniform(lo, hi, (64, 3)), cage, progress=False, gradients=True)
     reference = bind_seconds(rng.uniform(lo, hi, (active, 3)), cage)
+    gradient_bind = gradient_chunks_seconds(rng.uniform(lo, hi, (active, 3)), cage)
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "machine": machine_info(), "device": engine.device.name.strip(),
               "versions": versions(engine, False), "input": {"file": SMOKE, "active_voxels": active,
                                                              "leaf_count": grid.leafCount()},
               "cage": {"vertices": len(vertices), "triangles": len(triangles)},
-              "reference_bind_seconds": reference, "runs": []}
+              "reference_bind_seconds": reference, "gradient_chunks_seconds": gradient_bind, "runs": []}
     import pyopenvdb
     result["versions"]["openvdb"] = ".".join(map(str, pyopenvdb.LIBRARY_VERSION))
     with tempfile.TemporaryDirectory() as folder:
         for method in args.methods.split(","):
-            reset_peak_rss()
-            start = time.perf_counter()
-            out = sd.deform(volume, cage, posed, method=method, progress=False)
-            deform_seconds = time.perf_counter() - start
-            t0 = time.perf_counter()
-            sd.write(os.path.join(folder, f"smoke_{method}.vdb"), out)
-            write_seconds = time.perf_counter() - t0
-            peak = peak_rss_bytes()
-            report = out.report[0]
+            name, _, flag = method.partition("+")
+            best = None
+            for _ in range(args.repeats):
+                reference = min(reference, bind_seconds(rng.uniform(lo, hi, (active, 3)), cage, repeats=1))
+                reset_peak_rss()
+                start = time.perf_counter()
+                out = sd.deform(volume, cage, posed, method=name, progress=False, preserve_mass=flag == "mass")
+                deform_seconds = time.perf_counter() - start
+                t0 = time.perf_counter()
+                sd.write(os.path.join(folder, f"smoke_{name}.vdb"), out)
+                write_seconds = time.perf_counter() - t0
+                peak = peak_rss_bytes()
+                if best is None or deform_seconds + write_seconds < best[0] + best[1]:
+                    best = (deform_seconds, write_seconds, peak, out.report[0])
+            deform_seconds, write_seconds, peak, report = best
             stages = dict(report.timings, write=write_seconds)
             total = deform_seconds + write_seconds
             same_count = bind_seconds(rng.uniform(lo, hi, (report.evaluated, 3)), cage, repeats=1)
@@ -110,11 +139,16 @@ def main():
                    "ratio_to_bind_of_evaluated_count": total / same_count}
             result["runs"].append(run)
             print(str(report), file=sys.stderr)
+    result["reference_bind_seconds"] = reference
+    for run in result["runs"]:
+        run["ratio_to_bind_of_active_count"] = run["total_seconds"] / reference
     path = args.json or os.path.join(HERE, "results", f"bench_volume-{datetime.date.today()}.json")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as handle:
         json.dump(result, handle, indent=2, default=str)
-    print(f"reference: MVC bind of {active:,} points (float32, 162-vertex cage): {reference:.2f} s\n")
+    print(f"reference: MVC bind of {active:,} points (float32, 162-vertex cage): {reference:.2f} s (best of "
+          f"{2 + args.repeats * len(result['runs'])}); with gradients, chunked: {gradient_bind:.2f} s "
+          f"({gradient_bind / reference:.1f}x)\n")
     print("| method | active region | inverse map | sampling | level-set rebuild | write | total | "
           "÷ bind (active count) | evaluated voxels | ÷ bind (evaluated count) | converged | peak RSS |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -10,18 +10,26 @@ The input grid is then sampled at ``x``. Per grid, the stages are:
    children: work per leaf, never per voxel). The corners and centres of those leaves are mapped
    forward by ``f``; each leaf's image box, widened by a margin (1 voxel for the trilinear
    support, plus twice the deviation of the mapped centre from the mean of the mapped corners,
-   a measure of the map's curvature over the leaf), marks the output leaves to evaluate.
+   a measure of the map's curvature over the leaf), marks the output leaves to look at. The
+   input's content (values other than the background) is read once by dense 32³ pieces
+   (:class:`Content`): the 4³ blocks with content, and a sparse mask of the voxels within
+   ``SUPPORT_MARGIN`` (2) voxels of content.
 2. **Inverse map.** On a lattice of every 4th voxel of those output leaves, ``x`` is found by
    Newton's method with the exact Jacobians (the gradients of the rest-cage coordinates at
    ``x``), from the first guess "coordinates of ``y`` w.r.t. the posed cage, applied to the rest
-   cage". Lattice cells whose rest-space image touches no input leaf are dropped (their voxels
-   keep the background). At the voxels of the remaining cells, ``x`` and the inverse Jacobian
-   are interpolated trilinearly from the cell's nodes, then refined by Newton steps with that
-   inverse Jacobian (exact at the nodes) and, for voxels still above the tolerance after a few,
-   with the exact Jacobian at the voxel. A voxel is converged when its residual ``|f(x) - y|``,
-   measured in output voxels, is below ``tolerance`` (default 0.01 voxel). Voxels that do not
-   converge within ``max_iterations``, and voxels whose ``x`` lies outside the rest cage, get
-   the background and are counted in the report.
+   cage". Lattice cells whose rest-space image (the box of their nodes' ``x`` widened by one
+   voxel) touches no 4³ input block with content are dropped; in the others, ``x`` is
+   interpolated trilinearly from the cell's nodes and voxels whose interpolated ``x`` is not
+   near content (the mask) are dropped too (all keep the background). The remaining voxels are
+   refined by Newton steps: with exact Jacobians from the first step where ``J`` is used later
+   (``preserve_mass`` fog, vec3s grids: so det J and J v are exact at each voxel's converged
+   ``x``), else with the interpolated inverse Jacobian (exact after ``CHORD_STEPS``). MVC is
+   evaluated through :func:`~spacedeform.mvc.mean_value_weight_chunks` (one kernel set-up,
+   weights and gradients used chunk by chunk). A voxel is converged when its residual
+   ``|f(x) - y|``, measured in output voxels, is below ``tolerance`` (default 0.01 voxel). Voxels
+   that do not converge within ``max_iterations``, and voxels whose ``x`` lies outside the rest
+   cage (:func:`inside_rest_cage`, tested only where the value differs from the background),
+   get the background and are counted in the report.
 3. **Sampling**: trilinear in the input's index space (OpenVDB's ``BoxSampler``: voxel centres at
    integer index coordinates, values of active and inactive voxels and tiles alike), from dense
    blocks of 32³ (+1) voxels copied out of the tree only where samples fall.
@@ -46,6 +54,8 @@ __all__ = ["Volume", "GridReport", "deform_volume", "VolumeError", "OutsideCageW
 #: Output leaf size (voxels per axis) and lattice spacing of the inverse map.
 LEAF = 8
 LATTICE = 4
+#: Block size (voxels per axis) of the content and inside/outside tests, in input index space.
+CELL = 4
 #: Dense blocks copied out of the input tree for sampling, and written into the output tree.
 BLOCK = 32
 #: Points per call of the coordinate function (bounds the weight matrices held at once).
@@ -133,6 +143,9 @@ class GridReport:
         self.input_leaves = 0
         self.active_outside_cage = 0
         self.output_leaves = 0
+        self.content_blocks = 0
+        self.inside_tested = 0
+        self.exact_jacobians = 0
         self.lattice_nodes = 0
         self.evaluated = 0
         self.converged = 0
@@ -196,6 +209,10 @@ class CageMap:
             self.options["outside"] = "mvc"
         self.options.pop("gradients", None)
         self.evaluations = 0
+        from .mvc import mean_value_coordinates
+
+        self._chunked = self.function is mean_value_coordinates and not self.options
+        self._offsets = np.asarray(posed, dtype=np.float64) - cage.centre
 
     def _coordinates(self, points, gradients):
         extra = {"gradients": True} if gradients else {}
@@ -212,6 +229,9 @@ class CageMap:
         if n == 0:
             return (moved, result) if jacobians else moved
         exact = jacobians and self.has_gradients
+        if self._chunked:
+            self._mvc_chunks(points, moved, result if exact else None)
+            return (moved, result) if jacobians else moved
         step = GRADIENT_CHUNK if exact else CHUNK
         for start in range(0, n, step):
             rows = slice(start, min(start + step, n))
@@ -222,6 +242,21 @@ class CageMap:
         if jacobians and not exact:
             result[:] = self._finite_difference_jacobians(points)
         return (moved, result) if jacobians else moved
+
+    def _mvc_chunks(self, points, moved, jacobians):
+        """MVC through :func:`~spacedeform.mvc.mean_value_weight_chunks`: one kernel set-up for all
+        the points, weights (and gradients) used chunk by chunk and never held all at once."""
+        from .mvc import mean_value_weight_chunks
+
+        for chunk in mean_value_weight_chunks(points, self.cage, dtype=self.dtype, device=self.device,
+                                              progress=False, gradients=jacobians is not None):
+            offsets = self._offsets.astype(chunk.weights.dtype)
+            rows = slice(chunk.start, chunk.stop)
+            moved[rows] = chunk.weights @ offsets
+            moved[rows] += self.cage.centre
+            if jacobians is not None:
+                for axis, gradient in enumerate(chunk.gradients):
+                    jacobians[rows, :, axis] = gradient @ offsets
 
     def _finite_difference_jacobians(self, points):
         """Central differences, for methods without gradients (1e-4 cage sizes)."""
@@ -314,6 +349,142 @@ def _box_keys(lo, hi):
 def _linear_keys(keys):
     keys = np.asarray(keys, dtype=np.int64) + (1 << 20)
     return (keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2]
+
+
+#: Dilation (voxels) of the input's content for the per-voxel support test: the trilinear support
+#: (1 voxel) plus 1 voxel for the error of the interpolated first guess (about 0.01 voxel here).
+SUPPORT_MARGIN = 2
+
+
+class Content:
+    """Where the input holds values other than the background (active or not, voxels or tiles),
+    from dense copies of ``BLOCK``-sized pieces of the tree around the occupied leaves (one copy
+    per piece, not per leaf): ``blocks``, the sorted linear keys of the ``CELL``-voxel blocks with
+    content, and ``supports(points)``, whether a point's nearest voxel lies within
+    ``SUPPORT_MARGIN`` voxels (per axis) of content, held as one dense boolean piece of ``BLOCK^3``
+    per piece that has any (sparse: no array of the bounding box)."""
+
+    def __init__(self, grid, kind, leaves, background):
+        r = SUPPORT_MARGIN
+        if len(leaves):
+            reach = (leaves[:, None, :] + _CORNERS[None] * (LEAF - 1 + 2 * r) - r).reshape(-1, 3)
+            pieces = np.unique(np.floor_divide(reach, BLOCK), axis=0)
+        else:
+            pieces = np.zeros((0, 3), dtype=np.int64)
+        size = BLOCK + 2 * r
+        block = np.empty((size,) * 3 + ((3,) if kind == "vec3s" else ()), dtype=np.float32)
+        stored = np.asarray(background, dtype=np.float32)
+        per = BLOCK // CELL
+        offsets = np.stack(np.meshgrid(*(np.arange(per),) * 3, indexing="ij"), -1).reshape(-1, 3)
+        keys, masks, blocks = [], [], []
+        for piece in pieces:
+            grid.copyToArray(block, ijk=tuple(int(v) for v in piece * BLOCK - r))
+            differs = block != stored
+            if kind == "vec3s":
+                differs = differs.any(axis=3)
+            if not differs.any():
+                continue
+            core = differs[r:r + BLOCK, r:r + BLOCK, r:r + BLOCK]
+            occupied = core.reshape(per, CELL, per, CELL, per, CELL).any(axis=(1, 3, 5)).reshape(-1)
+            if occupied.any():
+                blocks.append(piece * per + offsets[occupied])
+            dilated = differs
+            for axis in range(3):  # box dilation by r, axis by axis
+                grown = dilated.copy()
+                for shift in range(1, r + 1):
+                    lo = [slice(None)] * 3
+                    hi = [slice(None)] * 3
+                    lo[axis], hi[axis] = slice(shift, None), slice(None, -shift)
+                    grown[tuple(lo)] |= dilated[tuple(hi)]
+                    grown[tuple(hi)] |= dilated[tuple(lo)]
+                dilated = grown
+            keys.append(_linear_keys(piece[None])[0])
+            masks.append(dilated[r:r + BLOCK, r:r + BLOCK, r:r + BLOCK])
+        self.blocks = (np.unique(_linear_keys(np.concatenate(blocks))) if blocks
+                       else np.zeros(0, dtype=np.int64))
+        order = np.argsort(np.array(keys, dtype=np.int64))
+        self.piece_keys = np.array(keys, dtype=np.int64)[order]
+        self.masks = (np.stack(masks)[order] if masks else np.zeros((0,) + (BLOCK,) * 3, dtype=bool))
+
+    def supports(self, index_points):
+        """``(n,)`` bool: whether the voxel nearest each input index-space point is near content."""
+        voxel = np.floor(index_points + 0.5).astype(np.int64)
+        shift = BLOCK.bit_length() - 1  # BLOCK is a power of two
+        found, at = _in_sorted(self.piece_keys, _linear_keys(voxel >> shift))
+        local = voxel & (BLOCK - 1)
+        flat = (at << (3 * shift)) | (local[:, 0] << (2 * shift)) | (local[:, 1] << shift) | local[:, 2]
+        return found & self.masks.reshape(-1)[np.where(found, flat, 0)] if len(self.piece_keys) else found
+
+
+def _unlinear_keys(linear):
+    mask = (1 << 21) - 1
+    return np.stack([linear >> 42, (linear >> 21) & mask, linear & mask], axis=1) - (1 << 20)
+
+
+def _in_sorted(sorted_keys, keys):
+    """``(len(keys),)`` bool: which keys occur in ``sorted_keys``, and their positions there."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(keys), dtype=bool), np.zeros(len(keys), dtype=np.int64)
+    at = np.clip(np.searchsorted(sorted_keys, keys), 0, len(sorted_keys) - 1)
+    return sorted_keys[at] == keys, at
+
+
+#: Box sizes (voxels) of the hierarchical inside/outside test, coarse to fine.
+INSIDE_LEVELS = (32, 8, 4)
+
+
+def _boxes_cut(boxes, size, triangles):
+    """``(m,)`` bool: which boxes (keys, index space ``[k * size - 0.5, (k + 1) * size - 0.5)``) the
+    cage's triangles (``(T, 3, 3)``, index space) may cut: their bounding boxes overlap and the
+    triangle's plane passes through the box (a conservative separating-axis test: a box that is
+    not flagged is not cut, so the winding number is the same everywhere in it)."""
+    lo_t, hi_t = triangles.min(axis=1), triangles.max(axis=1)
+    normal = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    offset = np.einsum("td,td->t", normal, triangles[:, 0])
+    half = size / 2.0 + 1e-6 * size
+    reach = half * np.abs(normal).sum(axis=1)
+    cut = np.zeros(len(boxes), dtype=bool)
+    step = max(1, (1 << 20) // max(1, len(triangles)))
+    for start in range(0, len(boxes), step):
+        centre = boxes[start:start + step, None, :] * float(size) + (size / 2.0 - 0.5)
+        overlap = np.all((lo_t[None] <= centre + half) & (hi_t[None] >= centre - half), axis=2)
+        plane = np.abs(np.einsum("ptd,td->pt", np.broadcast_to(centre, centre.shape[:1] + normal.shape),
+                                 normal) - offset[None]) <= reach[None]
+        cut[start:start + step] = np.any(overlap & plane, axis=1)
+    return cut
+
+
+def inside_rest_cage(index_points, cage, to_world, to_index):
+    """``(n,)`` bool: which input index-space points lie inside the rest cage, and how many were
+    tested point by point. Hierarchical: points are grouped by boxes of 32, then 8, then 4 voxels;
+    a box that no cage triangle can cut (:func:`_boxes_cut`) takes the winding number at its
+    centre, the points of boxes cut at the finest level are tested one by one."""
+    from .outside import inside_cage
+
+    n = len(index_points)
+    result = np.zeros(n, dtype=bool)
+    if n == 0:
+        return result, 0
+    triangles = to_index(cage.vertices)[cage.triangles]
+    pending = np.arange(n)
+    voxel = np.floor(index_points + 0.5).astype(np.int64)
+    for size in INSIDE_LEVELS:
+        if pending.size == 0:
+            break
+        linear, inverse = np.unique(_linear_keys(np.floor_divide(voxel[pending], size)), return_inverse=True)
+        unique = _unlinear_keys(linear)
+        cut = _boxes_cut(unique, size, triangles)
+        uniform = np.flatnonzero(~cut)
+        if uniform.size:
+            centres = unique[uniform] * float(size) + (size / 2.0 - 0.5)
+            answer = np.zeros(len(unique), dtype=bool)
+            answer[uniform] = inside_cage(to_world(centres), cage)
+            settled = ~cut[inverse]
+            result[pending[settled]] = answer[inverse[settled]]
+            pending = pending[~settled]
+    if pending.size:
+        result[pending] = inside_cage(to_world(index_points[pending]), cage)
+    return result, int(pending.size)
 
 
 # --------------------------------------------------------------------------- sampling
@@ -478,6 +649,8 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
     hi = np.floor_divide(np.floor(mapped_corners.max(axis=1) + margin).astype(np.int64), LEAF)
     out_leaves = _box_keys(lo, hi) * LEAF if len(leaves) else np.zeros((0, 3), dtype=np.int64)
     report.output_leaves = len(out_leaves)
+    content = Content(grid, kind, leaves, background)
+    report.content_blocks = len(content.blocks)
 
     # input voxels outside the rest cage: leaves with a corner outside are checked voxel by voxel
     if len(leaves):
@@ -506,19 +679,21 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
     missing = np.isnan(node_j).any(axis=(1, 2))
     if missing.any():  # Jacobians where Newton stopped before evaluating one (never, in practice)
         node_j[missing] = fmap(node_x[missing], jacobians=True)[1]
-    # cells whose rest-space image touches an input leaf
+    # cells whose rest-space image (the box of its nodes' x, widened by the trilinear support of
+    # one voxel) touches an input block of CELL^3 voxels with content
     cell_x = to_index(node_x)[node_of]  # (cells, 8, 3) input index coordinates
-    lo = np.floor_divide(np.floor(cell_x.min(axis=1) - 1.0).astype(np.int64), LEAF)
-    hi = np.floor_divide(np.ceil(cell_x.max(axis=1) + 1.0).astype(np.int64), LEAF)
-    leaf_set = _linear_keys(np.floor_divide(leaves, LEAF))
+    finite = np.isfinite(cell_x).all(axis=(1, 2))
+    cell_x[~finite] = 0.0
+    lo = np.floor_divide(np.floor(cell_x.min(axis=1) - 1.0).astype(np.int64), CELL)
+    hi = np.floor_divide(np.ceil(cell_x.max(axis=1) + 1.0).astype(np.int64), CELL)
     touches = np.zeros(len(cells), dtype=bool)
-    wide = np.any(hi - lo > 2, axis=1)
+    wide = np.any(hi - lo > 3, axis=1)
     touches[wide] = True  # big rest-space cells (strong compression): kept
-    for corner in np.ndindex(3, 3, 3):
+    for corner in np.ndindex(4, 4, 4):
         key = lo + np.array(corner)
-        valid = ~wide & np.all(key <= hi, axis=1)
-        touches[valid] |= np.isin(_linear_keys(key[valid]), leaf_set)
-    touches &= np.isfinite(cell_x).all(axis=(1, 2))
+        valid = ~wide & ~touches & np.all(key <= hi, axis=1)
+        touches[valid] |= _in_sorted(content.blocks, _linear_keys(key[valid]))[0]
+    touches &= finite
     cells, node_of = cells[touches], node_of[touches]
     voxel_offsets = np.stack(np.meshgrid(*(np.arange(LATTICE),) * 3, indexing="ij"), -1).reshape(-1, 3)
     ijk = (cells[:, None, :] + voxel_offsets[None]).reshape(-1, 3)
@@ -538,11 +713,18 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
         return np.einsum("mc,mc...->m...", w, gathered)
 
     x0 = interpolate(node_x)
-    jinv0 = lambda rows: interpolate_rows(node_jinv, rows)  # noqa: E731
+    # voxels whose first guess lies near no content keep the background, unevaluated
+    kept = np.flatnonzero(content.supports(to_index(x0)) & np.isfinite(x0).all(axis=1))
+    ijk, x0 = ijk[kept], x0[kept]
+    jinv0 = lambda rows: interpolate_rows(node_jinv, kept[rows])  # noqa: E731
     targets = to_world(ijk.astype(np.float64))
     report.evaluated = len(ijk)
+    # fog with preserve_mass and vector grids use J at every voxel: Newton with exact Jacobians
+    # from the first step (the J of the last evaluation, at the converged x); otherwise chord
+    # steps with the interpolated inverse Jacobian (plain evaluations, no gradients)
+    needs_j = kind == "vec3s" or (preserve_mass and not level_set)
     x, exact_j, ok, residual = _newton(fmap, targets, x0, A_inv, tolerance, max_iterations,
-                                       jacobian_inverse=jinv0, chord_steps=CHORD_STEPS)
+                                       jacobian_inverse=jinv0, chord_steps=0 if needs_j else CHORD_STEPS)
     report.converged = int(ok.sum())
     report.not_converged = int((~ok).sum())
     report.max_residual = float(residual[ok].max()) if ok.any() else 0.0
@@ -560,23 +742,17 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
     values = sampler(sample_at)
     single = values.astype(np.float32) != background.astype(np.float32)  # as stored
     differs = single if kind == "float" else np.any(single, axis=1)
-    # outside the rest cage: cells with all nodes' x outside are taken as outside, cells with
-    # some inside and some outside are tested voxel by voxel (only voxels with content)
-    inside_count = _nodes_inside(nodes, node_x, cage)[node_of].sum(axis=1)
-    per_voxel = len(voxel_offsets)
-    mixed = np.repeat((inside_count > 0) & (inside_count < 8), per_voxel)[ok] & differs
-    outside = np.repeat(inside_count == 0, per_voxel)[ok] & differs
-    if mixed.any():
-        rows = np.flatnonzero(mixed)
-        outside[rows[~inside_cage(x[ok][rows], cage)]] = True
+    # outside the rest cage (only voxels with content): by CELL^3 blocks of the input, voxel by
+    # voxel in the blocks the cage's surface passes through
+    outside = np.zeros(len(values), dtype=bool)
+    rows = np.flatnonzero(differs)
+    inside, report.inside_tested = inside_rest_cage(sample_at[rows], cage, to_world, to_index)
+    outside[rows] = ~inside
     values[outside] = background
     report.outside_cage = int(outside.sum())
-    needs_j = kind == "vec3s" or (preserve_mass and not level_set)
     if needs_j:
-        rows = np.flatnonzero(ok)
-        j_ok = interpolate_rows(node_j, rows)
-        have_exact = ~np.isnan(exact_j[rows]).any(axis=(1, 2))
-        j_ok[have_exact] = exact_j[rows][have_exact]
+        j_ok = exact_j[ok]  # exact at every converged voxel (evaluated at its final x)
+        report.exact_jacobians = int(np.isfinite(j_ok).all(axis=(1, 2)).sum())
     if kind == "float" and preserve_mass and not level_set:
         det = np.linalg.det(j_ok)
         values = np.where(det > 0, values / np.where(det > 0, det, 1.0), background)
@@ -611,41 +787,6 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
     report.output_active = out.activeVoxelCount()
     report.evaluations = fmap.evaluations
     return out, report
-
-
-def _nodes_inside(nodes, node_x, cage):
-    """Which lattice nodes' ``x`` lie inside the rest cage: exactly (winding numbers) at the leaf
-    corners, then at the nodes of the leaves whose corners disagree; the nodes of a leaf whose
-    corners agree take their answer."""
-    from .outside import inside_cage
-
-    corner = np.all(nodes % LEAF == 0, axis=1)
-    result = np.zeros(len(nodes), dtype=bool)
-    result[corner] = inside_cage(node_x[corner], cage)
-    leaf_of = np.floor_divide(nodes, LEAF)
-    keys = _linear_keys(leaf_of)
-    # the corners of each node's leaf
-    agree = np.ones(len(nodes), dtype=bool)
-    answer = np.zeros(len(nodes), dtype=bool)
-    corner_keys = _linear_keys(nodes[corner])
-    order = np.argsort(corner_keys)
-    sorted_keys = corner_keys[order]
-    votes = np.zeros((len(nodes), 2), dtype=np.int64)
-    for c in _CORNERS:
-        key = _linear_keys((leaf_of + c) * LEAF)
-        at = np.clip(np.searchsorted(sorted_keys, key), 0, len(sorted_keys) - 1)
-        found = sorted_keys[at] == key
-        flag = result[corner][order][at]
-        votes[found, 0] += flag[found]
-        votes[found, 1] += 1
-    known = votes[:, 1] == 8
-    agree = known & ((votes[:, 0] == 0) | (votes[:, 0] == 8))
-    answer = votes[:, 0] == 8
-    rest = ~corner & ~agree
-    result[rest] = inside_cage(node_x[rest], cage)
-    result[~corner & agree] = answer[~corner & agree]
-    del keys
-    return result
 
 
 def _count_outside(grid, kind, leaves, background, to_world, cage):

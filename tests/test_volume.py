@@ -238,3 +238,67 @@ def test_cli_deforms_selected_grids_with_preserve_mass(tmp_path, fog, capsys):
     back = sd.read(out)
     assert dense(back["density"], -24, 48).sum() == pytest.approx(dense(fog, -24, 48).sum(), rel=0.01)
     np.testing.assert_array_equal(dense(back["vel"]), dense(volume["vel"]))  # not selected: unchanged
+
+
+def test_only_voxels_near_content_are_evaluated(fog):
+    out = deform(fog, lambda v: v * np.array([1.1, 0.95, 1.0]))
+    report = out.report[0]
+    # voxels whose first guess is more than two voxels from content are not evaluated: a shell of
+    # two voxels around a sphere of radius 10 voxels, far fewer than the whole output leaves
+    assert report.evaluated < 2 * report.output_active
+    assert report.evaluated < 0.5 * report.output_leaves * 8 ** 3
+    assert report.not_converged == 0 and report.content_blocks > 0
+
+
+def test_support_test_matches_brute_force(fog):
+    from spacedeform.volume import SUPPORT_MARGIN, Content, _occupied_leaves
+
+    content = Content(fog, "float", _occupied_leaves(fog), 0.0)
+    a = dense(fog, -20, 40) != 0
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-19.5, 18.5, (20_000, 3))
+    voxel = np.floor(points + 0.5).astype(int)
+    r = SUPPORT_MARGIN
+    expected = np.array([a[tuple(slice(max(c + 20 - r, 0), c + 20 + r + 1) for c in v)].any() for v in voxel])
+    np.testing.assert_array_equal(content.supports(points), expected)
+
+
+def test_hierarchical_inside_test_matches_winding_numbers(fog):
+    from spacedeform.outside import inside_cage
+    from spacedeform.volume import affine_of, inside_rest_cage
+
+    cage, _ = cage_for(fog)
+    A, b = affine_of(fog)
+    to_world = lambda i: i @ A.T + b  # noqa: E731
+    to_index = lambda w: (w - b) @ np.linalg.inv(A).T  # noqa: E731
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-22, 22, (30_000, 3))  # inside, outside and across the cage surface
+    inside, tested = inside_rest_cage(points, cage, to_world, to_index)
+    expected = inside_cage(to_world(points), cage)
+    np.testing.assert_array_equal(inside, expected)
+    assert expected.any() and not expected.all() and tested < len(points) // 2
+
+
+def test_preserve_mass_uses_exact_jacobians_at_every_voxel(fog):
+    cage, vertices = cage_for(fog)
+    posed = vertices * np.array([1.3, 0.9, 1.0]) + 0.25 * vertices[:, [0]] * vertices[:, [2]] * [0, 0, 1]
+    kept = sd.deform(Volume([fog]), cage, posed, preserve_mass=True, progress=False)
+    plain = sd.deform(Volume([fog]), cage, posed, progress=False)
+    report = kept.report[0]
+    assert report.exact_jacobians == report.converged > 0
+    assert plain.report[0].exact_jacobians == 0
+    mass = lambda g: dense(g, -24, 48).astype(np.float64).sum()  # noqa: E731
+    assert mass(kept.grids[0]) == pytest.approx(mass(fog), rel=0.01)
+    # each voxel divided by det J at its own x: compare with the exact Jacobians there
+    a, b = dense(plain.grids[0], -24, 48), dense(kept.grids[0], -24, 48)
+    ijk = np.argwhere((a > 1e-3) & (b > 0))[::97] - 24
+    y = ijk * VOXEL
+    rest = sd.deform(y, sd.Cage(posed, cage.triangles), vertices, progress=False)  # near f^-1(y)
+    x = rest.copy()
+    for _ in range(5):  # Newton on f(x) = y with exact Jacobians
+        coords = sd.mean_value_coordinates(x, cage, progress=False, gradients=True, dtype="float64")
+        J = coords.jacobians(posed)
+        x -= np.linalg.solve(J, (coords.deform(posed) - y)[:, :, None])[:, :, 0]
+    coords = sd.mean_value_coordinates(x, cage, progress=False, gradients=True, dtype="float64")
+    det = np.linalg.det(coords.jacobians(posed))
+    np.testing.assert_allclose(b[tuple((ijk + 24).T)] * det, a[tuple((ijk + 24).T)], rtol=2e-3, atol=1e-6)
