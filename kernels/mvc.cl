@@ -95,32 +95,33 @@ inline realv asin_ratio(realv z, realv m)
 // then a = |u_j - u_k| / 2 = sin(theta/2), b = |u_j + u_k| / 2 = cos(theta/2) (not sqrt(1 - a^2),
 // which loses half the digits near theta = pi: points on or next to an edge), and the
 // quantities above.
+#define EDGE_TERMS(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L)              \
+        const real4 dl = (delta);                                                                         \
+        const realv gap = (dl.x * (ujx * dj + ukx * dk) + dl.y * (ujy * dj + uky * dk) +                  \
+                           dl.z * (ujz * dj + ukz * dk)) / (dj + dk);                                     \
+        const realv chord_x = (dl.x - ukx * gap) * inv_dj,                                                \
+                    chord_y = (dl.y - uky * gap) * inv_dj,                                                \
+                    chord_z = (dl.z - ukz * gap) * inv_dj;                                                \
+        const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y +                       \
+                                            chord_z * chord_z), (REAL)1);                                 \
+        const realv sum_x = ujx + ukx, sum_y = ujy + uky, sum_z = ujz + ukz;                              \
+        const realv a = sqrt(a2);                                                                         \
+        const realv b = fmin((REAL)0.5 * sqrt(sum_x * sum_x + sum_y * sum_y + sum_z * sum_z), (REAL)1);   \
+        const realv m = fmin(a, b), z = m * m;                                                            \
+        const realv P = asin_ratio(z, m);                                                                 \
+        const realv asin_m = m + m * z * P;                                                               \
+        theta = (REAL)2 * select((REAL)1.57079632679489662 - asin_m, asin_m, a <= b);                     \
+        const realv sn = (REAL)2 * a * b;                                                                 \
+        const realv inv_1b = (REAL)1 / ((REAL)1 + b);                                                     \
+        const realv q_large = select((realv)(REAL)1, theta / sn, sn > (REAL)1e-30);                       \
+        qm1 = select(q_large - (REAL)1, a2 * (inv_1b + P) / b, a <= b);                                   \
+        q = (REAL)1 + qm1;                                                                                \
+        G = select(theta * sn - (REAL)4 * a2,                                                             \
+                   (REAL)4 * a2 * a2 * (P * b - inv_1b), a <= b);                                         \
+        L = (REAL)2 * a2;
+
 #define EDGE(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) \
-    {                                                                  \
-        const real4 dl = (delta);                                      \
-        const realv gap = (dl.x * (ujx * dj + ukx * dk) + dl.y * (ujy * dj + uky * dk) + \
-                           dl.z * (ujz * dj + ukz * dk)) / (dj + dk);  \
-        const realv chord_x = (dl.x - ukx * gap) * inv_dj,              \
-                    chord_y = (dl.y - uky * gap) * inv_dj,              \
-                    chord_z = (dl.z - ukz * gap) * inv_dj;              \
-        const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y + \
-                                            chord_z * chord_z), (REAL)1); \
-        const realv sum_x = ujx + ukx, sum_y = ujy + uky, sum_z = ujz + ukz; \
-        const realv a = sqrt(a2);                                      \
-        const realv b = fmin((REAL)0.5 * sqrt(sum_x * sum_x + sum_y * sum_y + sum_z * sum_z), (REAL)1); \
-        const realv m = fmin(a, b), z = m * m;                         \
-        const realv P = asin_ratio(z, m);                              \
-        const realv asin_m = m + m * z * P;                            \
-        theta = (REAL)2 * select((REAL)1.57079632679489662 - asin_m, asin_m, a <= b); \
-        const realv sn = (REAL)2 * a * b;                              \
-        const realv inv_1b = (REAL)1 / ((REAL)1 + b);                  \
-        const realv q_large = select((realv)(REAL)1, theta / sn, sn > (REAL)1e-30); \
-        qm1 = select(q_large - (REAL)1, a2 * (inv_1b + P) / b, a <= b); \
-        q = (REAL)1 + qm1;                                             \
-        G = select(theta * sn - (REAL)4 * a2,                          \
-                   (REAL)4 * a2 * a2 * (P * b - inv_1b), a <= b);      \
-        L = (REAL)2 * a2;                                              \
-    }
+    { EDGE_TERMS(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) }
 
 // Shared by both kernels: load this work-item's points, clear its weights.
 #define BEGIN_POINTS                                                                   \
@@ -309,28 +310,7 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
 #define EDGE_GRADIENT(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, inv_dk, delta,        \
                       theta, q, qm1, G, L, dq, dG, gx, gy, gz)                            \
     {                                                                                     \
-        const real4 dl = (delta);                                                         \
-        const realv gap = (dl.x * (ujx * dj + ukx * dk) + dl.y * (ujy * dj + uky * dk) +  \
-                           dl.z * (ujz * dj + ukz * dk)) / (dj + dk);                     \
-        const realv chord_x = (dl.x - ukx * gap) * inv_dj,                                 \
-                    chord_y = (dl.y - uky * gap) * inv_dj,                                 \
-                    chord_z = (dl.z - ukz * gap) * inv_dj;                                 \
-        const realv a2 = fmin((REAL)0.25 * (chord_x * chord_x + chord_y * chord_y +        \
-                                            chord_z * chord_z), (REAL)1);                  \
-        const realv sum_x = ujx + ukx, sum_y = ujy + uky, sum_z = ujz + ukz;              \
-        const realv a = sqrt(a2);                                                         \
-        const realv b = fmin((REAL)0.5 * sqrt(sum_x * sum_x + sum_y * sum_y + sum_z * sum_z), (REAL)1); \
-        const realv m = fmin(a, b), z = m * m;                                            \
-        const realv P = asin_ratio(z, m);                                                 \
-        const realv asin_m = m + m * z * P;                                               \
-        theta = (REAL)2 * select((REAL)1.57079632679489662 - asin_m, asin_m, a <= b);     \
-        const realv sn = (REAL)2 * a * b;                                                 \
-        const realv inv_1b = (REAL)1 / ((REAL)1 + b);                                     \
-        const realv q_large = select((realv)(REAL)1, theta / sn, sn > (REAL)1e-30);       \
-        qm1 = select(q_large - (REAL)1, a2 * (inv_1b + P) / b, a <= b);                   \
-        q = (REAL)1 + qm1;                                                                \
-        G = select(theta * sn - (REAL)4 * a2, (REAL)4 * a2 * a2 * (P * b - inv_1b), a <= b); \
-        L = (REAL)2 * a2;                                                                 \
+        EDGE_TERMS(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) \
         const realv dP = asin_ratio_derivative(z, m, P);                                  \
         const realv inv_b = (REAL)1 / b;                                                  \
         const realv d_inv_1b = (REAL)0.5 * inv_b * inv_1b * inv_1b;                       \
