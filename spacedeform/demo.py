@@ -1,15 +1,17 @@
 """The demo behind ``spacedeform demo OUTDIR`` and ``make demo``.
 
 It generates a synthetic scan of a carved "statue", builds a cage around it, bends and twists
-the cage, deforms the scan through the cage with mean value coordinates, and writes the scan,
-the cages and a before/after picture into ``OUTDIR``.
+the cage, deforms the scan through the cage with mean value coordinates (with exact Jacobians:
+normals and a distortion measure), and writes the scan, the cages and a before/after picture
+into ``OUTDIR``; then the same for a generated fog volume.
 """
-import os
 import time
 from pathlib import Path
 
 import matplotlib
 import numpy as np
+
+from .io.atomic import atomic_output
 
 __all__ = ["run_demo", "before_after_picture", "volume_demo"]
 
@@ -135,13 +137,8 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
     fig.suptitle("spacedeform: cage-based deformation of a synthetic scan (mean value coordinates)")
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.92, wspace=-0.2)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(path) as handle:
+        fig.savefig(handle, format="png")
     return path
 
 
@@ -288,12 +285,7 @@ def volume_demo(outdir, *, device=None, dtype="float32", progress=True, voxel_si
         ax.set_ylabel("z")
     fig.suptitle("spacedeform: fog volume deformed through its cage (inverse map, mean value coordinates)")
     path = outdir / "fog_before_after.png"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(path) as handle:
+        fig.savefig(handle, format="png")
     paths["fog_before_after"] = path
     return paths
