@@ -56,17 +56,14 @@ def _direct(resolution, n_cage, queue):
     import spacedeform as sd
     from scipy.sparse.linalg import splu
     from spacedeform.datasets import icosphere
-    from spacedeform.grid import FIXED, UNKNOWN, Grid, classify_cells, node_labels
-    from spacedeform.harmonic import _boundary_values
+    from spacedeform.grid import UNKNOWN, Grid, boundary_scheme, classify_cells
     from spacedeform.laplace import laplace_system
 
     cage = sd.Cage(*icosphere(CAGES[n_cage], 1.3))
     grid = Grid.around(cage, resolution)
-    nodes = node_labels(classify_cells(grid, cage))
-    fixed = np.flatnonzero(nodes.ravel() == FIXED)
-    values = np.zeros((grid.n_nodes, cage.n_vertices))
-    values[fixed] = _boundary_values(grid, fixed, cage, "numpy")[0]
-    A, B, _ = laplace_system(nodes == UNKNOWN, values.reshape(nodes.shape + (-1,)))
+    scheme = boundary_scheme(grid, cage, classify_cells(grid, cage))
+    A, index = laplace_system(scheme.labels == UNKNOWN, scheme.diag, scheme.links)
+    B = scheme.rhs[index].toarray()
     start = time.perf_counter()
     lu = splu(A.tocsc())
     factor = time.perf_counter() - start
@@ -112,7 +109,7 @@ def main():
               f"peak {direct['peak_mb']:.0f} MB, {direct['unknowns']} unknowns", flush=True)
         ours = next(r for r in runs if r["resolution"] == 64 and r["cage_vertices"] == 162)
         print(f"speed-up at 64^3 / 162: {direct['seconds'] / ours['seconds']:.1f}x (bind includes grid, "
-              f"boundary values and interpolation; the direct figure is the factorisation and solves only)")
+              f"boundary scheme and interpolation; the direct figure is the factorisation and solves only)")
     report = {
         "benchmark": "bench_harmonic", "date": date.today().isoformat(),
         "machine": {"platform": platform.platform(), "processor": platform.processor(),

@@ -5,14 +5,17 @@
 // One grid node holds LANES right-hand sides (cage vertices) as one explicit vector (realv), so
 // every operation works on LANES coordinate functions at once, with one mask test per node and
 // contiguous loads and stores. Node (i, j, k) of an (nx, ny, nz) grid is at ((k * ny + j) * nx + i).
-// mask: UNKNOWN marks the nodes solved for; every other node is a fixed value (a Dirichlet node,
-// or an exterior node nobody reads). Unknown nodes are never on the grid's border, so their six
-// neighbours always exist. Vectors other than the solution hold zeros at every node that is not
-// UNKNOWN, and the kernels write nothing there.
+// mask: UNKNOWN marks the nodes solved for; the known values (Dirichlet nodes, cut edges) are all in
+// the right-hand side, so every vector holds zeros at every node that is not UNKNOWN and the
+// kernels write nothing there. Unknown nodes are never on the grid's border, so their six
+// neighbours always exist.
 //
-// Operator: the 7-point Laplacian without the 1/h^2 factor, A u = 6 u - sum of the 6 neighbours
-// (symmetric positive definite on the unknown nodes). On a coarse level of spacing 2h the same
-// stencil is used, so the coarse right-hand side is 4 R r (R: full weighting).
+// Operator (without the 1/h^2 factor): (A u)_i = diag_i u_i - sum of the neighbours linked to i,
+// where bit 2 * axis + (0: -, 1: +) of links[i] marks a linked unknown neighbour. On the finest
+// level this is the symmetric Shortley-Weller scheme of harmonic.py (diag = sum of the coupling
+// weights, 1 per grid edge and 1/theta per edge cut by the cage, the cut edges' known values
+// being in the right-hand side); on coarse levels (spacing 2h) diag = 6 and every neighbour is
+// linked (the coarse right-hand side is 4 R r, R: full weighting). A is symmetric positive definite.
 
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
@@ -23,36 +26,42 @@ typedef CAT(REAL, LANES) realv;
 
 #define NODE(i, j, k) (((size_t)(k) * ny + (j)) * nx + (i))
 
-inline realv neighbour_sum(__global const REAL* u, size_t node, size_t sy, size_t sz) {
-    return vloadv(node - 1, u) + vloadv(node + 1, u) + vloadv(node - sy, u) + vloadv(node + sy, u)
-         + vloadv(node - sz, u) + vloadv(node + sz, u);
+inline realv linked_sum(__global const REAL* u, size_t node, size_t sy, size_t sz, uint l) {
+    realv s = (realv)(0);
+    if (l & 1u) s += vloadv(node - 1, u);
+    if (l & 2u) s += vloadv(node + 1, u);
+    if (l & 4u) s += vloadv(node - sy, u);
+    if (l & 8u) s += vloadv(node + sy, u);
+    if (l & 16u) s += vloadv(node - sz, u);
+    if (l & 32u) s += vloadv(node + sz, u);
+    return s;
 }
 
 // q = A p at the unknown nodes.
 __kernel void laplacian(__global const REAL* p, __global REAL* q, __global const uchar* mask,
-                        int nx, int ny, int nz) {
+                        __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     size_t sy = nx, sz = (size_t)nx * ny;
-    vstorev((REAL)6 * vloadv(node, p) - neighbour_sum(p, node, sy, sz), node, q);
+    vstorev(diag[node] * vloadv(node, p) - linked_sum(p, node, sy, sz, links[node]), node, q);
 }
 
-// r = f - A u at the unknown nodes (f may be the same buffer for every call; u's fixed nodes count).
+// r = f - A u at the unknown nodes.
 __kernel void residual(__global const REAL* u, __global const REAL* f, __global REAL* r,
-                       __global const uchar* mask, int nx, int ny, int nz, int has_f) {
+                       __global const uchar* mask, __global const REAL* diag, __global const uchar* links,
+                       int nx, int ny, int nz) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     size_t sy = nx, sz = (size_t)nx * ny;
-    realv value = neighbour_sum(u, node, sy, sz) - (REAL)6 * vloadv(node, u);
-    if (has_f) value += vloadv(node, f);
-    vstorev(value, node, r);
+    vstorev(vloadv(node, f) + linked_sum(u, node, sy, sz, links[node]) - diag[node] * vloadv(node, u), node, r);
 }
 
 // One Gauss-Seidel half sweep over the nodes of one colour ((i + j + k) % 2 == colour):
-// u = (f + sum of neighbours) / 6. Work-item x covers every other node of a row.
+// u = (f + sum of linked neighbours) / diag. Work-item x covers every other node of a row.
 __kernel void smooth(__global REAL* u, __global const REAL* f, __global const uchar* mask,
+                     __global const REAL* diag, __global const uchar* links,
                      int nx, int ny, int nz, int colour) {
     int j = get_global_id(1), k = get_global_id(2);
     int i = 2 * get_global_id(0) + ((j + k + colour) & 1);
@@ -60,7 +69,7 @@ __kernel void smooth(__global REAL* u, __global const REAL* f, __global const uc
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     size_t sy = nx, sz = (size_t)nx * ny;
-    vstorev((vloadv(node, f) + neighbour_sum(u, node, sy, sz)) * (REAL)(1.0 / 6.0), node, u);
+    vstorev((vloadv(node, f) + linked_sum(u, node, sy, sz, links[node])) / diag[node], node, u);
 }
 
 // Coarse right-hand side fc = 4 * full weighting of the fine residual r, at the coarse unknowns.
@@ -113,17 +122,18 @@ __kernel void update_direction(__global REAL* p, __global const REAL* z, __globa
     vstorev(vloadv(node, z) + vloadv(0, beta) * vloadv(node, p), node, p);
 }
 
-// Partial sums of a.b and a.c per lane: work-item g sums nodes g, g + G, g + 2G, ... (G work-items);
-// the host adds the G partial sums in double precision.
+// Partial sums of a.b and of the diagonally scaled a.c (sum of a c / diag^2) per lane: work-item g
+// sums nodes g, g + G, g + 2G, ... (G work-items); the host adds the G partial sums in double precision.
 __kernel void dot_pair(__global const REAL* a, __global const REAL* b, __global const REAL* c,
-                       __global REAL* partial, __global const uchar* mask, int n) {
+                       __global REAL* partial, __global const uchar* mask, __global const REAL* diag, int n) {
     size_t g = get_global_id(0), stride = get_global_size(0);
     realv ab = (realv)(0), ac = (realv)(0);
     for (size_t node = g; node < (size_t)n; node += stride) {
         if (mask[node] != UNKNOWN) continue;
         realv x = vloadv(node, a);
+        REAL w = (REAL)1 / diag[node];
         ab += x * vloadv(node, b);
-        ac += x * vloadv(node, c);
+        ac += (w * w) * x * vloadv(node, c);
     }
     vstorev(ab, 2 * g, partial);
     vstorev(ac, 2 * g + 1, partial);

@@ -308,3 +308,255 @@ def interpolation_matrices(grid, points, *, gradients=False):
 
     T = matrix(values)
     return (T, [matrix(d) for d in derivative]) if gradients else (T, None)
+
+
+# --- the boundary scheme: crossings of grid edges with the cage (symmetric Shortley-Weller) ----------
+
+#: A node closer than this (in cells, along a grid axis) to the cage becomes a Dirichlet node.
+THETA_MIN = 1e-4
+#: Inclusive tolerance of the line-triangle test (barycentric units), so that shared edges and
+#: vertices are found by every triangle around them.
+CROSSING_EPSILON = 1e-10
+
+
+def axis_crossings(grid, cage):
+    """Every intersection of a grid line (parallel to an axis, through nodes) with a cage triangle.
+
+    Returns a dict of arrays, one entry per intersection: ``axis`` (0, 1, 2 = x, y, z), ``node``
+    (flat index of the node at the floor of the intersection along the line), ``fraction`` (its
+    position past that node, in [0, 1)), ``triangle`` and ``bary`` (barycentric coordinates in the
+    triangle, (m, 3), non-negative, summing to one). Lines lying in a triangle's plane skip it
+    (the other axes find that triangle).
+    """
+    q = grid.index_coordinates(cage.vertices)
+    tris = np.asarray(cage.triangles, dtype=np.int64)
+    nz, ny, nx = grid.node_shape
+    size = np.array([nx, ny, nz])
+    out = {k: [] for k in ("axis", "node", "fraction", "triangle", "bary")}
+    for d in range(3):
+        a, b = (d + 1) % 3, (d + 2) % 3
+        P = q[tris][:, :, [a, b]]                                   # (T, 3, 2)
+        lo = np.ceil(P.min(axis=1) - 1e-9).astype(np.int64)
+        hi = np.floor(P.max(axis=1) + 1e-9).astype(np.int64)
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, size[[a, b]] - 1)
+        na, nb = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0), np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
+        counts = na * nb
+        e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+        area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        scale = np.abs(e1).sum(axis=1) * np.abs(e2).sum(axis=1)
+        counts[np.abs(area) <= 1e-12 * np.maximum(scale, 1e-300)] = 0
+        total = int(counts.sum())
+        if total == 0:
+            continue
+        t = np.repeat(np.arange(len(tris)), counts)
+        offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        ja = lo[t, 0] + offset % na[t]
+        jb = lo[t, 1] + offset // na[t]
+        r = np.stack([ja, jb], axis=1) - P[t, 0]
+        l1 = (r[:, 0] * e2[t, 1] - r[:, 1] * e2[t, 0]) / area[t]
+        l2 = (e1[t, 0] * r[:, 1] - e1[t, 1] * r[:, 0]) / area[t]
+        bary = np.stack([1 - l1 - l2, l1, l2], axis=1)
+        hit = np.all(bary >= -CROSSING_EPSILON, axis=1)
+        t, ja, jb, bary = t[hit], ja[hit], jb[hit], np.clip(bary[hit], 0, None)
+        bary /= bary.sum(axis=1, keepdims=True)
+        along = np.einsum("mk,mk->m", bary, q[tris[t], d])
+        keep = (along >= 0) & (along <= size[d] - 1)
+        t, ja, jb, bary, along = t[keep], ja[keep], jb[keep], bary[keep], along[keep]
+        base = np.minimum(np.floor(along).astype(np.int64), size[d] - 2)
+        ijk = np.zeros((len(t), 3), dtype=np.int64)
+        ijk[:, d], ijk[:, a], ijk[:, b] = base, ja, jb
+        out["axis"].append(np.full(len(t), d))
+        out["node"].append((ijk[:, 2] * ny + ijk[:, 1]) * nx + ijk[:, 0])
+        out["fraction"].append(along - base)
+        out["triangle"].append(t)
+        out["bary"].append(bary)
+    if not out["axis"]:
+        return {"axis": np.zeros(0, np.int64), "node": np.zeros(0, np.int64), "fraction": np.zeros(0),
+                "triangle": np.zeros(0, np.int64), "bary": np.zeros((0, 3))}
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+class BoundaryScheme:
+    """The grid system of harmonic coordinates with the cage's hat functions imposed on the cage.
+
+    Built by :func:`boundary_scheme`. Node arrays are flat (C order); directions are numbered
+    ``2 * axis + (0 for -, 1 for +)``.
+
+    Attributes
+    ----------
+    labels : (nz+1, ny+1, nx+1) uint8
+        UNKNOWN (inside the cage, solved), FIXED (within THETA_MIN cells of the cage along an
+        axis: Dirichlet value = the hat functions at that crossing) or EXTERIOR.
+    theta : (nodes, 6) float64
+        First crossing of the edge from each node in each direction, in cells (inf: none).
+    diag : (nodes,) float64
+        Diagonal of the operator at the unknowns (sum of the coupling weights), 0 elsewhere.
+    links : (nodes,) uint8
+        Bit ``direction`` set where an unknown is coupled (weight 1) to an unknown neighbour.
+    rhs : (nodes, V) sparse CSR
+        Right-hand sides: sum over crossings of (1/theta) x hat values, plus the values of
+        Dirichlet neighbours (weight 1).
+    known : (nodes, V) sparse CSR
+        Values of the FIXED nodes and the extension at EXTERIOR corners of non-exterior cells
+        (zero rows elsewhere).
+    repaired : int
+        Unknown-exterior edges with no crossing found (rounding; given a crossing at mid-edge
+        with the hat functions at the cage point closest to it).
+    """
+
+    def __init__(self, **fields):
+        self.__dict__.update(fields)
+
+
+def _hat_rows(triangles, bary, cage, weights=None):
+    """(m, 3) column indices and values of the hat functions of the given triangles/barycentrics."""
+    cols = np.asarray(cage.triangles, dtype=np.int64)[triangles]
+    vals = bary if weights is None else bary * weights[:, None]
+    return cols, vals
+
+
+def boundary_scheme(grid, cage, cell_labels):
+    """The symmetric Shortley-Weller system (see :class:`BoundaryScheme` and harmonic.py)."""
+    nz, ny, nx = grid.node_shape
+    n_nodes = nz * ny * nx
+    V = cage.n_vertices
+    strides = np.array([1, nx, nx * ny])
+    X = axis_crossings(grid, cage)
+    # candidate entries: (node, direction, theta, crossing index)
+    m = len(X["axis"])
+    idx = np.arange(m)
+    node = np.concatenate([X["node"], X["node"] + strides[X["axis"]]])
+    direction = np.concatenate([2 * X["axis"] + 1, 2 * X["axis"]])
+    theta = np.concatenate([X["fraction"], 1 - X["fraction"]])
+    crossing = np.concatenate([idx, idx])
+    key = node * 6 + direction
+    order = np.lexsort((theta, key))
+    key, theta_s, crossing_s = key[order], theta[order], crossing[order]
+    first = np.ones(len(key), dtype=bool)
+    first[1:] = key[1:] != key[:-1]
+    key, theta_s, crossing_s = key[first], theta_s[first], crossing_s[first]
+    first_theta = np.full((n_nodes, 6), np.inf)
+    first_crossing = np.full((n_nodes, 6), -1, dtype=np.int64)
+    first_theta.ravel()[key] = theta_s
+    first_crossing.ravel()[key] = crossing_s
+
+    # node labels: Dirichlet where a crossing is within THETA_MIN, else inside / exterior
+    nearest_dir = np.argmin(first_theta, axis=1)
+    nearest = first_theta[np.arange(n_nodes), nearest_dir]
+    fixed = nearest < THETA_MIN
+    cells = np.asarray(cell_labels)
+    shape = grid.node_shape
+    touches = {lab: np.zeros(shape, dtype=bool) for lab in (BOUNDARY, INTERIOR)}
+    all_interior = np.ones(shape, dtype=bool)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                window = (slice(dz, dz + cells.shape[0]), slice(dy, dy + cells.shape[1]),
+                          slice(dx, dx + cells.shape[2]))
+                for lab in touches:
+                    touches[lab][window] |= cells == lab
+                padded = np.zeros(shape, dtype=bool)
+                padded[window] = cells == INTERIOR
+                all_interior &= padded
+    near = np.flatnonzero(touches[BOUNDARY].ravel() & ~fixed)
+    inside = all_interior.ravel() & ~fixed
+    if near.size:
+        inside[near] = winding_numbers(grid.node_positions(near), cage) > 0.5
+    labels = np.zeros(n_nodes, dtype=np.uint8)
+    labels[inside] = UNKNOWN
+    labels[fixed] = FIXED
+
+    tri = np.asarray(cage.triangles, dtype=np.int64)
+    rows, cols, vals = [], [], []                      # known values (FIXED and extension)
+    fixed_nodes = np.flatnonzero(fixed)
+    c = first_crossing[fixed_nodes, nearest_dir[fixed_nodes]]
+    rows.append(np.repeat(fixed_nodes, 3))
+    cols.append(tri[X["triangle"][c]].ravel())
+    vals.append(X["bary"][c].ravel())
+
+    # the operator at the unknowns
+    unknown = np.flatnonzero(inside)
+    diag = np.zeros(n_nodes)
+    links = np.zeros(n_nodes, dtype=np.uint8)
+    r_rows, r_cols, r_vals = [], [], []
+    repaired = []
+    signs = np.array([-1, 1])
+    for direction in range(6):
+        axis, sign = divmod(direction, 2)
+        neighbour = unknown + signs[sign] * strides[axis]
+        th = first_theta[unknown, direction]
+        crossed = th <= 1
+        w = np.where(crossed, 1 / np.where(crossed, th, 1), 1.0)
+        diag[unknown] += w
+        lab = labels[neighbour]
+        linked = ~crossed & (lab == UNKNOWN)
+        links[unknown[linked]] |= np.uint8(1 << direction)
+        cu = first_crossing[unknown[crossed], direction]
+        r_rows.append(np.repeat(unknown[crossed], 3))
+        r_cols.append(tri[X["triangle"][cu]].ravel())
+        r_vals.append((X["bary"][cu] * w[crossed][:, None]).ravel())
+        to_fixed = ~crossed & (lab == FIXED)
+        if to_fixed.any():
+            r_rows.append(("fixed", unknown[to_fixed], neighbour[to_fixed]))
+        leak = ~crossed & (lab == EXTERIOR)
+        if leak.any():
+            repaired.append((unknown[leak], neighbour[leak], direction))
+    n_repaired = 0
+    for i, nb, direction in repaired:
+        n_repaired += len(i)
+        mid = 0.5 * (grid.node_positions(i) + grid.node_positions(nb))
+        t, bary, _ = closest_cage_points(mid, cage)
+        diag[i] += 2.0 - 1.0                            # weight 1/0.5 instead of the 1 counted
+        r_rows.append(np.repeat(i, 3))
+        r_cols.append(tri[t].ravel())
+        r_vals.append((2 * bary).ravel())
+    known = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(n_nodes, V))
+    rhs_parts = []
+    for a in r_rows:
+        if isinstance(a, tuple):
+            _, i, nb = a
+            block = known[nb].tocoo()
+            rhs_parts.append(sparse.csr_matrix((block.data, (i[block.row], block.col)), shape=(n_nodes, V)))
+    coo_rows = [a for a in r_rows if not isinstance(a, tuple)]
+    rhs = sparse.csr_matrix((np.concatenate(r_vals) if r_vals else np.zeros(0),
+                             (np.concatenate(coo_rows) if coo_rows else np.zeros(0, np.int64),
+                              np.concatenate(r_cols) if r_cols else np.zeros(0, np.int64))),
+                            shape=(n_nodes, V))
+    for part in rhs_parts:
+        rhs = rhs + part
+
+    # extension at the exterior corners of non-exterior cells: the hat values at the node's own
+    # crossings within one cell (constant extension across the cage along the axis), weighted by
+    # 1/theta; nodes with none get the hat values at their closest cage point
+    needed = np.flatnonzero((touches[BOUNDARY] | touches[INTERIOR]).ravel() & (labels == EXTERIOR))
+    if needed.size:
+        th = first_theta[needed]
+        has = np.isfinite(th) & (th <= 1)
+        with_crossing = has.any(axis=1)
+        e_rows, e_cols, e_vals = [], [], []
+        sub = np.flatnonzero(with_crossing)
+        if sub.size:
+            weight = np.where(has[sub], 1 / np.maximum(np.where(has[sub], th[sub], 1), THETA_MIN), 0)
+            weight /= weight.sum(axis=1, keepdims=True)
+            for direction in range(6):
+                ok = has[sub, direction]
+                cu = first_crossing[needed[sub[ok]], direction]
+                e_rows.append(np.repeat(needed[sub[ok]], 3))
+                e_cols.append(tri[X["triangle"][cu]].ravel())
+                e_vals.append((X["bary"][cu] * weight[ok, direction][:, None]).ravel())
+        rest = needed[~with_crossing]
+        if rest.size:
+            t, bary, _ = closest_cage_points(grid.node_positions(rest), cage)
+            e_rows.append(np.repeat(rest, 3))
+            e_cols.append(tri[t].ravel())
+            e_vals.append(bary.ravel())
+        known = known + sparse.csr_matrix((np.concatenate(e_vals), (np.concatenate(e_rows),
+                                                                    np.concatenate(e_cols))),
+                                          shape=(n_nodes, V))
+    known.sum_duplicates()
+    rhs.sum_duplicates()
+    return BoundaryScheme(labels=labels.reshape(shape), theta=first_theta, diag=diag, links=links,
+                          rhs=rhs.tocsr(), known=known.tocsr(), repaired=n_repaired,
+                          fixed_nodes=fixed_nodes, unknown_nodes=unknown)

@@ -2,8 +2,8 @@
 articulation", SIGGRAPH 2007): a Laplace solve on a voxel grid, in OpenCL, with sparse weights.
 
 Steps (see :func:`harmonic_coordinates`): a grid over the cage (:mod:`spacedeform.grid`: cubic
-cells, robust exterior / boundary / interior classification); boundary values at the nodes of
-boundary cells; one Laplace solve per cage vertex, LANES vertices at a time
+cells, robust exterior / boundary / interior classification); the cage's hat functions imposed
+on the cage where grid edges cross it (:func:`spacedeform.grid.boundary_scheme`); one Laplace solve per cage vertex, LANES vertices at a time
 (:mod:`spacedeform.laplace`: multigrid-preconditioned conjugate gradients); trilinear
 interpolation at the query points; small weights dropped and the rows corrected.
 """
@@ -12,25 +12,19 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import NUMPY, canonical_dtype, resolve_device
-from .grid import (FIXED, UNKNOWN, Grid, classify_cells, closest_cage_points, interpolation_matrices, locate, node_labels,
-                   points_inside)
+from .grid import (EXTERIOR, FIXED, THETA_MIN, UNKNOWN, Grid, boundary_scheme, classify_cells,
+                   interpolation_matrices, locate, points_inside)
 from .laplace import LaplaceSolver
 from .mvc import mean_value_coordinates, mean_value_weights_numpy, normalized_cage_frame
 from .outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
 from .progress import progress_bar
 
-#: Every kept weight may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
+#: Every kept weight's gradient may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
 CORRECTION_FLOOR = 1e-3
-#: Largest relative change of a kept weight allowed by the row correction (else: sum only).
-CORRECTION_LIMIT = 0.5
-#: Boundary values missing linear precision by more than this (cage sizes) are re-evaluated.
-REPRODUCTION_CHECK = 1e-10
-#: Boundary nodes whose mean value coordinates go below minus this get hat functions instead.
-MVC_NEGATIVE_LIMIT = 0.05
-#: Vertices that carry most of the correction of those hat functions.
-LOCAL_VERTICES = 8
-#: Offset (cage sizes) of that re-evaluation.
-OFFSET_STEP = 1e-5
+#: Newton iterations of the positive row correction at most.
+CORRECTION_ITERATIONS = 60
+#: The row correction stops when the point is reproduced to this (cage sizes).
+CORRECTION_TOLERANCE = 1e-13
 #: Step of the finite differences giving MVC gradients outside the cage (cage sizes).
 MVC_GRADIENT_STEP = 1e-5
 
@@ -110,48 +104,43 @@ def _scatter_rows(matrix, rows, n):
     return sparse.csr_matrix((matrix.data, (rows[matrix.row], matrix.col)), shape=(n, matrix.shape[1]))
 
 
-def sparse_weights(weights, gradients, points, cage, threshold):
+def sparse_weights(weights, gradients, points, cage, threshold, report=None):
     """Drop weights below ``threshold`` and correct each row (module doc of :func:`harmonic_coordinates`).
 
     ``weights`` is a sparse (n, V) matrix of raw interpolated values; ``gradients`` three such
-    matrices or None. Returns CSR matrices (the gradients on the weights' pattern).
+    matrices or None. Returns CSR matrices (the gradients on the weights' pattern). ``report``
+    (a dict), if given, receives ``unreproduced`` (rows whose point the correction could not
+    reproduce to CORRECTION_TOLERANCE) and ``reproduction_deviation`` (their largest error, in
+    cage sizes).
     """
     weights = sparse.csr_matrix(weights)
+    if report is not None:
+        report.update(unreproduced=0, reproduction_deviation=0.0)
     if threshold <= 0:
         return weights, None if gradients is None else [sparse.csr_matrix(g) for g in gradients]
-    weights.data[np.abs(weights.data) < threshold] = 0
+    weights.data[weights.data < threshold] = 0          # negative values too (solver rounding)
     weights.eliminate_zeros()
     weights.sort_indices()
     n, V = weights.shape
     row = np.repeat(np.arange(n), np.diff(weights.indptr))
-    col = weights.indices
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    d = local_vertices[col] - local_points[row]                   # (nnz, 3)
-    w = weights.data.astype(np.float64)
-    s = np.bincount(row, weights=w, minlength=n)
-    m = np.stack([np.bincount(row, weights=w * d[:, a], minlength=n) for a in range(3)], axis=1)
-    omega = np.abs(w) + CORRECTION_FLOOR
-    K = _moment_matrices(omega, d, row, n)
-    rhs = np.concatenate([(1 - s)[:, None], -m], axis=1)
-    lam = _solve_rows(K, rhs)
-    change = lam[row, 0] + np.einsum("ij,ij->i", lam[row, 1:], d)
-    bad_rows = np.unique(row[np.abs(change) > CORRECTION_LIMIT])
-    corrected = w + omega * change
-    fallback = np.isin(row, bad_rows)
-    if bad_rows.size:  # fall back to the sum alone for rows the affine factor would distort
-        sums = np.bincount(row, weights=w, minlength=n)
-        corrected[fallback] = w[fallback] / sums[row[fallback]]
+    d = local_vertices[weights.indices] - local_points[row]                   # (nnz, 3)
+    corrected, deviation = _positive_correction(weights.data.astype(np.float64), d, row, weights.indptr, n)
+    if report is not None:
+        bad = deviation > CORRECTION_TOLERANCE
+        report.update(unreproduced=int(bad.sum()),
+                      reproduction_deviation=float(deviation.max()) if n else 0.0)
     weights = sparse.csr_matrix((corrected.astype(weights.dtype), weights.indices, weights.indptr),
                                 shape=weights.shape)
     if gradients is None:
         return weights, None
     # gradients on the weights' pattern, corrected so that sum_i grad w_i = 0 and
     # sum_i grad w_i (v_i - x)^T = I (the derivatives of both reproduction identities)
+    omega = np.abs(corrected) + CORRECTION_FLOOR
     K = _moment_matrices(omega, d, row, n)
     out = []
     for axis, g in enumerate(gradients):
-        raw_values = _on_pattern(sparse.csr_matrix(g), weights)
-        values = raw_values
+        values = _on_pattern(sparse.csr_matrix(g), weights)
         e = np.zeros((n, 3))
         e[:, axis] = 1.0 / cage.scale
         rhs = np.concatenate([-np.bincount(row, weights=values, minlength=n)[:, None],
@@ -159,11 +148,87 @@ def sparse_weights(weights, gradients, points, cage, threshold):
                                             for a in range(3)], axis=1)], axis=1)
         mu = _solve_rows(K, rhs)
         values = values + omega * (mu[row, 0] + np.einsum("ij,ij->i", mu[row, 1:], d))
-        if bad_rows.size:
-            values[fallback] = raw_values[fallback]
         out.append(sparse.csr_matrix((values.astype(weights.dtype), weights.indices, weights.indptr),
                                      shape=weights.shape))
     return weights, out
+
+
+def _positive_correction(w, d, row, indptr, n):
+    """Exponential tilting of each row: ``w_i exp(mu . d_i) / Z``, with ``mu`` minimising the
+    convex ``log sum_i w_i exp(mu . d_i)``, whose stationary point reproduces the point exactly
+    (``sum w_i d_i = 0``) with an exact partition of unity; the result is the closest positive
+    weights to ``w`` in relative entropy with both properties. It exists when the point lies
+    strictly inside the convex hull of the row's kept vertices (relative interior); otherwise the
+    minimisation moves towards the nearest face of that hull and stops after
+    CORRECTION_ITERATIONS. Damped Newton, vectorised over rows. Returns the weights and each row's
+    remaining reproduction error (normalised cage frame)."""
+    out = w.copy()
+    deviation = np.zeros(n)
+    active = np.flatnonzero(np.diff(indptr) > 0)
+    mu = np.zeros((n, 3))
+
+    def entries(rows):
+        counts = indptr[rows + 1] - indptr[rows]
+        first = np.repeat(indptr[rows] - np.cumsum(counts) + counts, counts)
+        return np.arange(counts.sum()) + first, np.repeat(np.arange(len(rows)), counts), counts
+
+    def evaluate(mu_rows, idx, local, counts):
+        s = np.einsum("ij,ij->i", d[idx], mu_rows[local])
+        starts = np.cumsum(counts) - counts
+        top = np.maximum.reduceat(s, starts)
+        e = w[idx] * np.exp(s - top[local])
+        Z = np.bincount(local, weights=e, minlength=len(counts))
+        return e, Z, np.log(Z) + top
+
+    for iteration in range(CORRECTION_ITERATIONS + 1):
+        if active.size == 0:
+            break
+        idx, local, counts = entries(active)
+        m = len(active)
+        e, Z, F = evaluate(mu[active], idx, local, counts)
+        p = e / Z[local]
+        dd = d[idx]
+        g = np.stack([np.bincount(local, weights=p * dd[:, a], minlength=m) for a in range(3)], axis=1)
+        out[idx] = p
+        deviation[active] = np.abs(g).max(axis=1)
+        going = deviation[active] > CORRECTION_TOLERANCE
+        if iteration == CORRECTION_ITERATIONS or not going.any():
+            break
+        if not going.all():                            # continue with the rows left
+            active = active[going]
+            idx, local, counts = entries(active)
+            m = len(active)
+            e, Z, F = evaluate(mu[active], idx, local, counts)
+            p = e / Z[local]
+            dd = d[idx]
+            g = g[going]
+        H = np.zeros((m, 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                H[:, a, b] = H[:, b, a] = np.bincount(local, weights=p * dd[:, a] * dd[:, b], minlength=m)
+        H -= g[:, :, None] * g[:, None, :]
+        scale = np.trace(H, axis1=1, axis2=2)
+        H += (1e-12 * np.maximum(scale, 1e-300))[:, None, None] * np.eye(3)
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        slope = np.einsum("ij,ij->i", g, step)
+        base = mu[active]
+        new = base.copy()
+        trying = np.arange(m)                          # rows of the line search left (local)
+        t = 1.0
+        for _ in range(30):
+            trial = base[trying] + t * step[trying]
+            sub = entries(active[trying])
+            F_trial = evaluate(trial, *sub)[2]
+            ok = F_trial <= F[trying] + 1e-4 * t * slope[trying]
+            new[trying[ok]] = trial[ok]
+            trying = trying[~ok]
+            if trying.size == 0:
+                break
+            t *= 0.5
+        stuck = np.all(new == base, axis=1)
+        mu[active] = new
+        active = active[~stuck] if not stuck.all() else active[:0]
+    return out, deviation
 
 
 def _on_pattern(matrix, pattern):
@@ -190,58 +255,6 @@ def _solve_rows(K, rhs):
     return np.linalg.solve(regular, rhs[..., None])[..., 0]
 
 
-def _boundary_values(grid, fixed_nodes, cage, engine):
-    """Mean value coordinates (float64) of the fixed nodes: (len(fixed_nodes), V).
-
-    Nodes often lie (to rounding) in the plane of a cage face outside that face (grid planes
-    through symmetric cages), where the MVC formulas lose accuracy as rounding / distance to the
-    plane. Every node whose weights miss linear precision by more than REPRODUCTION_CHECK (cage
-    sizes) is re-evaluated as the mean of its MVC at x + s and x - s, a small fixed offset s
-    (off the plane, MVC smooth there): that mean reproduces x exactly and differs from MVC(x)
-    by O(|s|^2).
-    """
-    positions = grid.node_positions(fixed_nodes)
-    local_points, local_vertices = normalized_cage_frame(cage, positions)
-    if engine != NUMPY and engine.has_float64:
-        coordinates = mean_value_coordinates(positions, cage, dtype="float64", device=engine, progress=False)
-        values = np.array(coordinates.weights, dtype=np.float64)
-    else:
-        values = mean_value_weights_numpy(local_points, local_vertices, cage.triangles)
-    error = np.abs(values @ local_vertices - local_points).max(axis=1)
-    bad = np.flatnonzero(error > REPRODUCTION_CHECK)
-    if bad.size:
-        offset = OFFSET_STEP * np.array([0.5773502691896258, 0.6172133998483676, 0.5345224838248488])
-        values[bad] = 0.5 * (
-            mean_value_weights_numpy(local_points[bad] + offset, local_vertices, cage.triangles)
-            + mean_value_weights_numpy(local_points[bad] - offset, local_vertices, cage.triangles))
-    wild = np.flatnonzero(values.min(axis=1) < -MVC_NEGATIVE_LIMIT)
-    if wild.size:
-        values[wild] = _local_linear_values(positions[wild], cage)
-    return values, wild.size
-
-
-def _local_linear_values(positions, cage):
-    """Boundary values near the hat functions at the closest cage point, corrected to reproduce
-    the node exactly: the least change (weighted towards the nearest LOCAL_VERTICES vertices)
-    that restores the partition of unity and linear precision."""
-    triangle, bary, _ = closest_cage_points(positions, cage)
-    n, V = len(positions), cage.n_vertices
-    hat = np.zeros((n, V))
-    for k in range(3):
-        np.add.at(hat, (np.arange(n), cage.triangles[triangle, k]), bary[:, k])
-    local_vertices = (cage.vertices - cage.centre) / cage.scale
-    local = (positions - cage.centre) / cage.scale
-    distance = np.linalg.norm(local_vertices[None] - local[:, None], axis=2)        # (n, V)
-    reach = np.sort(distance, axis=1)[:, min(LOCAL_VERTICES, V) - 1]
-    omega = np.exp(-(distance / reach[:, None]) ** 2)
-    A = np.concatenate([np.ones((V, 1)), local_vertices], axis=1)                   # (V, 4)
-    target = np.concatenate([np.ones((n, 1)), local], axis=1)                       # (n, 4)
-    residual = target - hat @ A                                                     # (n, 4)
-    M = np.einsum("nv,va,vb->nab", omega, A, A)
-    lam = np.linalg.solve(M + 1e-14 * np.eye(4), residual[..., None])[..., 0]
-    return hat + omega * (lam @ A.T)
-
-
 def _mvc_gradients(points, cage):
     """Gradients of mean value coordinates by central differences of the float64 twin."""
     local_points, local_vertices = normalized_cage_frame(cage, points)
@@ -266,26 +279,43 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     border, the rest is interior (see :mod:`spacedeform.grid`: thin parts, faces on grid planes
     and narrow gaps do not leak).
 
-    **Boundary values.** Every corner of a boundary cell gets the cage vertices' *mean value
-    coordinates* there (float64). MVC reproduce linear functions exactly, and so does the 7-point
-    Laplacian, so the discrete coordinates keep linear precision (affine cage motions are
-    reproduced to the solver's tolerance); MVC also interpolate the cage, so on the surface they
-    are the vertices' hat functions, as the paper asks. The price: within one cell of a concave
-    part of the cage MVC may be slightly negative, so the grid functions may be too (by far less
-    than the threshold below in the cages tested); taking the hat function at the nearest cage
-    point instead would keep signs but lose linear precision by O(h).
+    **Boundary values: the cage's hat functions on the cage** (a symmetric Shortley-Weller
+    scheme, :func:`spacedeform.grid.boundary_scheme`). The unknowns are the grid nodes inside the
+    cage (winding number). For an unknown node i and each axis neighbour n: if the edge i -> n
+    crosses the cage at a fraction theta in (0, 1] of the spacing (first crossing), n is replaced
+    by the crossing point, whose value is known (the barycentric hat values of the crossed face:
+    three non-zeros) with coupling weight 1/theta; otherwise the coupling to n has weight 1. The
+    equation is ``sum_n w_n (u_n - u_i) = 0``. It is exact on linear functions (along each axis,
+    ``(u_E - u_i)/theta_E + (u_W - u_i)/theta_W = 0`` holds for linear u), symmetric positive
+    definite between the unknowns (the cut edges go to the right-hand side) and an M-matrix, so
+    by the discrete maximum principle every grid value lies in [0, 1] (to the solver's tolerance)
+    and the values reproduce affine functions at the nodes (to the solver's tolerance).
+    A node within THETA_MIN (1e-4) cells of the cage along an axis becomes a Dirichlet node with
+    that crossing's hat values (costing at most 1e-4 cells of linear precision there).
+
+    **Exterior corners.** Cells cut by the cage have corners outside it. Each such corner gets the
+    hat values at its own crossings within one cell (a constant extension across the cage along
+    each axis), averaged with weights 1/theta, or the hat values at its closest cage point if no
+    axis edge from it crosses the cage. These are non-negative and sum to one, but are not
+    linear-precise: raw interpolated weights (``threshold=0``) in those cells miss affine
+    reproduction by up to about 1e-2 of the cage size at 32^3 (measured), which the row
+    correction below removes.
 
     **Solve.** One Laplace solve per cage vertex, all sharing one operator, LANES (16 in float32)
     vertices at a time: multigrid-preconditioned conjugate gradients (why: see
     :mod:`spacedeform.laplace`), until every lane's relative residual ``||b - Ax|| / ||b||`` is
-    at most ``tolerance``. Memory: five grid vectors of LANES values, whatever V.
+    at most ``tolerance`` (residuals scaled by the inverse diagonal). Memory: six grid vectors of LANES values, whatever V.
 
     **Weights.** Trilinear interpolation of the grid functions at the points; weights below
-    ``threshold`` in magnitude are dropped (as Blender's Mesh Deform does, 1e-5) and each row
-    corrected: every kept weight moves by ``(|w_i| + 1e-3) (a + b.(v_i - x))``, the least such change that
-    restores both the partition of unity and the reproduction of the point (Blender restores only
-    the sum). Signs and sparsity are kept; a row whose change would exceed CORRECTION_LIMIT
-    relative is only rescaled to sum to one.
+    ``threshold`` are dropped (as Blender's Mesh Deform does, 1e-5) and each row corrected by an
+    exponential tilting ``w_i exp(mu . (v_i - x)) / Z`` (the closest weights to the kept ones in
+    relative entropy that sum to one and reproduce the point; Blender restores only the sum).
+    The tilting keeps every weight positive, so the correction never introduces negative weights;
+    it reproduces the point exactly whenever the point lies strictly inside the convex hull of
+    the row's kept vertices. Otherwise (a point within rounding of a face of that hull) it stops
+    after CORRECTION_ITERATIONS Newton steps; ``parameters`` reports the number of rows left above
+    CORRECTION_TOLERANCE (``unreproduced``) and their largest error (``reproduction_deviation``,
+    in cage sizes: at most about 1e-8 in the cages tested).
 
     Parameters
     ----------
@@ -322,7 +352,8 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     Coordinates
         ``weights`` a sparse CSR (n, V) matrix; ``inside`` the points inside the cage;
         ``parameters`` records resolution, tolerance, threshold, dtype, outside, the grid, the
-        solver's iterations (total and per batch) and its largest final relative residual;
+        solver's iterations (total and per batch) and its largest final relative residual,
+        the node counts, and the row correction's ``unreproduced`` / ``reproduction_deviation``;
         ``grid`` is the :class:`HarmonicGrid` when ``keep_grid``, else None.
     """
     points = as_query_points(points)
@@ -335,30 +366,30 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     used_dtype = "float64" if engine == NUMPY else engine.check_dtype(canonical_dtype(dtype))
     grid = Grid.around(cage, resolution)
     cells = classify_cells(grid, cage)
-    nodes = node_labels(cells)
     inside = points_inside(grid, cells, points, cage)
     if outside == "error" and not inside.all():
         raise ValueError(outside_message(points, inside, "harmonic"))
 
-    flat = nodes.ravel()
-    fixed_nodes = np.flatnonzero(flat == FIXED)
-    boundary, hat_nodes = _boundary_values(grid, fixed_nodes, cage, engine)
-    solver = LaplaceSolver(nodes == UNKNOWN, engine, used_dtype, tolerance=tolerance,
-                           max_iterations=max_iterations)
+    scheme = boundary_scheme(grid, cage, cells)
+    nodes = scheme.labels
+    solver = LaplaceSolver(nodes == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
+                           tolerance=tolerance, max_iterations=max_iterations)
     lanes = solver.lanes
     real = np.float64 if engine == NUMPY else np.dtype(used_dtype).type
     rows = np.flatnonzero(inside)
     T, dT = interpolation_matrices(grid, points[rows], gradients=gradients)
     V = cage.n_vertices
+    rhs = scheme.rhs.tocsc()
     raw, raw_gradients, kept = [], [[], [], []], []
     iterations, residual = [], 0.0
-    fixed_values = np.zeros((grid.n_nodes, lanes), dtype=real)
+    batch = np.zeros((grid.n_nodes, lanes), dtype=real)
     with progress_bar(V, "harmonic coordinates", progress) as bar:
         for first in range(0, V, lanes):
             count = min(lanes, V - first)
-            fixed_values[...] = 0
-            fixed_values[fixed_nodes, :count] = boundary[:, first:first + count]
-            values, its, res = solver.solve(fixed_values)
+            batch[...] = 0
+            block = rhs[:, first:first + count].tocoo()
+            batch[block.row, block.col] = block.data
+            values, its, res = solver.solve(batch)
             values = values[:, :count]
             iterations.append(its)
             residual = max(residual, float(res[:count].max()))
@@ -367,12 +398,14 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
                 for axis in range(3):
                     raw_gradients[axis].append(sparse.csr_matrix(np.asarray(dT[axis] @ values)))
             if keep_grid:
-                values = np.where(np.abs(values) >= threshold, values, 0)
-                kept.append(sparse.csr_matrix(values))
+                kept.append(sparse.csr_matrix(values.astype(np.float64)))
             bar.update(count)
-    weights = sparse.hstack(raw, format="csr") if raw else sparse.csr_matrix((0, V))
-    grads = [sparse.hstack(g, format="csr") for g in raw_gradients] if gradients else None
-    weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold)
+    known = scheme.known
+    weights = (sparse.hstack(raw, format="csr") if raw else sparse.csr_matrix((len(rows), V))) + T @ known
+    grads = ([sparse.hstack(g, format="csr") + d @ known for g, d in zip(raw_gradients, dT)]
+             if gradients else None)
+    report = {}
+    weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold, report)
     weights = _scatter_rows(weights, rows, len(points))
     grads = None if grads is None else [_scatter_rows(g, rows, len(points)) for g in grads]
 
@@ -392,16 +425,23 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         "resolution": int(resolution), "tolerance": float(tolerance), "threshold": float(threshold),
         "dtype": used_dtype, "outside": outside, "grid": grid.to_dict(),
         "solver": "multigrid-preconditioned conjugate gradients",
+        "boundary": "symmetric Shortley-Weller (hat functions at the edge crossings)",
         "multigrid_levels": len(solver.masks),
         "iterations": int(sum(iterations)), "batch_iterations": [int(i) for i in iterations],
-        "residual": residual, "unknown_nodes": int((flat == UNKNOWN).sum()),
-        "fixed_nodes": int(fixed_nodes.size), "hat_nodes": int(hat_nodes),
+        "residual": residual, "unknown_nodes": int(scheme.unknown_nodes.size),
+        "fixed_nodes": int(scheme.fixed_nodes.size), "cut_edges": int(np.isfinite(scheme.theta[
+            scheme.unknown_nodes]).sum() if scheme.unknown_nodes.size else 0),
+        "repaired_edges": int(scheme.repaired), "unreproduced": report["unreproduced"],
+        "reproduction_deviation": report["reproduction_deviation"],
     }
     coordinates = Coordinates(weights, cage, "harmonic", parameters, gradients=grads, inside=inside,
                               fixed_points=fixed_points)
     coordinates.grid = None
     if keep_grid:
         values = sparse.hstack(kept, format="csr") if kept else sparse.csr_matrix((grid.n_nodes, V))
+        values = (values + known).tocsr()
+        values.data[np.abs(values.data) < threshold] = 0
+        values.eliminate_zeros()
         coordinates.grid = HarmonicGrid(grid, cage, nodes, cells, values, threshold)
     return coordinates
 

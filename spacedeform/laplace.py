@@ -1,21 +1,29 @@
 """The grid Laplace solve of harmonic coordinates: multigrid-preconditioned conjugate gradients,
 in OpenCL (``kernels/harmonic.cl``) and in its NumPy twin, for many right-hand sides at once.
 
-Why this method. The system is the 7-point Laplacian on the unknown (interior) nodes of a box
-grid, with Dirichlet values on the boundary nodes: symmetric positive definite, one operator for
-all V cage vertices. A direct factorisation (what Blender's Mesh Deform does with SparseLU) costs
-O(N^2) memory and time in 3D and cannot run on the device; plain Jacobi or Gauss-Seidel needs
-O(N^(2/3)) sweeps. Geometric multigrid needs a number of iterations independent of the grid, but
-rediscretised coarse grids represent an irregular (embedded) domain badly near its boundary, so
-V-cycles alone lose their rate there. Used as the preconditioner of conjugate gradients, the
-V-cycle (red-black Gauss-Seidel, red then black before the coarse correction and black then red
-after: a symmetric operator) gives a robust 10-20 iterations for a 1e-6 relative residual at any
-resolution. Every kernel is a stencil or a vector update over nodes that each hold LANES
-right-hand sides as one vector, so the work is contiguous and vectorised; memory is five fine
-vectors of LANES values per node plus about a seventh of that for the coarse levels, whatever V.
+Why this method. The system is the symmetric Shortley-Weller discretisation of the Laplacian on the
+unknown (inside) nodes of a box grid (see :func:`spacedeform.grid.boundary_scheme`): a 7-point
+stencil whose edges cut by the cage are shortened to the crossing (weight 1/theta on the diagonal,
+the crossing's known value in the right-hand side). Symmetric positive definite, an M-matrix, one
+operator for all V cage vertices. A direct factorisation (what Blender's Mesh Deform does with
+SparseLU) costs O(N^2) memory and time in 3D and cannot run on the device; plain Jacobi or
+Gauss-Seidel needs O(N^(2/3)) sweeps. Geometric multigrid needs a number of iterations independent
+of the grid, but rediscretised coarse grids represent an irregular (embedded) domain badly near its
+boundary, so V-cycles alone lose their rate there. Used as the preconditioner of conjugate
+gradients, the V-cycle (red-black Gauss-Seidel with the fine operator's own diagonal and links, red
+then black before the coarse correction and black then red after: a symmetric operator; coarse
+levels are the plain 7-point Laplacian on the coarsened unknown mask) gives a robust 5-11
+iterations for a 1e-6 relative residual at 32^3 to 128^3. Gauss-Seidel solves the stiff rows of
+short cut edges (diagonal up to 1/THETA_MIN) exactly, so they do not slow the iteration. Every
+kernel is a stencil or a vector update over nodes that each hold LANES right-hand sides as one
+vector, so the work is contiguous and vectorised; memory is six fine vectors of LANES values per
+node (x, r, p, q, z and the right-hand side) plus about a seventh of that for the coarse levels,
+plus one scalar diagonal and one byte of links per node, whatever V.
 
-Stopping rule: every lane's recursive residual ``||b - A x|| <= tolerance * ||b||`` (2-norms
-over the unknown nodes). The reported residual is the same ratio recomputed from the solution.
+Stopping rule: every lane's recursive residual, scaled by the inverse diagonal,
+``||D^-1 (b - A x)|| <= tolerance * ||D^-1 b||`` (2-norms over the unknown nodes; the scaling
+measures residuals in the units of the solution, so the large rows of short cut edges do not
+dominate the norms). The reported residual is the same ratio recomputed from the solution.
 """
 import numpy as np
 
@@ -40,24 +48,36 @@ def multigrid_masks(unknown):
     return masks
 
 
-def laplace_system(unknown, fixed_values):
-    """The grid system as SciPy matrices, for direct solves (tests, benchmarks).
+def coarse_operators(masks):
+    """(diag, links) of every coarse level: the plain 7-point Laplacian on its unknown nodes."""
+    out = []
+    for mask in masks[1:]:
+        diag = np.where(mask, 6.0, 0.0).ravel()
+        links = np.where(mask, 0x3F, 0).astype(np.uint8).ravel()
+        out.append((diag, links))
+    return out
+
+
+def laplace_system(unknown, diag, links):
+    """The grid operator as a SciPy matrix, for direct solves (tests, benchmarks).
 
     Parameters
     ----------
     unknown : (nz, ny, nx) bool ndarray
         Nodes solved for (never on the border).
-    fixed_values : (nz, ny, nx, m) ndarray
-        Values of the fixed nodes (those at unknown nodes are ignored).
+    diag : (nodes,) ndarray
+        Diagonal at the unknowns (sum of the coupling weights of the boundary scheme).
+    links : (nodes,) uint8 ndarray
+        Bit ``2 * axis + (0: -, 1: +)`` set where an unknown is coupled (weight 1) to the
+        unknown neighbour in that direction.
 
     Returns
     -------
     A : (u, u) sparse CSR matrix
-        7-point Laplacian (6 on the diagonal, -1 per unknown neighbour), in C order of the nodes.
-    B : (u, m) ndarray
-        Sums of the fixed neighbours' values.
+        ``diag`` on the diagonal, -1 per linked unknown neighbour, in C order of the nodes
+        (symmetric: links are symmetric).
     index : (u,) ndarray of int64
-        Flat node index of each unknown.
+        Flat node index of each unknown; the right-hand sides are ``rhs[index]``.
     """
     from scipy import sparse
 
@@ -65,36 +85,41 @@ def laplace_system(unknown, fixed_values):
     index = np.flatnonzero(unknown)
     position = np.full(unknown.size, -1, dtype=np.int64)
     position[index] = np.arange(len(index))
-    flat_values = fixed_values.reshape(unknown.size, -1).astype(np.float64)
     strides = [1, shape[2], shape[1] * shape[2]]
     rows, cols = [np.arange(len(index))], [np.arange(len(index))]
-    data = [np.full(len(index), 6.0)]
-    B = np.zeros((len(index), flat_values.shape[1]))
-    for stride in strides:
-        for sign in (-1, 1):
-            neighbour = index + sign * stride
-            inner = position[neighbour] >= 0
-            rows.append(np.flatnonzero(inner))
-            cols.append(position[neighbour[inner]])
-            data.append(np.full(inner.sum(), -1.0))
-            B[~inner] += flat_values[neighbour[~inner]]
+    data = [np.asarray(diag, dtype=np.float64)[index]]
+    own = np.asarray(links)[index]
+    for direction in range(6):
+        axis, sign = divmod(direction, 2)
+        neighbour = index + (1 if sign else -1) * strides[axis]
+        linked = (own >> direction) & 1 == 1
+        rows.append(np.flatnonzero(linked))
+        cols.append(position[neighbour[linked]])
+        data.append(np.full(int(linked.sum()), -1.0))
     A = sparse.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(len(index), len(index)))
-    return A, B, index
+    return A, index
 
 
 class _NumpyBackend:
     """Float64 NumPy twin of the kernels; vectors are (nz, ny, nx, lanes) arrays."""
 
-    def __init__(self, masks, lanes, real):
+    def __init__(self, masks, operators, lanes, real):
         self.masks = masks
         self.lanes = lanes
         self.real = real
         self.colours = []
-        for mask in masks:
+        self.diag, self.couplings, self.weight = [], [], None
+        for mask, (diag, links) in zip(masks, operators):
             k, j, i = np.indices(mask.shape)
             parity = (i + j + k) % 2
             self.colours.append([mask & (parity == c) for c in (0, 1)])
+            links = np.asarray(links).reshape(mask.shape)
+            self.couplings.append([((links >> d) & 1).astype(real)[..., None] for d in range(6)])
+            d = np.asarray(diag, dtype=real).reshape(mask.shape)[..., None]
+            self.diag.append(np.where(d > 0, d, 1))
+        d0 = np.asarray(operators[0][0], dtype=np.float64).reshape(masks[0].shape)
+        self.weight = np.where(d0 > 0, 1 / np.where(d0 > 0, d0, 1), 0)[masks[0]][:, None] ** 2
 
     def vector(self, level):
         return np.zeros(self.masks[level].shape + (self.lanes,), dtype=self.real)
@@ -111,28 +136,27 @@ class _NumpyBackend:
     def copy(self, source, target):
         target[...] = source
 
-    @staticmethod
-    def _neighbour_sum(u):
+    def _neighbour_sum(self, level, u):
+        c = self.couplings[level]
         s = np.zeros_like(u)
-        c = s[1:-1, 1:-1, 1:-1]
-        c += u[1:-1, 1:-1, :-2] + u[1:-1, 1:-1, 2:] + u[1:-1, :-2, 1:-1] + u[1:-1, 2:, 1:-1]
-        c += u[:-2, 1:-1, 1:-1] + u[2:, 1:-1, 1:-1]
+        inner = (slice(1, -1),) * 3
+        shifted = [u[1:-1, 1:-1, :-2], u[1:-1, 1:-1, 2:], u[1:-1, :-2, 1:-1], u[1:-1, 2:, 1:-1],
+                   u[:-2, 1:-1, 1:-1], u[2:, 1:-1, 1:-1]]
+        for d in range(6):
+            s[inner] += c[d][inner] * shifted[d]
         return s
 
     def laplacian(self, level, p, q):
         mask = self.masks[level]
-        q[mask] = (6 * p - self._neighbour_sum(p))[mask]
+        q[mask] = (self.diag[level] * p - self._neighbour_sum(level, p))[mask]
 
     def residual(self, level, u, f, r):
         mask = self.masks[level]
-        value = self._neighbour_sum(u) - 6 * u
-        if f is not None:
-            value += f
-        r[mask] = value[mask]
+        r[mask] = (f + self._neighbour_sum(level, u) - self.diag[level] * u)[mask]
 
     def smooth(self, level, u, f, colour):
         where = self.colours[level][colour]
-        u[where] = ((f + self._neighbour_sum(u)) / 6)[where]
+        u[where] = ((f + self._neighbour_sum(level, u)) / self.diag[level])[where]
 
     def restrict(self, level, r, fc):
         a = r
@@ -164,15 +188,16 @@ class _NumpyBackend:
         p[mask] = z[mask] + beta * p[mask]
 
     def dot_pair(self, a, b, c):
+        """a.b and the diagonally scaled a.c, sum a c / diag^2, per lane."""
         mask = self.masks[0]
         am = a[mask].astype(np.float64)
-        return np.einsum("nl,nl->l", am, b[mask]), np.einsum("nl,nl->l", am, c[mask])
+        return np.einsum("nl,nl->l", am, b[mask]), np.einsum("nl,nl->l", am * self.weight, c[mask])
 
 
 class _OpenCLBackend:
     """The kernels of ``harmonic.cl`` on one device; vectors are device buffers."""
 
-    def __init__(self, engine, masks, dtype):
+    def __init__(self, engine, masks, operators, dtype):
         import pyopencl as cl
 
         self.cl = cl
@@ -187,6 +212,12 @@ class _OpenCLBackend:
         mf = cl.mem_flags
         self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
+        self.real = np.dtype(dtype).type
+        self.diag_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                       hostbuf=np.where(np.asarray(d) > 0, d, 1).astype(self.real))
+                             for d, _ in operators]
+        self.link_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                       hostbuf=np.ascontiguousarray(l, dtype=np.uint8)) for _, l in operators]
         self.dims = [tuple(np.int32(n) for n in m.shape[::-1]) for m in masks]  # nx, ny, nz
         self.itemsize = np.dtype(self.real).itemsize
         n = masks[0].size
@@ -222,17 +253,20 @@ class _OpenCLBackend:
         nx, ny, nz = (int(d) for d in self.dims[level])
         return ((nx + 1) // 2 if half_x else nx, ny, nz)
 
+    def _operator(self, level):
+        return self.mask_buffers[level], self.diag_buffers[level], self.link_buffers[level]
+
     def laplacian(self, level, p, q):
-        self.kernels["laplacian"](self.queue, self._grid(level), None, p, q, self.mask_buffers[level],
+        self.kernels["laplacian"](self.queue, self._grid(level), None, p, q, *self._operator(level),
                                   *self.dims[level])
 
     def residual(self, level, u, f, r):
-        self.kernels["residual"](self.queue, self._grid(level), None, u, u if f is None else f, r,
-                                 self.mask_buffers[level], *self.dims[level], np.int32(f is not None))
+        self.kernels["residual"](self.queue, self._grid(level), None, u, f, r, *self._operator(level),
+                                 *self.dims[level])
 
     def smooth(self, level, u, f, colour):
         self.kernels["smooth"](self.queue, self._grid(level, half_x=True), None, u, f,
-                               self.mask_buffers[level], *self.dims[level], np.int32(colour))
+                               *self._operator(level), *self.dims[level], np.int32(colour))
 
     def restrict(self, level, r, fc):
         self.kernels["restrict_residual"](self.queue, self._grid(level + 1), None, r, fc,
@@ -257,7 +291,7 @@ class _OpenCLBackend:
 
     def dot_pair(self, a, b, c):
         self.kernels["dot_pair"](self.queue, (self.dot_items,), None, a, b, c, self.partial,
-                                 self.mask_buffers[0], np.int32(self.masks[0].size))
+                                 self.mask_buffers[0], self.diag_buffers[0], np.int32(self.masks[0].size))
         partial = np.empty((self.dot_items, 2, self.lanes), dtype=self.real)
         self.cl.enqueue_copy(self.queue, partial, self.partial)
         sums = partial.astype(np.float64).sum(axis=0)
@@ -272,6 +306,9 @@ class LaplaceSolver:
     unknown : (nz, ny, nx) bool ndarray
         Nodes solved for; none on the grid's border. Cell counts ``shape - 1`` divisible by a
         power of two give the multigrid its levels.
+    diag, links : (nodes,) ndarrays
+        The fine operator (see :func:`laplace_system`): ``(A u)_i = diag_i u_i - sum of the
+        linked neighbours``. Coarse levels use the plain 7-point Laplacian on their unknowns.
     engine : Engine or "numpy"
     dtype : {"float32", "float64"}
         Device precision (the NumPy twin computes in float64).
@@ -280,18 +317,21 @@ class LaplaceSolver:
     max_iterations : int
     """
 
-    def __init__(self, unknown, engine, dtype, *, tolerance=1e-6, max_iterations=200):
+    def __init__(self, unknown, diag, links, engine, dtype, *, tolerance=1e-6, max_iterations=200):
         self.masks = multigrid_masks(unknown)
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
+        diag = np.where(np.asarray(unknown).ravel(), np.asarray(diag, dtype=np.float64).ravel(), 0.0)
+        links = np.where(np.asarray(unknown).ravel(), np.asarray(links, dtype=np.uint8).ravel(), 0).astype(np.uint8)
+        operators = [(diag, links)] + coarse_operators(self.masks)
         if engine == NUMPY:
-            self.backend = _NumpyBackend(self.masks, LANES["float64"], np.float64)
+            self.backend = _NumpyBackend(self.masks, operators, LANES["float64"], np.float64)
         else:
-            self.backend = _OpenCLBackend(engine, self.masks, dtype)
+            self.backend = _OpenCLBackend(engine, self.masks, operators, dtype)
         self.lanes = self.backend.lanes
         self.levels = len(self.masks)
         b = self.backend
-        self.x, self.r, self.p, self.q, self.z = (b.vector(0) for _ in range(5))
+        self.x, self.r, self.p, self.q, self.z, self.f = (b.vector(0) for _ in range(6))
         # per coarse level: correction u, right-hand side f, residual scratch
         self.coarse = [(b.vector(level), b.vector(level), b.vector(level)) for level in range(1, self.levels)]
         last = np.array(self.masks[-1].shape) - 1
@@ -322,28 +362,30 @@ class LaplaceSolver:
         b.smooth(level, u, f, 1)
         b.smooth(level, u, f, 0)
 
-    def solve(self, fixed_values):
-        """Solve for one batch.
+    def solve(self, rhs):
+        """Solve ``A x = rhs`` for one batch.
 
         Parameters
         ----------
-        fixed_values : (nodes, lanes) ndarray
-            Values of the fixed nodes (zero at the unknown and exterior nodes), nodes in C order.
+        rhs : (nodes, lanes) ndarray
+            Right-hand sides at the unknown nodes (ignored elsewhere), nodes in C order.
 
         Returns
         -------
         values : (nodes, lanes) ndarray
-            The fixed values with the unknown nodes solved.
+            The solution at the unknown nodes, zero elsewhere.
         iterations : int
         residual : (lanes,) ndarray of float64
-            Final relative residual per lane, recomputed from the solution (0 where b = 0).
+            Final relative residual per lane, ``||D^-1 (b - A x)|| / ||D^-1 b||`` (D: the
+            diagonal), recomputed from the solution (0 where b = 0).
         """
         b = self.backend
-        x, r, p, q, z = self.x, self.r, self.p, self.q, self.z
-        for vector in (r, p, q, z):
+        x, r, p, q, z, f = self.x, self.r, self.p, self.q, self.z, self.f
+        for vector in (x, r, p, q, z, f):
             b.zero(vector)
-        b.write(x, fixed_values)
-        b.residual(0, x, None, r)                    # r = b - A x0, x0 = 0 at the unknowns
+        values = np.where(self.masks[0].reshape(-1, 1), rhs, 0)
+        b.write(f, values)
+        b.copy(f, r)                                  # r = b - A x0, x0 = 0
         self._vcycle(0, z, r, q)
         rz, rr = b.dot_pair(r, z, r)
         norm_b = np.sqrt(rr)
@@ -361,7 +403,7 @@ class LaplaceSolver:
             rz = rz_new
             b.update_direction(p, z, beta)
             iterations += 1
-        b.residual(0, x, None, r)
+        b.residual(0, x, f, r)
         _, rr = b.dot_pair(r, r, r)
         residual = np.divide(np.sqrt(rr), norm_b, out=np.zeros_like(norm_b), where=norm_b > 0)
         return b.read(x), iterations, residual

@@ -9,9 +9,8 @@ import spacedeform as sd
 from conftest import shared_data
 from spacedeform.datasets import icosphere, uniform_ball
 from spacedeform.engine import resolve_device
-from spacedeform.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, UNKNOWN, Grid, classify_cells,
-                              interpolation_matrices, node_labels)
-from spacedeform.harmonic import MVC_NEGATIVE_LIMIT, _boundary_values
+from spacedeform.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, THETA_MIN, UNKNOWN, Grid, boundary_scheme,
+                              classify_cells, interpolation_matrices, locate)
 from spacedeform.laplace import LaplaceSolver, laplace_system
 
 REAL_CAGES = {
@@ -21,6 +20,12 @@ REAL_CAGES = {
     "bar": "cages-gc-bar/bar_cage_3d.obj",
 }
 QUIET = dict(progress=False)
+#: Non-negativity "to the solver's tolerance" (float32 solve, 1e-6 relative residual).
+SIGN_TOLERANCE = 1e-6
+
+
+def node_labels(grid, cage, cells):
+    return boundary_scheme(grid, cage, cells).labels
 
 
 def ico_cage(subdivisions=1, radius=1.3):
@@ -86,14 +91,57 @@ def load_real(name):
     return sd.Cage.load(shared_data(REAL_CAGES[name]))
 
 
-def check_affine(coordinates, points, cage, rng, tol=1e-5):
+def check_affine(coordinates, points, cage, rng, tol=1e-5, rows=None):
     A, t = random_affine(rng)
     posed = cage.vertices @ A.T + t
     moved = coordinates.deform(posed)
     size = np.linalg.norm(posed.max(axis=0) - posed.min(axis=0))
-    error = np.abs(moved - (points @ A.T + t)).max() / size
+    rows = slice(None) if rows is None else rows
+    error = np.abs(moved[rows] - (points[rows] @ A.T + t)).max() / size
     assert error < tol, error
     return error
+
+
+def inner_cell_rows(grid, points):
+    """Points whose cell has all eight corners inside the cage (solved or Dirichlet nodes): there
+    the raw trilinear values inherit the grid's linear precision; in the other cells the exterior
+    corners carry the extension, which costs linear precision until the row correction."""
+    cell, _, _ = locate(grid.grid, points)
+    labels = grid.node_labels
+    ok = np.ones(len(points), dtype=bool)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                ok &= labels[cell[:, 2] + dz, cell[:, 1] + dy, cell[:, 0] + dx] != EXTERIOR
+    return ok
+
+
+def check_grid(coordinates, cage, rng, tol=1e-5):
+    """Grid functions at the solved and Dirichlet nodes: non-negative and at most one (discrete
+    maximum principle), partition of unity, and affine reproduction of the raw solution."""
+    grid = coordinates.grid
+    labels = grid.node_labels.ravel()
+    nodes = np.flatnonzero((labels == UNKNOWN) | (labels == FIXED))
+    G = grid.values[nodes].toarray()
+    assert G.min() > -SIGN_TOLERANCE, G.min()
+    assert G.max() < 1 + SIGN_TOLERANCE
+    assert np.abs(G.sum(axis=1) - 1).max() < 1e-5
+    A, t = random_affine(rng)
+    posed = cage.vertices @ A.T + t
+    size = np.linalg.norm(posed.max(axis=0) - posed.min(axis=0))
+    positions = grid.grid.node_positions(nodes)
+    error = np.abs(G @ posed - (positions @ A.T + t)).max() / size
+    assert error < tol, error
+    return error
+
+
+def check_corrected(coords, points, cage, rng):
+    """Thresholded and corrected weights: non-negative, exact partition of unity, point reproduction."""
+    W = coords.weights
+    assert W.data.min() >= 0
+    assert np.abs(np.asarray(W.sum(axis=1)).ravel() - 1).max() < 1e-6
+    check_affine(coords, points, cage, rng, tol=1e-6)
+    assert coords.parameters["reproduction_deviation"] < 1e-7
 
 
 # --- invariants --------------------------------------------------------------------------------
@@ -107,47 +155,44 @@ def test_icosphere_invariants_and_affine_reproduction(resolution):
     W = raw.weights
     assert sparse.issparse(W) and W.shape == (len(points), cage.n_vertices)
     assert np.abs(np.asarray(W.sum(axis=1)).ravel() - 1).max() < 1e-5
-    assert W.min() > -1e-6
-    check_affine(raw, points, cage, rng)           # raw interpolated values: the solve itself
-    # at the grid: nodes inside the cage (solved ones), partition of unity, signs, linear precision
-    grid = raw.grid
-    unknown = np.flatnonzero(grid.node_labels.ravel() == UNKNOWN)
-    G = grid.values[unknown].toarray()
-    assert np.abs(G.sum(axis=1) - 1).max() < 1e-5
-    assert G.min() > -1e-5
-    positions = grid.grid.node_positions(unknown)
-    assert np.abs(G @ cage.vertices - positions).max() < 1e-5 * cage.scale
+    assert W.min() > -SIGN_TOLERANCE
+    check_grid(raw, cage, rng)                     # the raw grid solution itself
+    inner = inner_cell_rows(raw.grid, points)
+    assert inner.mean() > 0.8
+    check_affine(raw, points, cage, rng, rows=inner)
     # thresholded weights: sparse, non-negative, exact partition of unity and point reproduction
     coords = sd.harmonic_coordinates(points, cage, resolution=resolution, **QUIET)
-    assert coords.weights.data.min() >= 1e-5
-    assert np.abs(np.asarray(coords.weights.sum(axis=1)).ravel() - 1).max() < 1e-6
-    check_affine(coords, points, cage, rng, tol=1e-6)
+    check_corrected(coords, points, cage, rng)
     p = coords.parameters
     assert p["resolution"] == resolution and p["iterations"] > 0 and p["residual"] <= 1e-5
+    assert max(p["batch_iterations"]) <= 20 and p["repaired_edges"] == 0
     assert np.all(coords.inside)
 
 
 @pytest.mark.parametrize("name", sorted(REAL_CAGES))
-def test_real_cages_affine_reproduction(name):
+def test_real_cages_signs_and_affine_reproduction(name):
     rng = np.random.default_rng(1)
     cage = load_real(name)
     points = inside_points(cage, 400, rng)
-    raw = sd.harmonic_coordinates(points, cage, resolution=32, threshold=0, **QUIET)
+    raw = sd.harmonic_coordinates(points, cage, resolution=32, threshold=0, keep_grid=True, **QUIET)
     assert np.abs(np.asarray(raw.weights.sum(axis=1)).ravel() - 1).max() < 1e-5
-    # MVC boundary values of concave cages dip below zero near the surface, down to the limit
-    # below which the boundary node gets hat functions instead (losing linear precision there)
-    assert raw.weights.min() > -2 * MVC_NEGATIVE_LIMIT
-    check_affine(raw, points, cage, rng)
+    assert raw.weights.min() > -SIGN_TOLERANCE
+    check_grid(raw, cage, rng)
+    inner = inner_cell_rows(raw.grid, points)
+    if inner.any():
+        check_affine(raw, points, cage, rng, rows=inner)
     coords = sd.harmonic_coordinates(points, cage, resolution=32, **QUIET)
-    assert np.abs(coords.weights.data).min() > 0
-    check_affine(coords, points, cage, rng, tol=1e-6)
+    check_corrected(coords, points, cage, rng)
 
 
 def test_real_cage_64():
     rng = np.random.default_rng(2)
     cage = load_real("bar")
     points = inside_points(cage, 500, rng)
-    check_affine(sd.harmonic_coordinates(points, cage, resolution=64, threshold=0, **QUIET), points, cage, rng)
+    raw = sd.harmonic_coordinates(points, cage, resolution=64, threshold=0, keep_grid=True, **QUIET)
+    assert raw.weights.min() > -SIGN_TOLERANCE
+    check_grid(raw, cage, rng)
+    check_affine(raw, points, cage, rng, rows=inner_cell_rows(raw.grid, points))
 
 
 def test_symmetric_cage_gives_symmetric_weights():
@@ -167,32 +212,52 @@ def test_symmetric_cage_gives_symmetric_weights():
 def _small_system(resolution=12, subdivisions=1):
     cage = ico_cage(subdivisions)
     grid = Grid.around(cage, resolution)
-    nodes = node_labels(classify_cells(grid, cage))
-    fixed = np.flatnonzero(nodes.ravel() == FIXED)
-    values = np.zeros((grid.n_nodes, cage.n_vertices))
-    values[fixed] = _boundary_values(grid, fixed, cage, "numpy")[0]
-    return cage, grid, nodes, values
+    scheme = boundary_scheme(grid, cage, classify_cells(grid, cage))
+    return cage, grid, scheme
+
+
+def test_scheme_is_exact_on_linear_functions_and_an_m_matrix():
+    """The direct solve of the symmetric Shortley-Weller system reproduces the node positions to
+    rounding (linear precision of the scheme itself), its operator is a symmetric M-matrix and the
+    solutions lie in [0, 1]."""
+    cage, grid, scheme = _small_system(16, subdivisions=2)
+    unknown = scheme.labels == UNKNOWN
+    A, index = laplace_system(unknown, scheme.diag, scheme.links)
+    assert abs(A - A.T).max() == 0
+    off = A - sparse.diags(A.diagonal())
+    assert off.max() <= 0 and np.all(A.diagonal() >= -np.asarray(off.sum(axis=1)).ravel() - 1e-12)
+    X = spsolve(A.tocsc(), scheme.rhs[index].toarray())
+    np.testing.assert_allclose(X @ cage.vertices, grid.node_positions(index), atol=1e-12 * cage.scale)
+    np.testing.assert_allclose(X.sum(axis=1), 1, atol=1e-12)
+    assert X.min() > -1e-13 and X.max() < 1 + 1e-13
+    # Dirichlet nodes: on the cage to THETA_MIN cells, values are hat functions (3 per row at most)
+    fixed = scheme.fixed_nodes
+    K = scheme.known[fixed]
+    assert K.min() >= 0 and np.all(np.diff(K.indptr) <= 3)
+    np.testing.assert_allclose(K @ cage.vertices, grid.node_positions(fixed), atol=THETA_MIN * grid.spacing)
+    assert scheme.repaired == 0
 
 
 @pytest.mark.parametrize("device, dtype, tol", [(None, "float32", 1e-5), (None, "float64", 1e-9),
                                                 ("numpy", "float64", 1e-9)])
 def test_solve_matches_direct_sparse_solve(device, dtype, tol):
-    cage, grid, nodes, values = _small_system()
-    unknown = nodes == UNKNOWN
-    A, B, index = laplace_system(unknown, values.reshape(nodes.shape + (-1,)))
+    cage, grid, scheme = _small_system()
+    unknown = scheme.labels == UNKNOWN
+    A, index = laplace_system(unknown, scheme.diag, scheme.links)
+    B = scheme.rhs[index].toarray()
     direct = spsolve(A.tocsc(), B)
     engine = resolve_device(device)
     if engine != "numpy" and dtype == "float64" and not engine.has_float64:
         pytest.skip("device without float64")
-    solver = LaplaceSolver(unknown, engine, dtype, tolerance=1e-7 if dtype == "float32" else 1e-11)
+    solver = LaplaceSolver(unknown, scheme.diag, scheme.links, engine, dtype,
+                           tolerance=1e-7 if dtype == "float32" else 1e-11)
     lanes = solver.lanes
     batch = np.zeros((grid.n_nodes, lanes))
-    batch[:, :lanes] = values[:, :lanes]
+    batch[:, :lanes] = scheme.rhs[:, :lanes].toarray()
     solved, iterations, residual = solver.solve(batch)
     assert iterations < 40 and residual.max() < (1e-5 if dtype == "float32" else 1e-10)
     np.testing.assert_allclose(solved[index], direct[:, :lanes], atol=tol)
-    fixed = nodes.ravel() == FIXED
-    np.testing.assert_array_equal(solved[fixed], batch[fixed].astype(solved.dtype))
+    assert np.all(solved[~unknown.ravel()] == 0)
 
 
 def test_numpy_twin_matches_opencl():
@@ -232,7 +297,7 @@ def test_face_on_grid_plane():
     q = grid.index_coordinates(cage.vertices)
     assert np.allclose(q, np.round(q))                       # every face lies on a grid plane
     cells = classify_cells(grid, cage)
-    nodes = node_labels(cells)
+    nodes = node_labels(grid, cage, cells)
     lo, hi = np.round(q.min(axis=0)).astype(int), np.round(q.max(axis=0)).astype(int)
     # the interior is exactly the cells strictly inside, minus the layer touching the faces
     expected = np.zeros(cells.shape, dtype=bool)
@@ -269,14 +334,21 @@ def test_narrow_gap_does_not_leak():
     cage = u_cage(gap=0.3 * h)
     grid = Grid.around(cage, 32)
     cells = classify_cells(grid, cage)
-    nodes = node_labels(cells)
+    scheme = boundary_scheme(grid, cage, cells)
+    nodes = scheme.labels
     # no interior cell or unknown node in the gap between the arms (x in [1, 1 + gap], z > 0.4)
     k0 = grid.index_coordinates([[1.0, 0.3, 0.5]])[0]
     k1 = grid.index_coordinates([[1.0 + 0.3 * h, 0.3, 1.4]])[0]
     i0, i1 = int(np.floor(k0[0])), int(np.floor(k1[0]))
     z0, z1 = int(np.floor(k0[2])) + 1, int(np.floor(k1[2]))
     assert not np.any(cells[z0:z1, :, i0:i1 + 1] == INTERIOR)
-    assert not np.any(nodes[z0:z1, :, i0:i1 + 1] == UNKNOWN)
+    # no unknown node in the gap, and no grid edge across the gap couples two unknowns
+    positions = grid.node_positions(np.arange(grid.n_nodes))
+    in_gap = (positions[:, 0] > 1.0) & (positions[:, 0] < 1.0 + 0.3 * h) & (positions[:, 2] > 0.4 + h)
+    assert not np.any(nodes.ravel()[in_gap] == UNKNOWN)
+    left_arm = (positions[:, 0] <= 1.0) & (positions[:, 0] > 1.0 - h) & (positions[:, 2] > 0.4 + h)
+    assert np.any(nodes.ravel()[left_arm] == UNKNOWN)
+    assert not np.any(scheme.links[left_arm] & 2)           # bit 1: the +x neighbour
     # both arms still have interior cells (two arms, one interior component through the base)
     from scipy import ndimage
     assert ndimage.label(cells == INTERIOR)[1] == 1
