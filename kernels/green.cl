@@ -2,11 +2,23 @@
 // Lipman, Levin, Cohen-Or, "Green coordinates", SIGGRAPH 2008 (interior formula; the exterior
 // extension and points on the cage are finished on the host, see spacedeform/green.py).
 //
-// Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1].
+// Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1] [-DFLOAT_ATAN2=1]
+// [-DFLOAT_LOG1P=1] (float only: polynomial atan2 and log1p) [-DNONTEMPORAL=1] (CPUs: streaming
+// stores of the rows in the shared kernel).
+//
+// Cost (measured on PoCL, AVX-512, 2 cores; see benchmarks/RESULTS.md, bench_green): one vector
+// division per edge (1/P, the gradients reuse it and 1/|a| 1/|b|) and one per triangle (atan2);
+// the library's vector log1p (two divisions, a branch) replaced by a polynomial (-20% time);
+// phi rows accumulated in local memory and written once (rows of out are a column count apart
+// and alias in cache); rows written with streaming stores into 64-byte aligned storage
+// (-30% without gradients, -50% with: no read of each output line before its write).
 // One work-item evaluates LANES consecutive points held as explicit vectors (realv); outputs are
 // stored row-major by coordinate: out[row * stride + column_offset + point], with
 //   phi_v at row v, psi_t at row psi_row + t, and with GRADIENTS d/dx_k phi_v at row
 //   (k + 1) * n_vertices + v and d/dx_k psi_t at row psi_row + (k + 1) * n_triangles + t.
+// Points and cage are in the normalized frame (units of the cage size); psi is stored times
+// psi_scale and the gradients of phi times grad_scale, i.e. in the caller's units. Also stored per
+// point: the winding number (sum of the signed solid angles / 4 pi, = sum of phi) and the flags.
 //
 // Per triangle t (unit normal N, area A, corners c_v, edge vectors d_v = c_{v+1} - c_{v+2}) and
 // point x, with e_v = c_v - x, r_v = |e_v|:
@@ -77,6 +89,39 @@ inline realv solid_angle_atan2(realv y, realv x)
 #endif
 #define INV_4PI ((REAL)0.07957747154594767)
 
+// log1p of x >= 0: the library's in double; in float, u = 1 + x = 2^k m with m in [sqrt(1/2), sqrt(2)),
+// log(m) = f - f^2/2 + f^3 P(f), f = m - 1 (f = x itself when k = 0, exact), P Cephes' logf
+// polynomial (relative error 7.6e-8), plus the rounding of 1 + x, (x - (u - 1)) / u, with 1/u from
+// one Newton step (the correction is below 6e-8, it needs no more). Branch-free, no division: the
+// library's vector log1p has two divisions and a branch. Infinity and NaN are passed through.
+#ifdef FLOAT_LOG1P
+typedef CAT(int, LANES) intv;
+#define as_intv CAT(as_int, LANES)
+#define as_realv CAT(as_float, LANES)
+#define convert_realv CAT(convert_float, LANES)
+inline realv log1p_positive(realv x)
+{
+    const realv u = (REAL)1 + x;
+    const intv iu = as_intv(u) + (0x3f800000 - 0x3f3504f3);
+    const intv k = (iu >> 23) - 127;
+    const realv m = as_realv((iu & 0x007fffff) + 0x3f3504f3);
+    const realv f = select(m - (REAL)1, x, k == 0);
+    const realv z = f * f;
+    const realv p = ((((((((0.070376836292f * f - 0.11514610310f) * f + 0.11676998740f) * f
+        - 0.12420140846f) * f + 0.14249322787f) * f - 0.16668057665f) * f + 0.20000714765f) * f
+        - 0.24999993993f) * f + 0.33333331174f);
+    const realv fk = convert_realv(k);
+    realv r0 = (REAL)2.1213203 - m;                              // ~1/m, then one Newton step
+    r0 = r0 * ((REAL)2 - m * r0);
+    const realv scale = as_realv((127 - k) << 23);               // 2^-k
+    const realv correction = select((x - (u - (REAL)1)) * scale * r0, (realv)(REAL)0, k == 0);
+    const realv r = fk * (REAL)0.693359375 + (f + (z * (f * p - (REAL)0.5) + (fk * (REAL)-2.12194440e-4 + correction)));
+    return select(r, x, !(x < (REAL)INFINITY));
+}
+#else
+#define log1p_positive log1p
+#endif
+
 #define CORNER(V, ex, ey, ez, r, inv_r)                                 \
     {                                                                  \
         const real4 corner = (V);                                      \
@@ -88,24 +133,25 @@ inline realv solid_angle_atan2(realv y, realv x)
     }
 
 // Edge from corner a to corner b, exact length L: C, the dot a.b, and with GRADIENTS grad C and
-// the Biot-Savart vector K = (a x b) R / (|a||b| P).
+// the Biot-Savart vector K = (a x b) R / (|a||b| P) / (4 pi).
 #define EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)      \
         D = ax * bx + ay * by + az * bz;                               \
         const realv ab = ra * rb;                                      \
         const realv w_x = ay * bz - az * by, w_y = az * bx - ax * bz, w_z = ax * by - ay * bx; \
         const realv c2 = w_x * w_x + w_y * w_y + w_z * w_z;            \
-        const realv P = select(ab + D, c2 / (ab - D), D < (REAL)0);    \
+        const realv inv_den = (REAL)1 / select(ab + D, c2, D < (REAL)0); \
+        const realv iP = select(inv_den, (ab - D) * inv_den, D < (REAL)0); /* 1 / P */ \
         const realv R = ra + rb;                                       \
-        C = log1p((L) * (R + (L)) / P) * (INV_4PI / (L));              \
-        near_edge = fmin(near_edge, select((realv)(REAL)1e30, c2, D < (REAL)0) / ((L) * (L)));
+        C = log1p_positive((L) * (R + (L)) * iP) * (INV_4PI / (L));    \
+        near_edge = fmin(near_edge, select((realv)(REAL)1e30, c2, D < (REAL)0) * ((REAL)1 / ((L) * (L))));
 
 #ifdef GRADIENTS
 #define EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D, gx, gy, gz, kx, ky, kz) \
     {                                                                  \
         EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)      \
-        const realv iP = INV_4PI / P;                                  \
-        gx = (ax * ira + bx * irb) * iP; gy = (ay * ira + by * irb) * iP; gz = (az * ira + bz * irb) * iP; \
-        const realv s = R / (ab * P);                                  \
+        const realv iP4 = INV_4PI * iP;                                \
+        gx = (ax * ira + bx * irb) * iP4; gy = (ay * ira + by * irb) * iP4; gz = (az * ira + bz * irb) * iP4; \
+        const realv s = R * iP * (ira * irb) * INV_4PI;                \
         kx = w_x * s; ky = w_y * s; kz = w_z * s;                      \
     }
 #else
@@ -120,12 +166,11 @@ inline realv solid_angle_atan2(realv y, realv x)
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
     __global REAL *w = out + column_offset + g * LANES;                                \
     const size_t stride = (size_t)out_stride;                                          \
-    for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                   \
-        vstorev((realv)(REAL)0, 0, w + v * stride);                                    \
     realv roundoff = (realv)(REAL)0;                                                   \
     realv near_face = (realv)(REAL)0;                                                  \
     realv near_edge = (realv)(REAL)1e30;                                               \
-    realv nearest2 = (realv)(REAL)1e30;
+    realv nearest2 = (realv)(REAL)1e30;                                                \
+    realv wind = (realv)(REAL)0;
 
 #ifdef GRADIENTS
 #define PHI_BLOCKS 4
@@ -133,32 +178,51 @@ inline realv solid_angle_atan2(realv y, realv x)
 #define PHI_BLOCKS 1
 #endif
 
-#define ADD3(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
+// phi rows (and their gradients) are read-modified-written by every triangle: in global memory
+// (ZERO_PHI_GLOBAL, ADD_GLOBAL) or, in the shared kernel, in a contiguous, aligned local array
+// written out once at the end (rows of out are a whole column count apart: they alias in cache).
+#define ZERO_PHI_GLOBAL                                                                \
+    for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                  \
+        vstorev((realv)(REAL)0, 0, w + v * stride);
+#define ADD_GLOBAL(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
+#define ADD_LOCAL(row, value) { phi_acc[row] += (value); }
+// Row stores (written once): plain, or with NONTEMPORAL (CPUs, clang-based compilers) streaming
+// stores of whole cache lines where the rows are aligned: no read of the lines before the write.
+#define STORE_PLAIN(value, p) vstorev((value), 0, (p));
+#if defined(NONTEMPORAL) && defined(__clang__)
+#define STORE_STREAM(value, p)                                                         \
+    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
+#define ALIGNED_OUT                                                                    \
+    const bool aligned_out = ((size_t)(out + column_offset) % sizeof(realv)) == 0 && (stride % LANES) == 0;
+#else
+#define STORE_STREAM STORE_PLAIN
+#define ALIGNED_OUT
+#endif
 
 // One triangle: corners (e*, r*) as a*, b*, c* (corners 0, 1, 2), edges 0, 1, 2 (opposite corners)
-// with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2).
+// with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2, K* / 4 pi).
+// Constants k: N (0-2), 2A (3), 1/2A (4), max |G_uv| / 2A (5), m_v / 2A (8-16), G / 2A (17-22:
+// G00, G11, G22, G01, G02, G12), so that l* below are l_v / 2A and s* are sum_u C_u G_uv / 2A.
 #define ADD_TRIANGLE                                                                   \
     {                                                                                  \
         __global const REAL *k = tri_constants + TRIANGLE_VALUES * t;                \
-        const REAL Nx = k[0], Ny = k[1], Nz = k[2], two_area = k[3], inv2a = k[4];     \
+        const REAL Nx = k[0], Ny = k[1], Nz = k[2], two_area = k[3];                   \
         const realv h = Nx * ax + Ny * ay + Nz * az;                                   \
         const realv div = ra * rb * rc + D0 * ra + D1 * rb + D2 * rc;                  \
-        const realv om = solid_angle_atan2(two_area * h, div) * INV_2PI;                           \
+        const realv om = solid_angle_atan2(two_area * h, div) * INV_2PI;               \
         const realv l0 = k[8] * cx + k[9] * cy + k[10] * cz;                           \
         const realv l1 = k[11] * ax + k[12] * ay + k[13] * az;                         \
         const realv l2 = k[14] * bx + k[15] * by + k[16] * bz;                         \
         const realv s0 = C0 * k[17] + C1 * k[20] + C2 * k[21];                         \
         const realv s1 = C0 * k[20] + C1 * k[18] + C2 * k[22];                         \
         const realv s2 = C0 * k[21] + C1 * k[22] + C2 * k[19];                         \
-        const realv f0 = (h * s0 - om * l0) * inv2a;                                   \
-        const realv f1 = (h * s1 - om * l1) * inv2a;                                   \
-        const realv f2 = (h * s2 - om * l2) * inv2a;                                   \
-        const realv ps = -om * h - (C0 * l0 + C1 * l1 + C2 * l2);                      \
-        ADD3(ia, f0) ADD3(ib, f1) ADD3(ic, f2)                                         \
-        vstorev(ps, 0, w + (size_t)(psi_row + t) * stride);                            \
+        ADD3(ia, h * s0 - om * l0) ADD3(ib, h * s1 - om * l1) ADD3(ic, h * s2 - om * l2) \
+        const realv ps = -om * h - two_area * (C0 * l0 + C1 * l1 + C2 * l2);           \
+        wind += om;                                                                    \
+        STORE_ROW(ps * psi_scale, w + (size_t)(psi_row + t) * stride)                  \
         {                                                                              \
-            const realv size = (fabs(om) * (fabs(l0) + fabs(l1) + fabs(l2)) +          \
-                                fabs(h) * (C0 + C1 + C2) * k[5]) * inv2a;              \
+            const realv size = fabs(om) * (fabs(l0) + fabs(l1) + fabs(l2)) +           \
+                               fabs(h) * (C0 + C1 + C2) * k[5];                        \
             roundoff += size * size;                                                   \
         }                                                                              \
         near_face = select(near_face, (realv)(REAL)1,                                  \
@@ -166,39 +230,34 @@ inline realv solid_angle_atan2(realv y, realv x)
         TRIANGLE_GRADIENTS                                                             \
     }
 
+// grad phi_v = (-grad(Omega) l_v + Omega m_v - N s_v + h grad(s_v)) / 2A
+//            = -gO l*_v + Omega m*_v + sum_u G*_uv W_u,  W_u = h g_u - N C_u  (* = / 2A);
+// grad psi   = -gO h + Omega N + 2A sum_u (C_u m*_u - g_u l*_u).
 #ifdef GRADIENTS
-#define GRAD_PHI(row, lv, sv, m0, m1, m2, gs)                                          \
+#define GRAD_PHI(row, lv, m0, m1, m2, G0, G1, G2)                                      \
     {                                                                                  \
-        ADD3((row) + n_vertices, (-gox * lv + om * k[m0] - Nx * sv + h * gs##x) * inv2a) \
-        ADD3((row) + 2 * n_vertices, (-goy * lv + om * k[m1] - Ny * sv + h * gs##y) * inv2a) \
-        ADD3((row) + 3 * n_vertices, (-goz * lv + om * k[m2] - Nz * sv + h * gs##z) * inv2a) \
+        ADD3G((row) + n_vertices, W0x * k[G0] + W1x * k[G1] + W2x * k[G2] + om * k[m0] - gox * lv) \
+        ADD3G((row) + 2 * n_vertices, W0y * k[G0] + W1y * k[G1] + W2y * k[G2] + om * k[m1] - goy * lv) \
+        ADD3G((row) + 3 * n_vertices, W0z * k[G0] + W1z * k[G1] + W2z * k[G2] + om * k[m2] - goz * lv) \
     }
 #define TRIANGLE_GRADIENTS                                                             \
     {                                                                                  \
-        const realv gox = (K0x + K1x + K2x) * INV_4PI;                                 \
-        const realv goy = (K0y + K1y + K2y) * INV_4PI;                                 \
-        const realv goz = (K0z + K1z + K2z) * INV_4PI;                                 \
-        const realv gs0x = g0x * k[17] + g1x * k[20] + g2x * k[21];                    \
-        const realv gs0y = g0y * k[17] + g1y * k[20] + g2y * k[21];                    \
-        const realv gs0z = g0z * k[17] + g1z * k[20] + g2z * k[21];                    \
-        const realv gs1x = g0x * k[20] + g1x * k[18] + g2x * k[22];                    \
-        const realv gs1y = g0y * k[20] + g1y * k[18] + g2y * k[22];                    \
-        const realv gs1z = g0z * k[20] + g1z * k[18] + g2z * k[22];                    \
-        const realv gs2x = g0x * k[21] + g1x * k[22] + g2x * k[19];                    \
-        const realv gs2y = g0y * k[21] + g1y * k[22] + g2y * k[19];                    \
-        const realv gs2z = g0z * k[21] + g1z * k[22] + g2z * k[19];                    \
-        GRAD_PHI(ia, l0, s0, 8, 9, 10, gs0)                                            \
-        GRAD_PHI(ib, l1, s1, 11, 12, 13, gs1)                                          \
-        GRAD_PHI(ic, l2, s2, 14, 15, 16, gs2)                                          \
-        const realv psx = -gox * h + om * Nx - (g0x * l0 + g1x * l1 + g2x * l2)        \
-                          + (C0 * k[8] + C1 * k[11] + C2 * k[14]);          \
-        const realv psy = -goy * h + om * Ny - (g0y * l0 + g1y * l1 + g2y * l2)        \
-                          + (C0 * k[9] + C1 * k[12] + C2 * k[15]);          \
-        const realv psz = -goz * h + om * Nz - (g0z * l0 + g1z * l1 + g2z * l2)        \
-                          + (C0 * k[10] + C1 * k[13] + C2 * k[16]);         \
-        vstorev(psx, 0, w + (size_t)(psi_row + n_triangles + t) * stride);             \
-        vstorev(psy, 0, w + (size_t)(psi_row + 2 * n_triangles + t) * stride);         \
-        vstorev(psz, 0, w + (size_t)(psi_row + 3 * n_triangles + t) * stride);         \
+        const realv gox = K0x + K1x + K2x, goy = K0y + K1y + K2y, goz = K0z + K1z + K2z; \
+        const realv W0x = h * g0x - Nx * C0, W0y = h * g0y - Ny * C0, W0z = h * g0z - Nz * C0; \
+        const realv W1x = h * g1x - Nx * C1, W1y = h * g1y - Ny * C1, W1z = h * g1z - Nz * C1; \
+        const realv W2x = h * g2x - Nx * C2, W2y = h * g2y - Ny * C2, W2z = h * g2z - Nz * C2; \
+        GRAD_PHI(ia, l0, 8, 9, 10, 17, 20, 21)                                         \
+        GRAD_PHI(ib, l1, 11, 12, 13, 20, 18, 22)                                       \
+        GRAD_PHI(ic, l2, 14, 15, 16, 21, 22, 19)                                       \
+        const realv psx = om * Nx - gox * h + two_area * (C0 * k[8] + C1 * k[11] + C2 * k[14] \
+                          - (g0x * l0 + g1x * l1 + g2x * l2));                         \
+        const realv psy = om * Ny - goy * h + two_area * (C0 * k[9] + C1 * k[12] + C2 * k[15] \
+                          - (g0y * l0 + g1y * l1 + g2y * l2));                         \
+        const realv psz = om * Nz - goz * h + two_area * (C0 * k[10] + C1 * k[13] + C2 * k[16] \
+                          - (g0z * l0 + g1z * l1 + g2z * l2));                         \
+        STORE_ROW(psx, w + (size_t)(psi_row + n_triangles + t) * stride)               \
+        STORE_ROW(psy, w + (size_t)(psi_row + 2 * n_triangles + t) * stride)           \
+        STORE_ROW(psz, w + (size_t)(psi_row + 3 * n_triangles + t) * stride)           \
     }
 #else
 #define TRIANGLE_GRADIENTS
@@ -212,6 +271,7 @@ inline realv solid_angle_atan2(realv y, realv x)
     vstorev(near_face, 0, nearf);                                                      \
     vstorev(near_edge, 0, neare);                                                      \
     vstorev(roundoff, 0, err);                                                         \
+    vstorev(wind, g, winding);                                                         \
     for (int q = 0; q < LANES; ++q)                                                    \
         flags[g * LANES + q] = (near2[q] < near2_tol) || (near2[q] > far2_tol) ||       \
                                (nearf[q] > (REAL)0.5) || (neare[q] < near2_tol) ||     \
@@ -225,9 +285,14 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
                                 __global const REAL *edge_lengths,  // (n_triangles, 4): |d_0|, |d_1|, |d_2|
                                 const int n_vertices, const int n_triangles, const int n_padded,
                                 __global REAL *out, const int out_stride, const int column_offset,
-                                const int psi_row, __global int *flags)
+                                const int psi_row, __global int *flags,
+                                __global REAL *winding, const REAL psi_scale, const REAL grad_scale)
 {
+#define ADD3 ADD_GLOBAL
+#define STORE_ROW STORE_PLAIN
+#define ADD3G(row, value) ADD_GLOBAL(row, (value) * grad_scale)
     BEGIN_POINTS
+    ZERO_PHI_GLOBAL
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
         realv ax, ay, az, ra, ira, bx, by, bz, rb, irb, cx, cy, cz, rc, irc;
@@ -249,6 +314,9 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
         ADD_TRIANGLE
     }
     END_POINTS
+#undef ADD3
+#undef ADD3G
+#undef STORE_ROW
 }
 
 // CPUs (one work-item per work-group, large local memory): corners and edges computed once each
@@ -264,9 +332,18 @@ __kernel void green_coordinates_shared(__global const REAL *points,
                                        const int n_padded,
                                        __global REAL *out, const int out_stride, const int column_offset,
                                        const int psi_row, __global int *flags,
-                                       __local realv *corner_data, __local realv *edge_data)
+                                       __global REAL *winding,             // (n_padded): sum of the solid angles / 4 pi
+                                       const REAL psi_scale, const REAL grad_scale, // cage size, its inverse
+                                       __local realv *corner_data, __local realv *edge_data,
+                                       __local realv *phi_acc)             // (PHI_BLOCKS n_vertices)
 {
+#define ADD3 ADD_LOCAL
+#define STORE_ROW STORE_STREAM
+#define ADD3G ADD_LOCAL
     BEGIN_POINTS
+    ALIGNED_OUT
+    for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)
+        phi_acc[v] = (realv)(REAL)0;
     for (int v = 0; v < n_vertices; ++v) {
         __local realv *c = corner_data + CORNER_VALUES * v;
         CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
@@ -306,5 +383,12 @@ __kernel void green_coordinates_shared(__global const REAL *points,
 #endif
         ADD_TRIANGLE
     }
+    for (int v = 0; v < n_vertices; ++v)
+        STORE_ROW(phi_acc[v], w + v * stride)
+    for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)    // phi's gradients, scaled
+        STORE_ROW(phi_acc[v] * grad_scale, w + v * stride)
     END_POINTS
+#undef ADD3
+#undef ADD3G
+#undef STORE_ROW
 }

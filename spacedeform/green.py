@@ -232,12 +232,14 @@ def _face_frame(points, k, face):
     return alpha, alpha4, m * inv2a[:, None, None], N
 
 
-def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=None):
+def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=None, scale=1.0):
     """Add the exterior extension to the outside points and replace points on an edge or a corner
     by their face's interpolation; in place on rows ``rows`` (default all) of the arrays.
 
     ``phi``, ``psi`` are ``(n, V)``, ``(n, F)`` (or transposed views), ``gphi``/``gpsi``
-    ``(3, n, .)`` sequences or None; ``points`` are the points of those rows, in the same frame.
+    ``(3, n, .)`` sequences or None; ``points`` are the points of those rows, in the frame of
+    ``k``; ``psi`` and ``gphi`` are in units ``scale`` times that frame's (psi times ``scale``,
+    phi's gradients divided by it).
     """
     rows = np.arange(len(points)) if rows is None else np.asarray(rows)
     outside = ~np.asarray(inside) | np.asarray(on_edge)
@@ -264,21 +266,22 @@ def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=No
     for c in range(3):
         # a face's corners are distinct: plain fancy-index adds are safe per corner
         phi[target, corners[:, c]] += alpha[:, c]
-    psi[target, face] += alpha4
+    psi[target, face] += alpha4 * scale
     if gphi is not None:
         for axis in range(3):
             for c in range(3):
-                gphi[axis][target, corners[:, c]] += galpha[:, c, axis]
+                gphi[axis][target, corners[:, c]] += galpha[:, c, axis] / scale
             gpsi[axis][target, face] += gN[:, axis]
 
 
 class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
-    def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None):
+    def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0):
         import pyopencl as cl
 
         self.engine = engine
+        self.scale = float(scale)      # psi is stored times scale, phi's gradients divided by it
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
         self.gradients = bool(gradients)
@@ -287,6 +290,9 @@ class _OpenCLGreen:
             defines["GRADIENTS"] = 1
         if self.dtype == "float32":
             defines["FLOAT_ATAN2"] = 1
+            defines["FLOAT_LOG1P"] = 1
+        if engine.device.type & cl.device_type.CPU:
+            defines["NONTEMPORAL"] = 1      # streaming row stores in the shared kernel
         self.program = engine.program("green", self.dtype, **defines)
         self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
@@ -296,15 +302,16 @@ class _OpenCLGreen:
         self.psi_row = blocks * self.n_vertices
         self.lanes = LANES[self.dtype]
         itemsize = np.dtype(self.real).itemsize
-        self.chunk_points = engine.chunk_points(self.rows * itemsize + 3 * itemsize + 4, self.dtype)
+        self.chunk_points = engine.chunk_points(self.rows * itemsize + 4 * itemsize + 4, self.dtype)
         k = triangle_constants(self.local_vertices, self.triangles)
         constants = np.zeros((self.n_triangles, 24))
         constants[:, 0:3] = k["normal"]
         constants[:, 3] = k["two_area"]
         constants[:, 4] = 1.0 / k["two_area"]
-        constants[:, 5] = np.abs(k["gram"]).max(axis=(1, 2))
-        constants[:, 8:17] = k["m"].reshape(-1, 9)
-        g = k["gram"]
+        inv2a = constants[:, 4:5]      # kernels/green.cl, ADD_TRIANGLE: m and G come divided by 2A
+        constants[:, 5] = np.abs(k["gram"]).max(axis=(1, 2)) * inv2a[:, 0]
+        constants[:, 8:17] = k["m"].reshape(-1, 9) * inv2a
+        g = k["gram"] * inv2a[:, :, None]
         constants[:, 17:23] = np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 2, 2], g[:, 0, 1], g[:, 0, 2], g[:, 1, 2]], axis=1)
         mf = cl.mem_flags
 
@@ -324,7 +331,8 @@ class _OpenCLGreen:
         self.n_edges = len(edges)
         vector_bytes = itemsize * self.lanes
         edge_values = 8 if self.gradients else 2
-        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
+        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
+                            blocks * vector_bytes * self.n_vertices)
         device = engine.device
         fits = sum(self.local_bytes) <= device.local_mem_size
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
@@ -344,8 +352,10 @@ class _OpenCLGreen:
 
     def evaluate(self, local_points, out, column):
         """Interior coordinates of normalized points into columns ``column:column + m`` of ``out``
-        ``(rows, ncols)``; re-evaluates flagged points in float64. Returns a ``(m,)`` bool array:
-        the points within ON_CAGE of an edge or a corner (found by the twin), to finish on the host."""
+        ``(rows, ncols)`` (psi times ``scale``, phi's gradients divided by it); re-evaluates flagged
+        points in float64. Returns ``(on_edge, winding)``: ``(m,)`` bool, the points within ON_CAGE
+        of an edge or a corner (found by the twin), to finish on the host, and ``(m,)`` float64, the
+        winding numbers (sum of phi; zero for the points on an edge)."""
         import pyopencl as cl
 
         count = len(local_points)
@@ -355,29 +365,36 @@ class _OpenCLGreen:
         mf = cl.mem_flags
         points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                   hostbuf=points_soa(local_points, self.lanes, self.real))
-        flags_buffer = cl.Buffer(context, mf.WRITE_ONLY, padded * 4)
+        flags = np.empty(padded, dtype=np.int32)
+        winding = np.empty(padded, dtype=self.real)
+        flags_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=flags)
+        winding_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=winding)
         target, stride, offset = self.output.target(out, column, padded, self.rows)
         tail = (np.int32(padded), target, np.int32(stride), np.int32(offset), np.int32(self.psi_row),
-                flags_buffer)
+                flags_buffer, winding_buffer, self.real(self.scale), self.real(1.0 / self.scale))
         if self.shared:
             self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.constants_buffer, self.edges_buffer,
                         self.edge_lengths_buffer, self.triangle_edges_buffer, np.int32(self.n_vertices),
                         np.int32(self.n_triangles), np.int32(self.n_edges), *tail,
-                        cl.LocalMemory(self.local_bytes[0]), cl.LocalMemory(self.local_bytes[1]))
+                        *(cl.LocalMemory(size) for size in self.local_bytes))
         else:
             self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.constants_buffer, self.edge_lengths_buffer,
                         np.int32(self.n_vertices), np.int32(self.n_triangles), *tail)
-        flags = np.empty(padded, dtype=np.int32)
-        cl.enqueue_copy(queue, flags, flags_buffer)
+        for buffer, array in ((flags_buffer, flags), (winding_buffer, winding)):
+            mapped, _ = cl.enqueue_map_buffer(queue, buffer, cl.map_flags.READ, 0, array.shape, array.dtype)
+            del mapped  # unmapping makes the kernel's writes visible in host memory
         self.output.finish(target, out, column, count, padded, self.rows)
         flagged = np.flatnonzero(flags[:count])
         self.flagged = flagged.size
         on_edge = np.zeros(count, dtype=bool)
+        winding = winding[:count].astype(np.float64)
         if flagged.size:
-            out[:, column + flagged], on_edge[flagged] = self._reevaluate(local_points[flagged])
-        return on_edge
+            rows, on_edge[flagged] = self._reevaluate(local_points[flagged])
+            out[:, column + flagged] = rows
+            winding[flagged] = rows[:self.n_vertices].sum(axis=0)
+        return on_edge, winding
 
     def _reevaluate(self, local_points):
         """float64 interior rows ``(rows, m)`` of flagged points: the float64 kernel where this one
@@ -386,18 +403,28 @@ class _OpenCLGreen:
         if self.dtype == "float32" and self.engine.has_float64:
             if self._precise is None:
                 self._precise = _OpenCLGreen(self.engine, self.local_vertices, self.triangles, "float64",
-                                             gradients=self.gradients)
+                                             gradients=self.gradients, scale=self.scale)
             storage = np.empty((self.rows, lane_padded(len(local_points), LANES["float64"])))
-            on_edge = self._precise.evaluate(local_points, storage, 0)
+            on_edge, _ = self._precise.evaluate(local_points, storage, 0)
             return storage[:, :len(local_points)], on_edge
         k = triangle_constants(self.local_vertices, self.triangles)
         phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
-        blocks = [phi.T] + ([g.T for g in gphi] if self.gradients else []) + \
-                 [psi.T] + ([g.T for g in gpsi] if self.gradients else [])
+        blocks = [phi.T] + ([g.T / self.scale for g in gphi] if self.gradients else []) + \
+                 [psi.T * self.scale] + ([g.T for g in gpsi] if self.gradients else [])
         on_edge = near < ON_CAGE ** 2
         stacked = np.vstack(blocks)
         stacked[:, on_edge] = 0.0          # finished on the host (moved with the nearest face)
         return stacked, on_edge
+
+
+def _aligned_empty(shape, dtype, alignment=4096):
+    """``np.empty`` whose data starts on an ``alignment``-byte boundary. NumPy's large arrays start
+    16 bytes into a page, so each kernel row store (LANES values, one cache line) would straddle
+    two cache lines, shared with the neighbouring work-item: aligned, the kernel is 10-15% faster."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.empty(nbytes + alignment, dtype=np.uint8)
+    offset = (-raw.ctypes.data) % alignment
+    return raw[offset:offset + nbytes].view(dtype).reshape(shape)
 
 
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
@@ -433,6 +460,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     V, F, n = len(local_vertices), len(triangles), len(points)
     blocks = 4 if gradients else 1
     k = triangle_constants(local_vertices, triangles)
+    scale = cage.scale     # psi scales with length, phi's gradients with 1 / length
     if engine == NUMPY:
         storage = np.empty((blocks * (V + F), n))
         chunk = max(1, 8 * TWIN_BLOCK // max(F, 1))
@@ -447,26 +475,25 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                 storage[:, start:stop] = np.hstack(parts).T
                 bar.update(stop - start)
         on_edge = near < ON_CAGE ** 2
+        storage[blocks * V:blocks * V + F] *= scale
+        storage[V:blocks * V] /= scale
     else:
-        kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients)
-        storage = np.empty((kernel.rows, lane_padded(n, kernel.lanes)), dtype=kernel.real)
+        # the kernel stores psi and phi's gradients already scaled, and the winding numbers
+        kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
+        storage = _aligned_empty((kernel.rows, lane_padded(n, kernel.lanes)), kernel.real)
         chunk = min(kernel.chunk_points, lane_padded(n, kernel.lanes))
         on_edge = np.zeros(n, dtype=bool)
+        winding = np.empty(n)
         with progress_bar(n, "green coordinates", progress) as bar:
             for start in range(0, n, chunk):
                 stop = min(start + chunk, n)
-                on_edge[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
+                on_edge[start:stop], winding[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
                 bar.update(stop - start)
-        winding = np.add.reduce(storage[:V, :n], axis=0, dtype=np.float64)
     inside = winding > 0.5
     views = [storage[b * V:(b + 1) * V, :n].T for b in range(blocks)]
     face_views = [storage[blocks * V + b * F:blocks * V + (b + 1) * F, :n].T for b in range(blocks)]
     finish_coordinates(local_points, k, views[0], face_views[0], views[1:] if gradients else None,
-                       face_views[1:] if gradients else None, inside, on_edge)
-    scale = cage.scale
-    face_views[0] *= scale         # psi scales with length; phi's gradients with 1 / length
-    for view in views[1:]:
-        view /= scale
+                       face_views[1:] if gradients else None, inside, on_edge, scale=scale)
     return Coordinates(views[0], cage, "green", {"dtype": used_dtype}, face_weights=face_views[0],
                        gradients=views[1:] if gradients else None,
                        face_gradients=face_views[1:] if gradients else None, inside=inside)

@@ -325,3 +325,29 @@ def test_inputs_are_not_modified_and_bad_points_refused():
         green_coordinates(np.array([[np.nan, 0, 0]]), cage, progress=False)
     with pytest.raises(ValueError):
         green_coordinates(np.zeros((3, 2)), cage, progress=False)
+
+
+def test_kernel_output_alignment_does_not_matter():
+    """The shared kernel streams whole-line stores into 64-byte aligned rows and falls back to
+    plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
+    from spacedeform import green
+    from spacedeform.engine import resolve_device
+    from spacedeform.kernel_host import lane_padded
+    from spacedeform.mvc import normalized_cage_frame
+
+    cage = ico_cage(2)
+    points = np.random.default_rng(9).normal(size=(1000, 3))
+    points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)  # inside (inradius above 1)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    for gradients in (False, True):
+        kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
+                                    gradients=gradients, scale=cage.scale)
+        shape = (kernel.rows, lane_padded(len(points), kernel.lanes))
+        aligned = green._aligned_empty(shape, kernel.real)
+        raw = np.empty(aligned.size + 16, dtype=kernel.real)
+        unaligned = raw[1:1 + aligned.size].reshape(shape)   # 4 bytes past a 16-byte boundary
+        assert aligned.ctypes.data % 64 == 0 and unaligned.ctypes.data % 64 != 0
+        results = [kernel.evaluate(local_points, out, 0) for out in (aligned, unaligned)]
+        np.testing.assert_array_equal(aligned, unaligned)
+        np.testing.assert_array_equal(results[0][1], results[1][1])
+        np.testing.assert_allclose(results[0][1], 1.0, atol=1e-5)   # winding numbers inside
