@@ -35,7 +35,7 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import LANES, NUMPY, canonical_dtype, resolve_device
-from .kernel_host import KernelOutput, lane_padded, points_soa
+from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
 from .mvc import normalized_cage_frame, triangle_edge_table
 from .progress import progress_bar
 
@@ -417,16 +417,6 @@ class _OpenCLGreen:
         return stacked, on_edge
 
 
-def _aligned_empty(shape, dtype, alignment=4096):
-    """``np.empty`` whose data starts on an ``alignment``-byte boundary. NumPy's large arrays start
-    16 bytes into a page, so each kernel row store (LANES values, one cache line) would straddle
-    two cache lines, shared with the neighbouring work-item: aligned, the kernel is 10-15% faster."""
-    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    raw = np.empty(nbytes + alignment, dtype=np.uint8)
-    offset = (-raw.ctypes.data) % alignment
-    return raw[offset:offset + nbytes].view(dtype).reshape(shape)
-
-
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
     """Green coordinates of ``points`` with respect to ``cage`` (Lipman, Levin, Cohen-Or 2008),
     inside and outside (module docstring: the exterior rule, points on the cage).
@@ -480,7 +470,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     else:
         # the kernel stores psi and phi's gradients already scaled, and the winding numbers
         kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
-        storage = _aligned_empty((kernel.rows, lane_padded(n, kernel.lanes)), kernel.real)
+        storage = aligned_empty((kernel.rows, lane_padded(n, kernel.lanes)), kernel.real)
         chunk = min(kernel.chunk_points, lane_padded(n, kernel.lanes))
         on_edge = np.zeros(n, dtype=bool)
         winding = np.empty(n)

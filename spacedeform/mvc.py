@@ -28,7 +28,7 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import LANES, NUMPY, canonical_dtype, resolve_device
-from .kernel_host import KernelOutput, lane_padded, points_soa
+from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
 from .progress import progress_bar
 
 #: Within this distance (cage sizes) of a vertex, or this angular gap of a face or edge
@@ -257,7 +257,7 @@ def weight_storage(n_points, n_vertices, dtype, device=None, *, gradients=False)
     else:
         lanes = LANES[engine.check_dtype(dtype)]
         columns = -(-n_points // lanes) * lanes
-    return np.empty(((4,) if gradients else ()) + (n_vertices, columns), dtype=dtype)
+    return aligned_empty(((4,) if gradients else ()) + (n_vertices, columns), dtype)
 
 
 def _chunk_views(storage, column, count, scale):

@@ -332,6 +332,7 @@ def test_kernel_output_alignment_does_not_matter():
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
     from spacedeform import green
     from spacedeform.engine import resolve_device
+    from spacedeform import kernel_host
     from spacedeform.kernel_host import lane_padded
     from spacedeform.mvc import normalized_cage_frame
 
@@ -343,7 +344,7 @@ def test_kernel_output_alignment_does_not_matter():
         kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale)
         shape = (kernel.rows, lane_padded(len(points), kernel.lanes))
-        aligned = green._aligned_empty(shape, kernel.real)
+        aligned = kernel_host.aligned_empty(shape, kernel.real)
         raw = np.empty(aligned.size + 16, dtype=kernel.real)
         unaligned = raw[1:1 + aligned.size].reshape(shape)   # 4 bytes past a 16-byte boundary
         assert aligned.ctypes.data % 64 == 0 and unaligned.ctypes.data % 64 != 0
