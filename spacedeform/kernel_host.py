@@ -17,7 +17,8 @@ def lane_padded(count, lanes):
 def aligned_empty(shape, dtype, alignment=4096):
     """``np.empty`` whose data starts on an ``alignment``-byte boundary. NumPy's large arrays start
     16 bytes into a page, so each kernel row store (LANES values, one cache line) would straddle
-    two cache lines, shared with the neighbouring work-item: aligned, the kernel is 10-15% faster."""
+    two cache lines, shared with the neighbouring work-item: aligned, the Green kernel is 10-15%
+    faster and the MVC one 2-3%."""
     nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
     raw = np.empty(nbytes + alignment, dtype=np.uint8)
     offset = (-raw.ctypes.data) % alignment
