@@ -259,17 +259,17 @@ def volume_demo(outdir, *, device=None, dtype="float32", progress=True, voxel_si
     fog = fog_sphere(1.0, voxel_size)
     vertices, triangles = volume_cage(fog, 2)
     h = vertices[:, 2] / np.abs(vertices[:, 2]).max()
-    angle = 0.6 * h
-    posed = np.stack([np.cos(angle) * vertices[:, 0] - np.sin(angle) * vertices[:, 1] + 0.35 * h ** 2,
+    angle = 1.0 * h  # twisted about z, bent towards +x, stretched along z
+    posed = np.stack([np.cos(angle) * vertices[:, 0] - np.sin(angle) * vertices[:, 1] + 0.9 * h ** 2,
                       np.sin(angle) * vertices[:, 0] + np.cos(angle) * vertices[:, 1],
-                      1.15 * vertices[:, 2]], axis=1)
+                      1.35 * vertices[:, 2]], axis=1)
     rest = Volume([fog], {"creator": "spacedeform demo"})
     deformed = deform(rest, Cage(vertices, triangles), posed, device=device, dtype=dtype, progress=progress)
     print(deformed.report[0], flush=True)
     paths = {"fog_rest": outdir / "fog_rest.vdb", "fog_deformed": outdir / "fog_deformed.vdb"}
     write(paths["fog_rest"], rest)
     write(paths["fog_deformed"], deformed)
-    size = int(np.ceil(3.2 / voxel_size))
+    size = int(np.ceil(4.4 / voxel_size))
     lo = np.full(3, -size // 2)
     fig = Figure(figsize=(10, 5), dpi=110)
     FigureCanvasAgg(fig)
