@@ -69,6 +69,14 @@ def _points_array(points, name, width=3):
     return arr
 
 
+def _new_points(new_points, count):
+    """``new_points`` for ``moved``: a finite ``(count, 3)`` float64 copy, or a GeometryError."""
+    new_points = _points_array(new_points, "new_points")
+    if len(new_points) != count:
+        raise GeometryError(f"new_points has {len(new_points)} rows, expected {count}")
+    return new_points
+
+
 def _copy_attributes(attributes, count, name):
     out = {}
     if attributes is None:
@@ -255,10 +263,7 @@ class PointCloud:
         -------
         PointCloud
         """
-        new_points = _points_array(new_points, "new_points")
-        if new_points.shape != self._points.shape:
-            raise GeometryError(
-                f"new_points has shape {new_points.shape}, expected {self._points.shape}")
+        new_points = _new_points(new_points, len(self._points))
         if normals is None and self.normals is not None:
             normals = transported_normals(self._points, new_points, self.normals)
         return PointCloud(new_points, normals=normals, attributes=self.attributes,
@@ -394,10 +399,7 @@ class TriangleMesh:
         -------
         TriangleMesh
         """
-        new_points = _points_array(new_points, "new_points")
-        if new_points.shape != self.vertices.shape:
-            raise GeometryError(
-                f"new_points has shape {new_points.shape}, expected {self.vertices.shape}")
+        new_points = _new_points(new_points, len(self.vertices))
         normals = None
         if self.normals is not None:
             normals = vertex_normals(new_points, self.triangles)
@@ -454,9 +456,6 @@ class PolygonSoup:
 
     def moved(self, new_points):
         """A copy with the corners replaced by ``new_points`` reshaped to ``(m, 3, 3)``."""
-        new_points = _points_array(new_points, "new_points")
-        if new_points.shape[0] != 3 * self.corners.shape[0]:
-            raise GeometryError(f"new_points has {new_points.shape[0]} rows, expected "
-                                f"{3 * self.corners.shape[0]}")
+        new_points = _new_points(new_points, 3 * self.corners.shape[0])
         return PolygonSoup(new_points.reshape(-1, 3, 3), face_attributes=self.face_attributes,
                            source=copy.deepcopy(self.source))
