@@ -462,9 +462,12 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const uint t
         const realv v = ((REAL)2 * ((realv)((REAL)jb) + LANE_INDEX) + (REAL)1) * INV_RES - (REAL)1;
         realv lo = (realv)(REAL)-2, hi = (realv)(REAL)2;
         EDGE_SPAN(E0) EDGE_SPAN(E1) EDGE_SPAN(E2)
+        const intv lo_pixel = PIXEL_LO(lo), hi_pixel = PIXEL_HI(hi);
+        if (!any((lo_pixel <= hi_pixel) & (lo_pixel < RES) & (hi_pixel >= 0)))
+            continue;                                   // no pixel in these rows (often a whole face)
         int k0[LANES], k1[LANES];
-        CAT(vstore, LANES)(PIXEL_LO(lo), 0, k0);
-        CAT(vstore, LANES)(PIXEL_HI(hi), 0, k1);
+        CAT(vstore, LANES)(lo_pixel, 0, k0);
+        CAT(vstore, LANES)(hi_pixel, 0, k1);
         const int rows = min(LANES, j1 - jb + 1);
         for (int r = 0; r < rows; ++r) {
             const int i0 = max(k0[r], 0), i1 = min(k1[r], RES - 1);
@@ -473,11 +476,12 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const uint t
     }
 }
 
-// Rasterize (face-frame corners A, B, C) on one face. When all three corners lie in front of the
-// face's plane the projection of the triangle is the triangle of the projected corners, and the
-// pixels tested are those of its box (one row at a time, LANES-pixel chunks): the common case,
-// with no per-row set-up beyond the row's edge values. Otherwise (a triangle reaching behind the
-// face's plane, near the point) every row of the face gets the span its edge functions allow.
+// Rasterize a triangle that no single face's frustum holds (face-frame corners A, B, C) on one
+// face. When all three corners lie in front of the face's plane the projection of the triangle
+// is the triangle of the projected corners: the pixels tested are those of its box (rows of
+// LANES-pixel chunks). Otherwise (a triangle reaching behind the face's plane, near the point)
+// every row of the face gets the span its edge functions allow. (Spans within the box rows
+// instead were measured 8% slower.)
 inline void raster_face_items(__global REAL *depth, __global uint *index, const uint triangle,
                               const real4 A, const real4 B, const real4 C,
                               const real4 E0, const real4 E1, const real4 E2, const real4 Q)
@@ -514,24 +518,102 @@ inline real4 face_to_world(real4 r, int f)
     return world;
 }
 
+// Per-point set-up of LANES triangles tb.. at once (explicit vectors), into the records
+// (RECORDS rows of n_padded): the oriented edge vectors E0, E1, E2 (s times the canonical cross
+// products of edge_cross, s = sign det) and Q = (E0 + E1 + E2) / |det| (rows 0-11); the face
+// (row 12): -1 for a back face or a triangle seen edge-on, 0-5 when its three corners lie in
+// that face's frustum (the dominant face of each, ties to the lower axis, as dominant_face), 6
+// otherwise; and for faces 0-5 the pixel box of the projected corners (rows 13-16: i0, i1, j0,
+// j1, to RANGE_MARGIN). triangle_soa holds per triangle the corners (rows 0-8: ax, ay, az, bx,
+// ..., cz) and per edge (b, c), (c, a), (a, b) whether its first corner has the larger index
+// (rows 9-11: 1 or 0), so that both triangles of an edge compute the same cross product, of the
+// corners in index order. Padding triangles are degenerate (edge-on).
+#define RECORDS 17
+#if DOUBLE_REAL
+typedef CAT(long, LANES) maskv;
+#else
+typedef CAT(int, LANES) maskv;
+#endif
+#define SOA(k) vloadv(0, triangle_soa + (k) * n_padded + tb)
+#define STORE_RECORD(k, value) vstorev((value), 0, records + (k) * n_padded + tb);
+#define EDGE_CROSS_V(px, py, pz, qx, qy, qz, swap, ox, oy, oz)                       \
+    {                                                                                 \
+        const realv xx = select(px, qx, swap), xy = select(py, qy, swap), xz = select(pz, qz, swap); \
+        const realv yx = select(qx, px, swap), yy = select(qy, py, swap), yz = select(qz, pz, swap); \
+        const realv cx_ = xy * yz - xz * yy, cy_ = xz * yx - xx * yz, cz_ = xx * yy - xy * yx; \
+        ox = select(cx_, -cx_, swap); oy = select(cy_, -cy_, swap); oz = select(cz_, -cz_, swap); \
+    }
+// Dominant face of corner (x, y, z) as a REAL 0-5, its projection (u, v) on that face.
+#define DOMINANT_V(x, y, z, face, u, v)                                               \
+    {                                                                                 \
+        const realv mx = fabs(x), my = fabs(y), mz = fabs(z);                         \
+        const maskv is_x = (mx >= my) & (mx >= mz), is_y = my >= mz;                  \
+        face = select(select(select((realv)(REAL)4, (realv)(REAL)5, z < (REAL)0),     \
+                             select((realv)(REAL)2, (realv)(REAL)3, y < (REAL)0), is_y), \
+                      select((realv)(REAL)0, (realv)(REAL)1, x < (REAL)0), is_x);     \
+        const realv inv_w = (REAL)1 / fmax(fmax(mx, my), mz);                         \
+        u = select(select(x, z, is_y), y, is_x) * inv_w;                              \
+        v = select(select(y, x, is_y), z, is_x) * inv_w;                              \
+        front = front & (fmax(fmax(mx, my), mz) > (REAL)1e-30);                       \
+    }
+#define PIXEL_LO_V(lo) fmax(ceil((fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 - RANGE_MARGIN), (REAL)0)
+#define PIXEL_HI_V(hi) fmin(floor((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN), (REAL)(RES - 1))
+#define SETUP(tb)                                                                     \
+    {                                                                                 \
+        const realv ax = SOA(0) - eta.x, ay = SOA(1) - eta.y, az = SOA(2) - eta.z;    \
+        const realv bx = SOA(3) - eta.x, by = SOA(4) - eta.y, bz = SOA(5) - eta.z;    \
+        const realv cx = SOA(6) - eta.x, cy = SOA(7) - eta.y, cz = SOA(8) - eta.z;    \
+        realv e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z;                            \
+        EDGE_CROSS_V(bx, by, bz, cx, cy, cz, SOA(9) > (REAL)0, e0x, e0y, e0z)         \
+        EDGE_CROSS_V(cx, cy, cz, ax, ay, az, SOA(10) > (REAL)0, e1x, e1y, e1z)        \
+        EDGE_CROSS_V(ax, ay, az, bx, by, bz, SOA(11) > (REAL)0, e2x, e2y, e2z)        \
+        const realv det = ax * e0x + ay * e0y + az * e0z;                             \
+        const realv scale2 = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz) * \
+                             (cx * cx + cy * cy + cz * cz);                           \
+        /* back faces are never the nearest hit: the first crossing from inside leaves */ \
+        const maskv usable = (det * facing >= (REAL)0) & (det * det > (REAL)1e-24 * scale2); \
+        const realv s = select((realv)(REAL)-1, (realv)(REAL)1, det > (REAL)0);       \
+        const realv inv_abs_det = (REAL)1 / fabs(det);                                \
+        e0x *= s; e0y *= s; e0z *= s; e1x *= s; e1y *= s; e1z *= s; e2x *= s; e2y *= s; e2z *= s; \
+        STORE_RECORD(0, e0x) STORE_RECORD(1, e0y) STORE_RECORD(2, e0z)                \
+        STORE_RECORD(3, e1x) STORE_RECORD(4, e1y) STORE_RECORD(5, e1z)                \
+        STORE_RECORD(6, e2x) STORE_RECORD(7, e2y) STORE_RECORD(8, e2z)                \
+        STORE_RECORD(9, (e0x + e1x + e2x) * inv_abs_det)                              \
+        STORE_RECORD(10, (e0y + e1y + e2y) * inv_abs_det)                             \
+        STORE_RECORD(11, (e0z + e1z + e2z) * inv_abs_det)                             \
+        realv fa, fb, fc, ua, ub, uc, va, vb, vc;                                     \
+        maskv front = (maskv)(-1);                                               \
+        DOMINANT_V(ax, ay, az, fa, ua, va) DOMINANT_V(bx, by, bz, fb, ub, vb)         \
+        DOMINANT_V(cx, cy, cz, fc, uc, vc)                                            \
+        const maskv one_face = front & (fa == fb) & (fa == fc);                       \
+        STORE_RECORD(12, select(select((realv)(REAL)6, fa, one_face), (realv)(REAL)-1, !usable)) \
+        STORE_RECORD(13, PIXEL_LO_V(fmin(ua, fmin(ub, uc))))                          \
+        STORE_RECORD(14, PIXEL_HI_V(fmax(ua, fmax(ub, uc))))                          \
+        STORE_RECORD(15, PIXEL_LO_V(fmin(va, fmin(vb, vc))))                          \
+        STORE_RECORD(16, PIXEL_HI_V(fmax(va, fmax(vb, vc))))                          \
+    }
+
 __kernel void positive_mean_value_weights_items(
     __global const real4 *points,       // n, normalized frame
     __global const real4 *vertices,     // V
     __global const int4 *triangles,     // F
     __global const real4 *prefix_table, // RES x PREFIX face-frame prefix sums of m_p along rows
-    const int n_points, const int n_vertices, const int n_triangles,
+    __global const REAL *triangle_soa,  // 12 x n_padded: corners ax..cz, edge swap flags (see SETUP)
+    const int n_points, const int n_vertices, const int n_triangles, const int n_padded,
     const REAL facing,                  // +1 / -1: sign of det of front faces (0: no culling)
     __global REAL *weights,             // n x V, point-major
     __global uint *index_out,           // n x 6 RES^2 visible triangles (when keep_index)
     const int keep_index,
     __global REAL *depth_slab,          // MAP_PIXELS + LANES per work-item
     __global uint *index_slab,          // MAP_PIXELS + LANES per work-item
-    __global real4 *moment_slab)        // F per work-item (zero on entry, left zero)
+    __global real4 *moment_slab,        // F per work-item (zero on entry, left zero)
+    __global REAL *record_slab)         // RECORDS x n_padded per work-item
 {
     const int item = get_global_id(0), items = get_global_size(0);
     __global REAL *depth = depth_slab + (size_t)item * (MAP_PIXELS + LANES);
     __global uint *index = index_slab + (size_t)item * (MAP_PIXELS + LANES);
     __global real4 *moments = moment_slab + (size_t)item * n_triangles;
+    __global REAL *records = record_slab + (size_t)item * RECORDS * n_padded;
     for (int point = item; point < n_points; point += items) {
         const real4 eta = points[point];
         for (int k = 0; k < MAP_PIXELS; k += LANES) {
@@ -539,30 +621,29 @@ __kernel void positive_mean_value_weights_items(
             vstorev((uintv)NO_TRIANGLE, 0, index + k);
         }
 
-        // 1. rasterization
+        // 1a. set-up, LANES triangles at a time: the records
+        for (int tb = 0; tb < n_padded; tb += LANES)
+            SETUP(tb)
+
+        // 1b. rasterization, triangles in index order
         for (int t = 0; t < n_triangles; ++t) {
-            const int4 tri = triangles[t];
-            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
-            const real4 e0 = edge_cross(b, c, tri.y, tri.z);
-            const REAL det = dot(a.xyz, e0.xyz);
-            // Back faces (det of the wrong sign for an interior point of the oriented cage) are
-            // never the nearest hit: the first crossing of a ray from inside leaves the cage.
-            if (det * facing < (REAL)0) continue;
-            const REAL scale2 = dot(a.xyz, a.xyz) * dot(b.xyz, b.xyz) * dot(c.xyz, c.xyz);
-            if (!(det * det > (REAL)1e-24 * scale2)) continue;  // seen edge-on: covers nothing
-            const real4 e1 = edge_cross(c, a, tri.z, tri.x);
-            const real4 e2 = edge_cross(a, b, tri.x, tri.y);
-            const REAL s = det > (REAL)0 ? (REAL)1 : (REAL)-1;
-            const real4 E0 = s * e0, E1 = s * e1, E2 = s * e2;
-            const real4 Q = (E0 + E1 + E2) * ((REAL)1 / fabs(det));
+#define R(k) records[(k) * n_padded + t]
+            const int f = (int)R(12);
+            if (f < 0) continue;                                 // back face or edge-on
+            const real4 E0 = (real4)(R(0), R(1), R(2), 0), E1 = (real4)(R(3), R(4), R(5), 0);
+            const real4 E2 = (real4)(R(6), R(7), R(8), 0), Q = (real4)(R(9), R(10), R(11), 0);
             const uint id = (uint)t;
-            const int f = dominant_face(a);
-            if (f == dominant_face(b) && f == dominant_face(c)) {  // inside one frustum
-                raster_face_items(depth + f * FACE_PIXELS, index + f * FACE_PIXELS, id,
-                                  face_frame(a, f), face_frame(b, f), face_frame(c, f), face_frame(E0, f),
-                                  face_frame(E1, f), face_frame(E2, f), face_frame(Q, f));
+            if (f < 6) {                                         // in one frustum: its box
+                const int i0 = (int)R(13), i1 = (int)R(14), j1 = (int)R(16);
+                const real4 F0 = face_frame(E0, f), F1 = face_frame(E1, f), F2 = face_frame(E2, f);
+                const real4 FQ = face_frame(Q, f);
+                for (int j = (int)R(15); j <= j1; ++j)
+                    raster_row(depth + f * FACE_PIXELS, index + f * FACE_PIXELS, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
                 continue;
             }
+#undef R
+            const int4 tri = triangles[t];
+            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
             for (int g = 0; g < 6; ++g)
                 raster_face_items(depth + g * FACE_PIXELS, index + g * FACE_PIXELS, id,
                                   face_frame(a, g), face_frame(b, g), face_frame(c, g), face_frame(E0, g),

@@ -194,6 +194,23 @@ def pixel_prefix_table(resolution, quadrature="midpoint"):
     return prefix
 
 
+#: Per-triangle records of the CPU kernel's set-up (kernels/pmvc.cl, RECORDS).
+TRIANGLE_RECORDS = 17
+
+
+def triangle_soa(vertices, triangles, lanes):
+    """``(12, F')`` float64, F' = F padded to a multiple of ``lanes`` with degenerate triangles: the
+    corners' coordinates (rows 0-8: ax, ay, az, bx, ..., cz) and, per edge (b, c), (c, a), (a, b),
+    1 where its first corner has the larger vertex index (rows 9-11; kernels/pmvc.cl, SETUP)."""
+    triangles = np.asarray(triangles, dtype=np.int64)
+    padded = -(-max(len(triangles), 1) // lanes) * lanes
+    soa = np.zeros((12, padded))
+    corners = np.asarray(vertices, dtype=np.float64)[triangles]          # (F, 3 corners, 3)
+    soa[:9, :len(triangles)] = corners.reshape(len(triangles), 9).T
+    soa[9:, :len(triangles)] = (triangles[:, [1, 2, 0]] > triangles[:, [2, 0, 1]]).T
+    return soa
+
+
 #: Kernel decompositions: one work-item per point (CPUs) or one work-group per point (GPUs).
 VARIANTS = ("items", "work-group")
 
@@ -254,12 +271,16 @@ class _OpenCLPositiveMeanValue:
             prefix = np.zeros((resolution, resolution + 1, 4), dtype=self.real)
             prefix[..., :3] = pixel_prefix_table(resolution, quadrature)
             self.v4, self.t4 = buffer(v4), buffer(t4)
-            self.buffers = [self.v4, self.t4, buffer(prefix)]
+            soa = triangle_soa(local_vertices, triangles, self.lanes)
+            self.padded_triangles = soa.shape[1]
+            self.buffers = [self.v4, self.t4, buffer(prefix), buffer(soa.astype(self.real))]
             slab = self.map_pixels + self.lanes
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
                             cl.Buffer(context, mf.READ_WRITE, self.items * slab * 4)]
             moments = np.zeros((self.items * max(1, self.n_triangles), 4), dtype=self.real)
             self.scratch.append(cl.Buffer(context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=moments))
+            self.scratch.append(cl.Buffer(context, mf.READ_WRITE,
+                                          self.items * TRIANGLE_RECORDS * self.padded_triangles * itemsize))
             return
         self.group = group if group is not None else (1 if cpu else GPU_GROUP)
         self.stride = -(-resolution // 8) * 8
@@ -311,7 +332,7 @@ class _OpenCLPositiveMeanValue:
             items = min(self.items, count)
             self.kernel(queue, (items,), (1,), points_buffer, *self.buffers,
                         np.int32(count), np.int32(self.n_vertices), np.int32(self.n_triangles),
-                        self.real(self.facing),
+                        np.int32(self.padded_triangles), self.real(self.facing),
                         weights_buffer, index_buffer, np.int32(bool(keep_index)), *self.scratch)
             cl.enqueue_copy(queue, winding_padded, winding_buffer)
             winding[:] = winding_padded[:count]
