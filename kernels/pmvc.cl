@@ -355,7 +355,9 @@ __kernel void positive_mean_value_weights(
 // A fixed number of work-items loop over the points (p += global size); each owns a slab of
 // global scratch: a depth buffer (REAL q per pixel, larger = nearer, -1 = empty), an index
 // buffer (uint triangle per pixel) and M (one real4 per triangle). Per point:
-//   1. triangles in index order, back faces culled, on the faces whose frustum they may reach.
+//   1. the set-up of LANES triangles at a time (SETUP: edge vectors, depth, culling, the face
+//      whose frustum holds the triangle and its pixel box) into per-triangle records, then the
+//      triangles in index order, back faces culled, on the faces whose frustum they may reach.
 //      Nothing is clipped: a pixel is covered iff its centre passes the three edge functions,
 //      whatever the face, so the rows and columns tested only bound the work. Where the three
 //      corners lie in front of the face's plane that bound is the box of the projected corners
@@ -365,9 +367,10 @@ __kernel void positive_mean_value_weights(
 //      pixel, so equal depths keep the smaller triangle index, as the keys of the work-group
 //      kernel and the twin's argmax do. (Measured against boxes widened by a pixel and clipping
 //      of the triangles that span several faces: the same pixels, 1.06-1.17x faster.)
-//   2. each row of the index buffer is cut into runs of one triangle; a run adds the
-//      difference of two entries of a per-row prefix-sum table of m_p (host-built in float64,
-//      rounded once) to M[triangle]: the cost is per run, not per pixel.
+//   2. each row of the index buffer is cut into runs of one triangle (boundaries found LANES
+//      pixels at a time as a bit mask, one step per run); a run adds the difference of two
+//      entries of a per-row prefix-sum table of m_p (host-built in float64, rounded once) to
+//      M[triangle]: the cost is per run, not per pixel.
 //   3. triangles with M != 0 scatter their three corner weights into the point's row (and
 //      clear M for the next point), which is then normalised.
 // The winding numbers come from a separate kernel (winding_numbers, LANES points per
@@ -386,9 +389,26 @@ typedef CAT(int, LANES) intv;
 #endif
 #define NO_TRIANGLE 0xFFFFFFFFu
 
+// the OR of the lanes of x
+inline uint lane_or(uintv x)
+{
 #if LANES == 16
+    const uint8 h8 = x.lo | x.hi;
+#else
+    const uint8 h8 = x;
+#endif
+    const uint4 h4 = h8.lo | h8.hi;
+    return (h4.x | h4.y) | (h4.z | h4.w);
+}
+
+#if LANES == 16
+#define LANE_BIT ((uintv)(1u << 0, 1u << 1, 1u << 2, 1u << 3, 1u << 4, 1u << 5, 1u << 6, 1u << 7, \
+                          1u << 8, 1u << 9, 1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15))
+#define SHIFT_RIGHT ((uintv)(15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30))
 #define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #else
+#define LANE_BIT ((uintv)(1u << 0, 1u << 1, 1u << 2, 1u << 3, 1u << 4, 1u << 5, 1u << 6, 1u << 7))
+#define SHIFT_RIGHT ((uintv)(7, 8, 9, 10, 11, 12, 13, 14))
 #define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7))
 #endif
 
@@ -660,17 +680,31 @@ __kernel void positive_mean_value_weights_items(
                 __global uint *out = index_out + (size_t)point * (6 * RES * RES) + (f * RES + j) * RES;
                 for (int i = 0; i < RES; ++i) out[i] = row[i];
             }
+            // run boundaries LANES pixels at a time: a bit per pixel whose triangle differs from
+            // its left neighbour's, then one step per run (no branch per pixel)
             uint current = row[0];
             int start = 0;
-            for (int i = 1; i <= RES; ++i) {
-                const uint t = i < RES ? row[i] : NO_TRIANGLE - 1;
-                if (t != current) {
+            uintv previous = (uintv)current;
+            for (int ib = 0; ib < RES; ib += LANES) {
+                const uintv here = CAT(vload, LANES)(0, row + ib);
+                const uintv before = shuffle2(previous, here, SHIFT_RIGHT);  // row[ib - 1 + lane]
+                previous = here;
+                uint bits = lane_or(select((uintv)0, LANE_BIT, CAT(as_uint, LANES)(here != before)));
+                if (RES - ib < LANES) bits &= (1u << (RES - ib)) - 1u;       // lanes beyond the face
+                if (!bits) continue;
+                uint ids[LANES];
+                CAT(vstore, LANES)(here, 0, ids);
+                do {
+                    const int b = 31 - clz(bits & (0u - bits));               // lowest boundary
+                    bits &= bits - 1u;
                     if (current != NO_TRIANGLE)
-                        moments[current] += face_to_world(prefix[i] - prefix[start], f);
-                    current = t;
-                    start = i;
-                }
+                        moments[current] += face_to_world(prefix[ib + b] - prefix[start], f);
+                    current = ids[b];
+                    start = ib + b;
+                } while (bits);
             }
+            if (current != NO_TRIANGLE)
+                moments[current] += face_to_world(prefix[RES] - prefix[start], f);
         }
 
 #endif
