@@ -62,15 +62,14 @@ typedef CAT(REAL, 8) real8;
 // Pixel centre coordinate in [-1, 1] of index i (the same expression everywhere).
 #define CENTRE(i) ((REAL)(2 * (i) + 1) * INV_RES - (REAL)1)
 
-// Component k (0, 1, 2) of a real4.
-inline REAL comp(real4 v, int k) { return k == 0 ? v.x : (k == 1 ? v.y : v.z); }
-
 // The face frame of face f: w = s * x_axis, u = x_{axis+1}, v = x_{axis+2}.
 inline real4 face_frame(real4 x, int f)
 {
     const int axis = f >> 1;
-    const REAL s = (f & 1) ? (REAL)-1 : (REAL)1;
-    return (real4)(comp(x, (axis + 1) % 3), comp(x, (axis + 2) % 3), s * comp(x, axis), (REAL)0);
+    real4 r = axis == 0 ? x.yzxw : (axis == 1 ? x.zxyw : x);   // (x_{axis+1}, x_{axis+2}, x_axis)
+    r.z = (f & 1) ? -r.z : r.z;
+    r.w = (REAL)0;
+    return r;
 }
 
 // Sutherland-Hodgman against the plane value(x) >= 0 of a 3D polygon through the point.
@@ -502,15 +501,17 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const uint t
 // LANES-pixel chunks). Otherwise (a triangle reaching behind the face's plane, near the point)
 // every row of the face gets the span its edge functions allow. (Spans within the box rows
 // instead were measured 8% slower.)
-inline void raster_face_items(__global REAL *depth, __global uint *index, const uint triangle,
-                              const real4 A, const real4 B, const real4 C,
-                              const real4 E0, const real4 E1, const real4 E2, const real4 Q)
+inline void raster_face_items(__global REAL *depth, __global uint *index, const uint triangle, const int f,
+                              const real4 a, const real4 b, const real4 c,
+                              const real4 e0, const real4 e1, const real4 e2, const real4 q)
 {
+    const real4 A = face_frame(a, f), B = face_frame(b, f), C = face_frame(c, f);
     if ((PLANE_U0(A) < 0 && PLANE_U0(B) < 0 && PLANE_U0(C) < 0) ||
         (PLANE_U1(A) < 0 && PLANE_U1(B) < 0 && PLANE_U1(C) < 0) ||
         (PLANE_V0(A) < 0 && PLANE_V0(B) < 0 && PLANE_V0(C) < 0) ||
         (PLANE_V1(A) < 0 && PLANE_V1(B) < 0 && PLANE_V1(C) < 0))
         return;
+    const real4 E0 = face_frame(e0, f), E1 = face_frame(e1, f), E2 = face_frame(e2, f), Q = face_frame(q, f);
     if (!(A.z > (REAL)1e-30 && B.z > (REAL)1e-30 && C.z > (REAL)1e-30)) {
         raster_rows(depth, index, triangle, E0, E1, E2, Q, 0, RES - 1);
         return;
@@ -665,9 +666,7 @@ __kernel void positive_mean_value_weights_items(
             const int4 tri = triangles[t];
             const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
             for (int g = 0; g < 6; ++g)
-                raster_face_items(depth + g * FACE_PIXELS, index + g * FACE_PIXELS, id,
-                                  face_frame(a, g), face_frame(b, g), face_frame(c, g), face_frame(E0, g),
-                                  face_frame(E1, g), face_frame(E2, g), face_frame(Q, g));
+                raster_face_items(depth + g * FACE_PIXELS, index + g * FACE_PIXELS, id, g, a, b, c, E0, E1, E2, Q);
         }
 
         // 2. integration: runs of one triangle per row, from the prefix sums
