@@ -354,9 +354,9 @@ __kernel void positive_mean_value_weights(
 // A fixed number of work-items loop over the points (p += global size); each owns a slab of
 // global scratch: a depth buffer (REAL q per pixel, larger = nearer, -1 = empty), an index
 // buffer (uint triangle per pixel) and M (one real4 per triangle). Per point:
-//   1. the set-up of LANES triangles at a time (SETUP: edge vectors, depth, culling, the face
-//      whose frustum holds the triangle and its pixel box) into per-triangle records, then the
-//      triangles in index order, back faces culled, on the faces whose frustum they may reach.
+//   1. the set-up of LANES triangles at a time (SETUP: edge vectors, depth, back-face and
+//      edge-on culling, and per cube face a rejection test, the pixel box and a code) into
+//      per-triangle records, then the triangles in index order on the faces of their masks.
 //      Nothing is clipped: a pixel is covered iff its centre passes the three edge functions,
 //      whatever the face, so the rows and columns tested only bound the work. Where the three
 //      corners lie in front of the face's plane that bound is the box of the projected corners
@@ -364,8 +364,8 @@ __kernel void positive_mean_value_weights(
 //      a time). Each row is tested LANES pixels at a time (explicit vectors: edge functions,
 //      depth test, select-stores of depth and index). Only a strictly nearer hit replaces a
 //      pixel, so equal depths keep the smaller triangle index, as the keys of the work-group
-//      kernel and the twin's argmax do. (Measured against boxes widened by a pixel and clipping
-//      of the triangles that span several faces: the same pixels, 1.06-1.17x faster.)
+//      kernel and the twin's argmax do. (Measured against boxes widened by a pixel, clipping,
+//      and scalar set-up: the same pixels and weights, 2.1x faster at resolution 32.)
 //   2. each row of the index buffer is cut into runs of one triangle (boundaries found LANES
 //      pixels at a time as a bit mask, one step per run); a run adds the difference of two
 //      entries of a per-row prefix-sum table of m_p (host-built in float64, rounded once) to
@@ -411,15 +411,6 @@ inline uint lane_or(uintv x)
 #define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7))
 #endif
 
-// Cube face (0..5: +x, -x, +y, -y, +z, -z) whose frustum holds direction x (ties: lower axis).
-inline int dominant_face(real4 x)
-{
-    const REAL ax = fabs(x.x), ay = fabs(x.y), az = fabs(x.z);
-    if (ax >= ay && ax >= az) return x.x >= (REAL)0 ? 0 : 1;
-    if (ay >= az) return x.y >= (REAL)0 ? 2 : 3;
-    return x.z >= (REAL)0 ? 4 : 5;
-}
-
 // Test the pixels of columns i0..i1 of row j (the LANES-pixel chunks holding them) of one face's
 // buffers. The edge-function test is exact per pixel centre (a ray passes it iff it hits the
 // triangle), so the range only bounds the work. Q is (E0 + E1 + E2) / |det|, the depth q as a
@@ -457,8 +448,6 @@ __attribute__((always_inline)) inline void raster_row(__global REAL *depth, __gl
 #define PIXEL_LO(lo) convert_intv(ceil((fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 - RANGE_MARGIN))
 #define PIXEL_HI(hi) convert_intv(floor((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN))
 #define convert_intv CAT(convert_int, LANES)
-#define PIXEL_LO1(lo) ((int)ceil((fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 - RANGE_MARGIN))
-#define PIXEL_HI1(hi) ((int)floor((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN))
 
 // The span of row v (LANES rows as a vector) allowed by edge E: E.x u + E.y v + E.z >= 0.
 #define EDGE_SPAN(E)                                                                  \
@@ -495,37 +484,6 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const uint t
     }
 }
 
-// Rasterize a triangle that no single face's frustum holds (face-frame corners A, B, C) on one
-// face. When all three corners lie in front of the face's plane the projection of the triangle
-// is the triangle of the projected corners: the pixels tested are those of its box (rows of
-// LANES-pixel chunks). Otherwise (a triangle reaching behind the face's plane, near the point)
-// every row of the face gets the span its edge functions allow. (Spans within the box rows
-// instead were measured 8% slower.)
-inline void raster_face_items(__global REAL *depth, __global uint *index, const uint triangle, const int f,
-                              const real4 a, const real4 b, const real4 c,
-                              const real4 e0, const real4 e1, const real4 e2, const real4 q)
-{
-    const real4 A = face_frame(a, f), B = face_frame(b, f), C = face_frame(c, f);
-    if ((PLANE_U0(A) < 0 && PLANE_U0(B) < 0 && PLANE_U0(C) < 0) ||
-        (PLANE_U1(A) < 0 && PLANE_U1(B) < 0 && PLANE_U1(C) < 0) ||
-        (PLANE_V0(A) < 0 && PLANE_V0(B) < 0 && PLANE_V0(C) < 0) ||
-        (PLANE_V1(A) < 0 && PLANE_V1(B) < 0 && PLANE_V1(C) < 0))
-        return;
-    const real4 E0 = face_frame(e0, f), E1 = face_frame(e1, f), E2 = face_frame(e2, f), Q = face_frame(q, f);
-    if (!(A.z > (REAL)1e-30 && B.z > (REAL)1e-30 && C.z > (REAL)1e-30)) {
-        raster_rows(depth, index, triangle, E0, E1, E2, Q, 0, RES - 1);
-        return;
-    }
-    const REAL ia = (REAL)1 / A.z, ib = (REAL)1 / B.z, ic = (REAL)1 / C.z;
-    const REAL ua = A.x * ia, ub = B.x * ib, uc = C.x * ic;
-    const REAL va = A.y * ia, vb = B.y * ib, vc = C.y * ic;
-    const int i0 = max(PIXEL_LO1(fmin(ua, fmin(ub, uc))), 0), i1 = min(PIXEL_HI1(fmax(ua, fmax(ub, uc))), RES - 1);
-    const int j0 = max(PIXEL_LO1(fmin(va, fmin(vb, vc))), 0), j1 = min(PIXEL_HI1(fmax(va, fmax(vb, vc))), RES - 1);
-    const uintv id = (uintv)triangle;
-    for (int j = j0; j <= j1; ++j)
-        raster_row(depth, index, id, j, E0, E1, E2, Q, i0, i1);
-}
-
 // Face frame (u, v, w) -> world: x_axis = s w, x_{axis+1} = u, x_{axis+2} = v.
 inline real4 face_to_world(real4 r, int f)
 {
@@ -539,21 +497,27 @@ inline real4 face_to_world(real4 r, int f)
     return world;
 }
 
-// Per-point set-up of LANES triangles tb.. at once (explicit vectors), into the records
-// (RECORDS rows of n_padded): the oriented edge vectors E0, E1, E2 (s times the canonical cross
-// products of edge_cross, s = sign det) and Q = (E0 + E1 + E2) / |det| (rows 0-11); the face
-// (row 12): -1 for a back face or a triangle seen edge-on, 0-5 when its three corners lie in
-// that face's frustum (the dominant face of each, ties to the lower axis, as dominant_face), 6
-// otherwise; and for faces 0-5 the pixel box of the projected corners (rows 13-16: i0, i1, j0,
-// j1, to RANGE_MARGIN). triangle_soa holds per triangle the corners (rows 0-8: ax, ay, az, bx,
-// ..., cz) and per edge (b, c), (c, a), (a, b) whether its first corner has the larger index
-// (rows 9-11: 1 or 0), so that both triangles of an edge compute the same cross product, of the
-// corners in index order. Padding triangles are degenerate (edge-on).
-#define RECORDS 17
+// Per-point set-up of LANES triangles tb.. at once (explicit vectors), into the records: the
+// oriented edge vectors E0, E1, E2 (s times the canonical cross products of edge_cross, s = sign
+// det) and Q = (E0 + E1 + E2) / |det| (REAL rows 0-11 of records); per face g a code (uint rows
+// 1-6 of face_records): the pixel box (i0 | i1 << 8 | j0 << 16 | j1 << 24) of the projected
+// corners when all three lie in front of the face's plane (the projection of the triangle is
+// then the triangle of the projections), else SPANS (every row of the face gets the span its
+// edge functions allow); and (uint row 0) the mask of the faces to rasterize: bit g unless the
+// triangle is a back face or seen edge-on, or its three corners lie outside one plane of the
+// face's frustum, or its box there is empty. triangle_soa holds per triangle the corners (rows
+// 0-8: ax, ay, az, bx, ..., cz) and per edge (b, c), (c, a), (a, b) whether its first corner
+// has the larger index (rows 9-11: 1 or 0), so that both triangles of an edge compute the same
+// cross product, of the corners in index order. Padding triangles are degenerate (edge-on).
+#define RECORDS 12
+#define FACE_RECORDS 7
+#define SPANS 0xFFFFFFFFu
 #if DOUBLE_REAL
 typedef CAT(long, LANES) maskv;
+#define MASK_INT(m) CAT(convert_int, LANES)(m)
 #else
 typedef CAT(int, LANES) maskv;
+#define MASK_INT(m) (m)
 #endif
 #define SOA(k) vloadv(0, triangle_soa + (k) * n_padded + tb)
 #define STORE_RECORD(k, value) vstorev((value), 0, records + (k) * n_padded + tb);
@@ -564,21 +528,32 @@ typedef CAT(int, LANES) maskv;
         const realv cx_ = xy * yz - xz * yy, cy_ = xz * yx - xx * yz, cz_ = xx * yy - xy * yx; \
         ox = select(cx_, -cx_, swap); oy = select(cy_, -cy_, swap); oz = select(cz_, -cz_, swap); \
     }
-// Dominant face of corner (x, y, z) as a REAL 0-5, its projection (u, v) on that face.
-#define DOMINANT_V(x, y, z, face, u, v)                                               \
+// floor of x >= -4 RES by truncation (no library floor); pixel index ranges of the centres
+// within [lo, hi], widened by RANGE_MARGIN, clamped to the face.
+#define FLOOR_INT(x) (convert_intv((x) + (REAL)(4 * RES)) - 4 * RES)
+#define PIXEL_LO_V(lo) max(-FLOOR_INT((REAL)0.5 + RANGE_MARGIN - (fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES)), 0)
+#define PIXEL_HI_V(hi) min(FLOOR_INT((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN), RES - 1)
+// Face g's code and mask bit; face frame u = x_U, v = x_V, w = SIGN x_W of the corners.
+#define FACE_CODE(g, U, V, W, SIGN)                                                   \
     {                                                                                 \
-        const realv mx = fabs(x), my = fabs(y), mz = fabs(z);                         \
-        const maskv is_x = (mx >= my) & (mx >= mz), is_y = my >= mz;                  \
-        face = select(select(select((realv)(REAL)4, (realv)(REAL)5, z < (REAL)0),     \
-                             select((realv)(REAL)2, (realv)(REAL)3, y < (REAL)0), is_y), \
-                      select((realv)(REAL)0, (realv)(REAL)1, x < (REAL)0), is_x);     \
-        const realv inv_w = (REAL)1 / fmax(fmax(mx, my), mz);                         \
-        u = select(select(x, z, is_y), y, is_x) * inv_w;                              \
-        v = select(select(y, x, is_y), z, is_x) * inv_w;                              \
-        front = front & (fmax(fmax(mx, my), mz) > (REAL)1e-30);                       \
+        const realv wa = SIGN a##W, wb = SIGN b##W, wc = SIGN c##W;                   \
+        const realv ua = a##U, ub = b##U, uc = c##U, va = a##V, vb = b##V, vc = c##V; \
+        const maskv outside =                                                         \
+            ((wa - ua < (REAL)0) & (wb - ub < (REAL)0) & (wc - uc < (REAL)0)) |       \
+            ((wa + ua < (REAL)0) & (wb + ub < (REAL)0) & (wc + uc < (REAL)0)) |       \
+            ((wa - va < (REAL)0) & (wb - vb < (REAL)0) & (wc - vc < (REAL)0)) |       \
+            ((wa + va < (REAL)0) & (wb + vb < (REAL)0) & (wc + vc < (REAL)0));        \
+        const maskv in_front = (wa > (REAL)1e-30) & (wb > (REAL)1e-30) & (wc > (REAL)1e-30); \
+        const realv ia = (REAL)1 / wa, ib = (REAL)1 / wb, ic = (REAL)1 / wc;          \
+        const realv pa = ua * ia, pb = ub * ib, pc = uc * ic, qa = va * ia, qb = vb * ib, qc = vc * ic; \
+        const intv i0 = PIXEL_LO_V(fmin(pa, fmin(pb, pc))), i1 = PIXEL_HI_V(fmax(pa, fmax(pb, pc))); \
+        const intv j0 = PIXEL_LO_V(fmin(qa, fmin(qb, qc))), j1 = PIXEL_HI_V(fmax(qa, fmax(qb, qc))); \
+        const intv boxed = MASK_INT(in_front);                                        \
+        const intv empty = boxed & ((i0 > i1) | (j0 > j1));                           \
+        const intv code = select((intv)(int)SPANS, i0 | (i1 << 8) | (j0 << 16) | (j1 << 24), boxed); \
+        CAT(vstore, LANES)(CAT(as_uint, LANES)(code), 0, face_records + (1 + g) * n_padded + tb); \
+        faces |= select((intv)0, (intv)(1 << g), usable & ~MASK_INT(outside) & ~empty); \
     }
-#define PIXEL_LO_V(lo) fmax(ceil((fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 - RANGE_MARGIN), (REAL)0)
-#define PIXEL_HI_V(hi) fmin(floor((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN), (REAL)(RES - 1))
 #define SETUP(tb)                                                                     \
     {                                                                                 \
         const realv ax = SOA(0) - eta.x, ay = SOA(1) - eta.y, az = SOA(2) - eta.z;    \
@@ -592,7 +567,7 @@ typedef CAT(int, LANES) maskv;
         const realv scale2 = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz) * \
                              (cx * cx + cy * cy + cz * cz);                           \
         /* back faces are never the nearest hit: the first crossing from inside leaves */ \
-        const maskv usable = (det * facing >= (REAL)0) & (det * det > (REAL)1e-24 * scale2); \
+        const intv usable = MASK_INT((det * facing >= (REAL)0) & (det * det > (REAL)1e-24 * scale2)); \
         const realv s = select((realv)(REAL)-1, (realv)(REAL)1, det > (REAL)0);       \
         const realv inv_abs_det = (REAL)1 / fabs(det);                                \
         e0x *= s; e0y *= s; e0z *= s; e1x *= s; e1y *= s; e1z *= s; e2x *= s; e2y *= s; e2z *= s; \
@@ -602,16 +577,11 @@ typedef CAT(int, LANES) maskv;
         STORE_RECORD(9, (e0x + e1x + e2x) * inv_abs_det)                              \
         STORE_RECORD(10, (e0y + e1y + e2y) * inv_abs_det)                             \
         STORE_RECORD(11, (e0z + e1z + e2z) * inv_abs_det)                             \
-        realv fa, fb, fc, ua, ub, uc, va, vb, vc;                                     \
-        maskv front = (maskv)(-1);                                               \
-        DOMINANT_V(ax, ay, az, fa, ua, va) DOMINANT_V(bx, by, bz, fb, ub, vb)         \
-        DOMINANT_V(cx, cy, cz, fc, uc, vc)                                            \
-        const maskv one_face = front & (fa == fb) & (fa == fc);                       \
-        STORE_RECORD(12, select(select((realv)(REAL)6, fa, one_face), (realv)(REAL)-1, !usable)) \
-        STORE_RECORD(13, PIXEL_LO_V(fmin(ua, fmin(ub, uc))))                          \
-        STORE_RECORD(14, PIXEL_HI_V(fmax(ua, fmax(ub, uc))))                          \
-        STORE_RECORD(15, PIXEL_LO_V(fmin(va, fmin(vb, vc))))                          \
-        STORE_RECORD(16, PIXEL_HI_V(fmax(va, fmax(vb, vc))))                          \
+        intv faces = (intv)0;                                                         \
+        FACE_CODE(0, y, z, x, +) FACE_CODE(1, y, z, x, -)                             \
+        FACE_CODE(2, z, x, y, +) FACE_CODE(3, z, x, y, -)                             \
+        FACE_CODE(4, x, y, z, +) FACE_CODE(5, x, y, z, -)                             \
+        CAT(vstore, LANES)(CAT(as_uint, LANES)(faces), 0, face_records + tb);         \
     }
 
 __kernel void positive_mean_value_weights_items(
@@ -628,13 +598,15 @@ __kernel void positive_mean_value_weights_items(
     __global REAL *depth_slab,          // MAP_PIXELS + LANES per work-item
     __global uint *index_slab,          // MAP_PIXELS + LANES per work-item
     __global real4 *moment_slab,        // F per work-item (zero on entry, left zero)
-    __global REAL *record_slab)         // RECORDS x n_padded per work-item
+    __global REAL *record_slab,         // RECORDS x n_padded per work-item
+    __global uint *face_record_slab)    // FACE_RECORDS x n_padded per work-item
 {
     const int item = get_global_id(0), items = get_global_size(0);
     __global REAL *depth = depth_slab + (size_t)item * (MAP_PIXELS + LANES);
     __global uint *index = index_slab + (size_t)item * (MAP_PIXELS + LANES);
     __global real4 *moments = moment_slab + (size_t)item * n_triangles;
     __global REAL *records = record_slab + (size_t)item * RECORDS * n_padded;
+    __global uint *face_records = face_record_slab + (size_t)item * FACE_RECORDS * n_padded;
     for (int point = item; point < n_points; point += items) {
         const real4 eta = points[point];
         for (int k = 0; k < MAP_PIXELS; k += LANES) {
@@ -646,27 +618,31 @@ __kernel void positive_mean_value_weights_items(
         for (int tb = 0; tb < n_padded; tb += LANES)
             SETUP(tb)
 
-        // 1b. rasterization, triangles in index order
+        // 1b. rasterization, triangles in index order, on the faces of their masks
         for (int t = 0; t < n_triangles; ++t) {
+            uint faces = face_records[t];
+            if (!faces) continue;                                // back face, edge-on, or no pixel
 #define R(k) records[(k) * n_padded + t]
-            const int f = (int)R(12);
-            if (f < 0) continue;                                 // back face or edge-on
             const real4 E0 = (real4)(R(0), R(1), R(2), 0), E1 = (real4)(R(3), R(4), R(5), 0);
             const real4 E2 = (real4)(R(6), R(7), R(8), 0), Q = (real4)(R(9), R(10), R(11), 0);
-            const uint id = (uint)t;
-            if (f < 6) {                                         // in one frustum: its box
-                const int i0 = (int)R(13), i1 = (int)R(14), j1 = (int)R(16);
-                const real4 F0 = face_frame(E0, f), F1 = face_frame(E1, f), F2 = face_frame(E2, f);
-                const real4 FQ = face_frame(Q, f);
-                for (int j = (int)R(15); j <= j1; ++j)
-                    raster_row(depth + f * FACE_PIXELS, index + f * FACE_PIXELS, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
-                continue;
-            }
 #undef R
-            const int4 tri = triangles[t];
-            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
-            for (int g = 0; g < 6; ++g)
-                raster_face_items(depth + g * FACE_PIXELS, index + g * FACE_PIXELS, id, g, a, b, c, E0, E1, E2, Q);
+            const uint id = (uint)t;
+            do {
+                const int g = 31 - clz(faces & (0u - faces));     // lowest face of the mask
+                faces &= faces - 1u;
+                const uint code = face_records[(1 + g) * n_padded + t];
+                const real4 F0 = face_frame(E0, g), F1 = face_frame(E1, g), F2 = face_frame(E2, g);
+                const real4 FQ = face_frame(Q, g);
+                __global REAL *face_depth = depth + g * FACE_PIXELS;
+                __global uint *face_index = index + g * FACE_PIXELS;
+                if (code == SPANS) {
+                    raster_rows(face_depth, face_index, id, F0, F1, F2, FQ, 0, RES - 1);
+                    continue;
+                }
+                const int i0 = code & 0xFF, i1 = (code >> 8) & 0xFF, j1 = code >> 24;
+                for (int j = (code >> 16) & 0xFF; j <= j1; ++j)
+                    raster_row(face_depth, face_index, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
+            } while (faces);
         }
 
         // 2. integration: runs of one triangle per row, from the prefix sums

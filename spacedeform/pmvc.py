@@ -194,8 +194,9 @@ def pixel_prefix_table(resolution, quadrature="midpoint"):
     return prefix
 
 
-#: Per-triangle records of the CPU kernel's set-up (kernels/pmvc.cl, RECORDS).
-TRIANGLE_RECORDS = 17
+#: Per-triangle records of the CPU kernel's set-up: REAL and uint rows (kernels/pmvc.cl,
+#: RECORDS, FACE_RECORDS).
+TRIANGLE_RECORDS, FACE_RECORDS = 12, 7
 
 
 def triangle_soa(vertices, triangles, lanes):
@@ -279,8 +280,9 @@ class _OpenCLPositiveMeanValue:
                             cl.Buffer(context, mf.READ_WRITE, self.items * slab * 4)]
             moments = np.zeros((self.items * max(1, self.n_triangles), 4), dtype=self.real)
             self.scratch.append(cl.Buffer(context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=moments))
-            self.scratch.append(cl.Buffer(context, mf.READ_WRITE,
-                                          self.items * TRIANGLE_RECORDS * self.padded_triangles * itemsize))
+            records = self.items * self.padded_triangles
+            self.scratch += [cl.Buffer(context, mf.READ_WRITE, records * TRIANGLE_RECORDS * itemsize),
+                             cl.Buffer(context, mf.READ_WRITE, records * FACE_RECORDS * 4)]
             return
         self.group = group if group is not None else (1 if cpu else GPU_GROUP)
         self.stride = -(-resolution // 8) * 8
