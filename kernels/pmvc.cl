@@ -415,7 +415,8 @@ inline uint lane_or(uintv x)
 // buffers. The edge-function test is exact per pixel centre (a ray passes it iff it hits the
 // triangle), so the range only bounds the work. Q is (E0 + E1 + E2) / |det|, the depth q as a
 // linear function of the direction.
-__attribute__((always_inline)) inline void raster_row(__global REAL *depth, __global uint *index, const uintv id, const int j,
+__attribute__((always_inline)) inline void raster_row(__global REAL *depth, __global uint *index, const REAL *centres,
+                                                      const uintv id, const int j,
                        const real4 E0, const real4 E1, const real4 E2, const real4 Q, const int i0, const int i1)
 {
     const REAL v = CENTRE(j);
@@ -424,7 +425,7 @@ __attribute__((always_inline)) inline void raster_row(__global REAL *depth, __gl
     __global REAL *drow = depth + j * STRIDE;
     __global uint *irow = index + j * STRIDE;
     for (int ib = i0 - i0 % LANES; ib <= i1; ib += LANES) {
-        const realv u = ((REAL)2 * ((realv)((REAL)ib) + LANE_INDEX) + (REAL)1) * INV_RES - (REAL)1;  // CENTRE
+        const realv u = vloadv(0, centres + ib);                   // CENTRE of the chunk's pixels
         const realv e0 = (realv)a0 + (realv)E0.x * u;
         const realv e1 = (realv)a1 + (realv)E1.x * u;
         const realv e2 = (realv)a2 + (realv)E2.x * u;
@@ -462,7 +463,7 @@ __attribute__((always_inline)) inline void raster_row(__global REAL *depth, __gl
 // row v a triangle can cover lie in the span where its three edge functions are non-negative,
 // found LANES rows at a time. Directions need no clipping against the face's frustum (the
 // pixels' directions are in it) nor at the point (the test selects forward hits only).
-inline void raster_rows(__global REAL *depth, __global uint *index, const uint triangle,
+inline void raster_rows(__global REAL *depth, __global uint *index, const REAL *centres, const uint triangle,
                         const real4 E0, const real4 E1, const real4 E2, const real4 Q, const int j0, const int j1)
 {
     const uintv id = (uintv)triangle;
@@ -479,7 +480,7 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const uint t
         const int rows = min(LANES, j1 - jb + 1);
         for (int r = 0; r < rows; ++r) {
             const int i0 = max(k0[r], 0), i1 = min(k1[r], RES - 1);
-            if (i0 <= i1) raster_row(depth, index, id, jb + r, E0, E1, E2, Q, i0, i1);
+            if (i0 <= i1) raster_row(depth, index, centres, id, jb + r, E0, E1, E2, Q, i0, i1);
         }
     }
 }
@@ -607,6 +608,8 @@ __kernel void positive_mean_value_weights_items(
     __global real4 *moments = moment_slab + (size_t)item * n_triangles;
     __global REAL *records = record_slab + (size_t)item * RECORDS * n_padded;
     __global uint *face_records = face_record_slab + (size_t)item * FACE_RECORDS * n_padded;
+    REAL centres[STRIDE];                                     // pixel centre coordinates, by index
+    for (int i = 0; i < STRIDE; ++i) centres[i] = CENTRE(i);
     for (int point = item; point < n_points; point += items) {
         const real4 eta = points[point];
         for (int k = 0; k < MAP_PIXELS; k += LANES) {
@@ -636,12 +639,12 @@ __kernel void positive_mean_value_weights_items(
                 __global REAL *face_depth = depth + g * FACE_PIXELS;
                 __global uint *face_index = index + g * FACE_PIXELS;
                 if (code == SPANS) {
-                    raster_rows(face_depth, face_index, id, F0, F1, F2, FQ, 0, RES - 1);
+                    raster_rows(face_depth, face_index, centres, id, F0, F1, F2, FQ, 0, RES - 1);
                     continue;
                 }
                 const int i0 = code & 0xFF, i1 = (code >> 8) & 0xFF, j1 = code >> 24;
                 for (int j = (code >> 16) & 0xFF; j <= j1; ++j)
-                    raster_row(face_depth, face_index, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
+                    raster_row(face_depth, face_index, centres, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
             } while (faces);
         }
 
