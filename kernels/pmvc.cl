@@ -489,11 +489,8 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const REAL *
 inline real4 face_to_world(real4 r, int f)
 {
     const int axis = f >> 1;
-    const REAL s = (f & 1) ? (REAL)-1 : (REAL)1;
-    real4 world;
-    world.x = axis == 0 ? s * r.z : (axis == 1 ? r.y : r.x);
-    world.y = axis == 1 ? s * r.z : (axis == 2 ? r.y : r.x);
-    world.z = axis == 2 ? s * r.z : (axis == 0 ? r.y : r.x);
+    r.z = (f & 1) ? -r.z : r.z;                                    // w = s x_axis
+    real4 world = axis == 0 ? r.zxyw : (axis == 1 ? r.yzxw : r);
     world.w = (REAL)0;
     return world;
 }
