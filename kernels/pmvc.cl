@@ -379,6 +379,14 @@ __kernel void positive_mean_value_weights(
 typedef CAT(REAL, LANES) realv;
 typedef CAT(uint, LANES) uintv;
 typedef CAT(int, LANES) intv;
+// comparison results of realv, and as intv
+#if DOUBLE_REAL
+typedef CAT(long, LANES) maskv;
+#define MASK_INT(m) CAT(convert_int, LANES)(m)
+#else
+typedef CAT(int, LANES) maskv;
+#define MASK_INT(m) (m)
+#endif
 #define vloadv CAT(vload, LANES)
 #define vstorev CAT(vstore, LANES)
 #if DOUBLE_REAL
@@ -439,6 +447,39 @@ __attribute__((always_inline)) inline void raster_row(__global REAL *depth, __gl
         *islot = select(*islot, id, UMASK(TAKE));
 #undef TAKE
     }
+}
+
+// The same test on two rows j, j + 1 at once, HALF pixels s0.. of each (boxes at most HALF pixels
+// wide: most triangles at the usual resolutions), with the same expressions per pixel.
+#if LANES == 16
+#define HALF 8
+#else
+#define HALF 4
+#endif
+typedef CAT(REAL, HALF) realh;
+typedef CAT(uint, HALF) uinth;
+#define vloadh CAT(vload, HALF)
+#define vstoreh CAT(vstore, HALF)
+__attribute__((always_inline)) inline void raster_pair(__global REAL *depth, __global uint *index, const REAL *centres,
+                                                       const uintv id, const int j, const int s0,
+                        const real4 E0, const real4 E1, const real4 E2, const real4 Q)
+{
+    const realh uh = vloadh(0, centres + s0);
+    const realv u = (realv)(uh, uh);
+    const realv v = (realv)((realh)centres[j], (realh)centres[j + 1]);
+    const realv e0 = ((realv)E0.z + (realv)E0.y * v) + (realv)E0.x * u;
+    const realv e1 = ((realv)E1.z + (realv)E1.y * v) + (realv)E1.x * u;
+    const realv e2 = ((realv)E2.z + (realv)E2.y * v) + (realv)E2.x * u;
+    const realv q = ((realv)Q.z + (realv)Q.y * v) + (realv)Q.x * u;
+    __global REAL *d0 = depth + j * STRIDE + s0;
+    __global uint *x0 = index + j * STRIDE + s0;
+    const realv old = (realv)(vloadh(0, d0), vloadh(0, d0 + STRIDE));
+    const uintv owner = (uintv)(CAT(vload, HALF)(0, x0), CAT(vload, HALF)(0, x0 + STRIDE));
+    const maskv take = (e0 >= (REAL)0) & (e1 >= (REAL)0) & (e2 >= (REAL)0) & (q > old);
+    const realv nd = select(old, q, take);
+    const uintv ni = select(owner, id, UMASK(take));
+    vstoreh(nd.lo, 0, d0); vstoreh(nd.hi, 0, d0 + STRIDE);
+    CAT(vstore, HALF)(ni.lo, 0, x0); CAT(vstore, HALF)(ni.hi, 0, x0 + STRIDE);
 }
 
 // Margin of the pixel ranges below, in pixels: far above the rounding of the spans and boxes,
@@ -510,13 +551,6 @@ inline real4 face_to_world(real4 r, int f)
 #define RECORDS 12
 #define FACE_RECORDS 7
 #define SPANS 0xFFFFFFFFu
-#if DOUBLE_REAL
-typedef CAT(long, LANES) maskv;
-#define MASK_INT(m) CAT(convert_int, LANES)(m)
-#else
-typedef CAT(int, LANES) maskv;
-#define MASK_INT(m) (m)
-#endif
 #define SOA(k) vloadv(0, triangle_soa + (k) * n_padded + tb)
 #define STORE_RECORD(k, value) vstorev((value), 0, records + (k) * n_padded + tb);
 #define EDGE_CROSS_V(px, py, pz, qx, qy, qz, swap, ox, oy, oz)                       \
@@ -640,6 +674,12 @@ __kernel void positive_mean_value_weights_items(
                     continue;
                 }
                 const int i0 = code & 0xFF, i1 = (code >> 8) & 0xFF, j1 = code >> 24;
+                if (i1 - i0 < HALF) {                    // narrow box: two rows per vector
+                    const int s0 = min(i0, RES - HALF);
+                    for (int j = (code >> 16) & 0xFF; j <= j1; j += 2)
+                        raster_pair(face_depth, face_index, centres, (uintv)id, min(j, RES - 2), s0, F0, F1, F2, FQ);
+                    continue;
+                }
                 for (int j = (code >> 16) & 0xFF; j <= j1; ++j)
                     raster_row(face_depth, face_index, centres, (uintv)id, j, F0, F1, F2, FQ, i0, i1);
             } while (faces);
