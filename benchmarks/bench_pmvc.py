@@ -4,7 +4,8 @@
 
 The points are sampled uniformly inside ../shared/data/cages-tri-misc/bunny-cage-robust.obj
 (500 triangles); PMVC (float32 kernel) at each resolution and MVC (float32 kernel) bind the same
-points in the same run (best of --repeats). ``--work-group`` also times the work-group kernel
+points in the same run: PMVC best of --repeats (one at resolution 64 and above), MVC (tens of
+milliseconds) five times before every PMVC bind, its best over the whole run in every ratio. ``--work-group`` also times the work-group kernel
 variant (the GPU decomposition, one work-item per group on a CPU: the CPU default before the
 per-work-item kernel) on the same points, interleaved with the default. Prints a table and writes every figure as JSON to
 benchmarks/results/bench_pmvc-<date>.json.
@@ -49,6 +50,9 @@ def sample_inside(cage, n, seed=0):
     return np.vstack(found)[:n]
 
 
+MVC_REPEATS = 5
+
+
 def best(function, repeats):
     times = []
     for _ in range(repeats):
@@ -73,12 +77,20 @@ def main():
     points = sample_inside(cage, args.points)
     n, F = len(points), len(cage.triangles)
     sd.mean_value_coordinates(points[:64], cage, progress=False)  # build the programs
-    mvc_time, mvc_times, mvc = best(lambda: sd.mean_value_coordinates(points, cage, progress=False), args.repeats)
+    mvc_bind = lambda: sd.mean_value_coordinates(points, cage, progress=False)  # noqa: E731
+    # MVC is short (tens of ms): timed MVC_REPEATS times before each PMVC bind, so that its best
+    # time comes from the same conditions as every PMVC figure; ratios use the best of all.
+    _, mvc_times, mvc = best(mvc_bind, MVC_REPEATS)
     rows = []
     for res in args.resolutions:
         sd.positive_mean_value_coordinates(points[:8], cage, resolution=res, progress=False)  # build
-        seconds, times, pmvc = best(lambda: sd.positive_mean_value_coordinates(
-            points, cage, resolution=res, progress=False), min(args.repeats, 1 if res >= 64 else args.repeats))
+        times = []
+        for _ in range(min(args.repeats, 1 if res >= 64 else args.repeats)):
+            mvc_times += best(mvc_bind, MVC_REPEATS)[1]
+            _, pmvc_time, pmvc = best(lambda: sd.positive_mean_value_coordinates(
+                points, cage, resolution=res, progress=False), 1)
+            times += pmvc_time
+        seconds = min(times)
         weights = np.asarray(pmvc.weights, dtype=np.float64)
         variants = {}
         if args.work_group:
@@ -99,7 +111,7 @@ def main():
         linear = np.linalg.norm(weights @ cage.vertices - points, axis=1) / cage.scale
         pixels = 6 * res * res * n
         rows.append({
-            "resolution": res, "seconds": seconds, "all_seconds": times, "ratio_to_mvc": seconds / mvc_time,
+            "resolution": res, "seconds": seconds, "all_seconds": times,
             "points_per_second": n / seconds, "pixels_per_second": pixels / seconds,
             "triangles_rasterized_per_second": n * F / seconds,
             "min_weight": float(weights.min()), "max_row_sum_error": float(np.abs(weights.sum(axis=1) - 1).max()),
@@ -107,6 +119,9 @@ def main():
             "max_abs_difference_to_mvc": float(np.abs(weights - mvc.weights).max()),
             "kernel_seconds_by_variant": variants,
         })
+    mvc_time = min(mvc_times)
+    for row in rows:
+        row["ratio_to_mvc"] = row["seconds"] / mvc_time
     mvc_weights = np.asarray(mvc.weights, dtype=np.float64)
     result = {
         "benchmark": "bench_pmvc", "date": datetime.date.today().isoformat(),
@@ -124,7 +139,7 @@ def main():
     print("| resolution | PMVC bind (s) | / MVC | points/s | pixels/s | triangles rasterized/s | min weight | max |PMVC-MVC| |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['resolution']} | {r['seconds']:.2f} | {r['ratio_to_mvc']:.0f}x | {r['points_per_second']:.3g} | "
+        print(f"| {r['resolution']} | {r['seconds']:.2f} | {r['ratio_to_mvc']:.1f}x | {r['points_per_second']:.3g} | "
               f"{r['pixels_per_second']:.3g} | {r['triangles_rasterized_per_second']:.3g} | {r['min_weight']:.1g} | "
               f"{r['max_abs_difference_to_mvc']:.3f} |")
     for r in rows:
