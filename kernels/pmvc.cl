@@ -370,8 +370,8 @@ __kernel void positive_mean_value_weights(
 //      pixels at a time as a bit mask, one step per run); a run adds the difference of two
 //      entries of a per-row prefix-sum table of m_p (host-built in float64, rounded once) to
 //      M[triangle]: the cost is per run, not per pixel.
-//   3. triangles with M != 0 scatter their three corner weights into the point's row (and
-//      clear M for the next point), which is then normalised.
+//   3. triangles with M != 0 scatter their three corner weights E_k . M / |det| (from the
+//      records) into the point's row (and clear M for the next point), which is then normalised.
 // The winding numbers come from a separate kernel (winding_numbers, LANES points per
 // work-item). Build options beyond the common ones: -DLANES, -DPREFIX=<RES + 1>,
 // -DDOUBLE_REAL=0|1.
@@ -538,7 +538,7 @@ inline real4 face_to_world(real4 r, int f)
 
 // Per-point set-up of LANES triangles tb.. at once (explicit vectors), into the records: the
 // oriented edge vectors E0, E1, E2 (s times the canonical cross products of edge_cross, s = sign
-// det) and Q = (E0 + E1 + E2) / |det| (REAL rows 0-11 of records); per face g a code (uint rows
+// det), Q = (E0 + E1 + E2) / |det| and 1 / |det| (REAL rows 0-12 of records); per face g a code (uint rows
 // 1-6 of face_records): the pixel box (i0 | i1 << 8 | j0 << 16 | j1 << 24) of the projected
 // corners when all three lie in front of the face's plane (the projection of the triangle is
 // then the triangle of the projections), else SPANS (every row of the face gets the span its
@@ -548,7 +548,7 @@ inline real4 face_to_world(real4 r, int f)
 // 0-8: ax, ay, az, bx, ..., cz) and per edge (b, c), (c, a), (a, b) whether its first corner
 // has the larger index (rows 9-11: 1 or 0), so that both triangles of an edge compute the same
 // cross product, of the corners in index order. Padding triangles are degenerate (edge-on).
-#define RECORDS 12
+#define RECORDS 13
 #define FACE_RECORDS 7
 #define SPANS 0xFFFFFFFFu
 #define SOA(k) vloadv(0, triangle_soa + (k) * n_padded + tb)
@@ -609,6 +609,7 @@ inline real4 face_to_world(real4 r, int f)
         STORE_RECORD(9, (e0x + e1x + e2x) * inv_abs_det)                              \
         STORE_RECORD(10, (e0y + e1y + e2y) * inv_abs_det)                             \
         STORE_RECORD(11, (e0z + e1z + e2z) * inv_abs_det)                             \
+        STORE_RECORD(12, inv_abs_det)                                                 \
         intv faces = (intv)0;                                                         \
         FACE_CODE(0, y, z, x, +) FACE_CODE(1, y, z, x, -)                             \
         FACE_CODE(2, z, x, y, +) FACE_CODE(3, z, x, y, -)                             \
@@ -618,7 +619,6 @@ inline real4 face_to_world(real4 r, int f)
 
 __kernel void positive_mean_value_weights_items(
     __global const real4 *points,       // n, normalized frame
-    __global const real4 *vertices,     // V
     __global const int4 *triangles,     // F
     __global const real4 *prefix_table, // RES x PREFIX face-frame prefix sums of m_p along rows
     __global const REAL *triangle_soa,  // 12 x n_padded: corners ax..cz, edge swap flags (see SETUP)
@@ -731,13 +731,13 @@ __kernel void positive_mean_value_weights_items(
             const real4 M = moments[t];
             if (M.x == (REAL)0 && M.y == (REAL)0 && M.z == (REAL)0) continue;
             moments[t] = (real4)(0);
+            // corner k's weight (b x c, c x a, a x b) . M / det = E_k . M / |det| (the records)
             const int4 tri = triangles[t];
-            const real4 a = vertices[tri.x] - eta, b = vertices[tri.y] - eta, c = vertices[tri.z] - eta;
-            const real4 bc = (real4)(cross(b.xyz, c.xyz), (REAL)0);
-            const REAL inv_det = (REAL)1 / dot(a.xyz, bc.xyz);
-            const REAL w0 = fmax(dot(bc.xyz, M.xyz) * inv_det, (REAL)0);
-            const REAL w1 = fmax(dot(cross(c.xyz, a.xyz), M.xyz) * inv_det, (REAL)0);
-            const REAL w2 = fmax(dot(cross(a.xyz, b.xyz), M.xyz) * inv_det, (REAL)0);
+#define R(k) records[(k) * n_padded + t]
+            const REAL w0 = fmax((R(0) * M.x + R(1) * M.y + R(2) * M.z) * R(12), (REAL)0);
+            const REAL w1 = fmax((R(3) * M.x + R(4) * M.y + R(5) * M.z) * R(12), (REAL)0);
+            const REAL w2 = fmax((R(6) * M.x + R(7) * M.y + R(8) * M.z) * R(12), (REAL)0);
+#undef R
             out[tri.x] += w0; out[tri.y] += w1; out[tri.z] += w2;
             total += w0 + w1 + w2;
         }

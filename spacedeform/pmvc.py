@@ -196,7 +196,7 @@ def pixel_prefix_table(resolution, quadrature="midpoint"):
 
 #: Per-triangle records of the CPU kernel's set-up: REAL and uint rows (kernels/pmvc.cl,
 #: RECORDS, FACE_RECORDS).
-TRIANGLE_RECORDS, FACE_RECORDS = 12, 7
+TRIANGLE_RECORDS, FACE_RECORDS = 13, 7
 
 
 def triangle_soa(vertices, triangles, lanes):
@@ -274,7 +274,7 @@ class _OpenCLPositiveMeanValue:
             self.v4, self.t4 = buffer(v4), buffer(t4)
             soa = triangle_soa(local_vertices, triangles, self.lanes)
             self.padded_triangles = soa.shape[1]
-            self.buffers = [self.v4, self.t4, buffer(prefix), buffer(soa.astype(self.real))]
+            self.buffers = [self.t4, buffer(prefix), buffer(soa.astype(self.real))]
             slab = self.map_pixels + self.lanes
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
                             cl.Buffer(context, mf.READ_WRITE, self.items * slab * 4)]
