@@ -367,7 +367,7 @@ __kernel void positive_mean_value_weights(
 //      kernel and the twin's argmax do. (Measured against boxes widened by a pixel, clipping,
 //      and scalar set-up: the same pixels and weights, 2.1x faster at resolution 32.)
 //   2. each row of the index buffer is cut into runs of one triangle (boundaries found LANES
-//      pixels at a time as a bit mask, one step per run); a run adds the difference of two
+//      pixels at a time into a 32-pixel bit mask, one step per run); a run adds the difference of two
 //      entries of a per-row prefix-sum table of m_p (host-built in float64, rounded once) to
 //      M[triangle]: the cost is per run, not per pixel.
 //   3. triangles with M != 0 scatter their three corner weights E_k . M / |det| (from the
@@ -695,28 +695,29 @@ __kernel void positive_mean_value_weights_items(
                 __global uint *out = index_out + (size_t)point * (6 * RES * RES) + (f * RES + j) * RES;
                 for (int i = 0; i < RES; ++i) out[i] = row[i];
             }
-            // run boundaries LANES pixels at a time: a bit per pixel whose triangle differs from
-            // its left neighbour's, then one step per run (no branch per pixel)
+            // run boundaries 32 pixels at a time: a bit per pixel whose triangle differs from its
+            // left neighbour's (found LANES pixels at a time), then one step per run (no branch
+            // per pixel)
             uint current = row[0];
             int start = 0;
             uintv previous = (uintv)current;
-            for (int ib = 0; ib < RES; ib += LANES) {
-                const uintv here = CAT(vload, LANES)(0, row + ib);
-                const uintv before = shuffle2(previous, here, SHIFT_RIGHT);  // row[ib - 1 + lane]
-                previous = here;
-                uint bits = lane_or(select((uintv)0, LANE_BIT, CAT(as_uint, LANES)(here != before)));
-                if (RES - ib < LANES) bits &= (1u << (RES - ib)) - 1u;       // lanes beyond the face
-                if (!bits) continue;
-                uint ids[LANES];
-                CAT(vstore, LANES)(here, 0, ids);
-                do {
-                    const int b = 31 - clz(bits & (0u - bits));               // lowest boundary
+            for (int i32 = 0; i32 < RES; i32 += 32) {
+                uint bits = 0;
+                for (int k = 0; k < 32 && i32 + k < RES; k += LANES) {
+                    const uintv here = CAT(vload, LANES)(0, row + i32 + k);
+                    const uintv before = shuffle2(previous, here, SHIFT_RIGHT);  // row[i - 1 + lane]
+                    previous = here;
+                    bits |= lane_or(select((uintv)0, LANE_BIT, CAT(as_uint, LANES)(here != before))) << k;
+                }
+                if (RES - i32 < 32) bits &= (1u << (RES - i32)) - 1u;          // lanes beyond the face
+                while (bits) {
+                    const int i = i32 + 31 - clz(bits & (0u - bits));         // next boundary
                     bits &= bits - 1u;
                     if (current != NO_TRIANGLE)
-                        moments[current] += face_to_world(prefix[ib + b] - prefix[start], f);
-                    current = ids[b];
-                    start = ib + b;
-                } while (bits);
+                        moments[current] += face_to_world(prefix[i] - prefix[start], f);
+                    current = row[i];
+                    start = i;
+                }
             }
             if (current != NO_TRIANGLE)
                 moments[current] += face_to_world(prefix[RES] - prefix[start], f);
