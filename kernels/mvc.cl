@@ -124,6 +124,10 @@ inline realv asin_ratio(realv z, realv m)
     { EDGE_TERMS(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) }
 
 // Shared by both kernels: load this work-item's points, clear its weights.
+#define ZERO_WEIGHTS                                                                   \
+    for (int v = 0; v < n_vertices; ++v)                                               \
+        vstorev((realv)(REAL)0, 0, w + v * stride);
+
 #define BEGIN_POINTS                                                                   \
     const size_t g = get_global_id(0);                                                 \
     const realv px = vloadv(g, points);                                                \
@@ -131,8 +135,6 @@ inline realv asin_ratio(realv z, realv m)
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
     __global REAL *w = weights + column_offset + g * LANES;                            \
     const size_t stride = (size_t)weight_stride;                                       \
-    for (int v = 0; v < n_vertices; ++v)                                               \
-        vstorev((realv)(REAL)0, 0, w + v * stride);                                    \
     realv total = (realv)(REAL)0;                                                      \
     realv roundoff = (realv)(REAL)0;                                                   \
     realv smallest_gap = (realv)(REAL)10;                                              \
@@ -212,6 +214,7 @@ __kernel void mean_value_weights(__global const REAL *points,  // x[n_padded], y
                                  __global int *near_cage)        // (n_padded)
 {
     BEGIN_POINTS
+    ZERO_WEIGHTS
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
         realv ax, ay, az, ida, da, bx, by, bz, idb, db, cx, cy, cz, idc, dc;
@@ -246,6 +249,7 @@ __kernel void mean_value_weights_shared(__global const REAL *points,
                                         __local realv *edge_data)           // (n_edges, EDGE_VALUES)
 {
     BEGIN_POINTS
+    ZERO_WEIGHTS
     for (int v = 0; v < n_vertices; ++v) {
         __local realv *c = corner_data + CORNER_VALUES * v;
         CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
@@ -336,7 +340,17 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
     const realv sk = -(REAL)2 * qm1_k - (Lk + Li - Lj) * dqk + (REAL)2 * Li * qk +         \
                      Lk * Li * dqk + (REAL)2 * qm1_j;
 
-// Accumulate one corner's weight w and gradient into its four rows (weight, d/dx, d/dy, d/dz).
+// Accumulate one corner's weight w and gradient (weight, d/dx, d/dy, d/dz). With LOCAL_ACCUMULATE
+// (CPUs: one work-item per work-group) in local memory, acc[4 v + k], and every output row written
+// once at the end (streaming stores where aligned: no read of the lines before they are written);
+// else in the output rows themselves (read, add, write per triangle).
+#ifdef LOCAL_ACCUMULATE
+#define ACCUMULATE(row, wv, wx, wy, wz)                                                    \
+    {                                                                                     \
+        __local realv *a_ = acc + 4 * (row);                                              \
+        a_[0] += (wv); a_[1] += (wx); a_[2] += (wy); a_[3] += (wz);                       \
+    }
+#else
 #define ACCUMULATE(row, wv, wx, wy, wz)                                                    \
     {                                                                                     \
         __global REAL *r = w + (row) * stride;                                            \
@@ -345,6 +359,13 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         vstorev(vloadv(0, r + 2 * plane) + (wy), 0, r + 2 * plane);                       \
         vstorev(vloadv(0, r + 3 * plane) + (wz), 0, r + 3 * plane);                       \
     }
+#endif
+#if defined(NONTEMPORAL) && defined(__clang__)
+#define STORE_ROW(value, p)                                                                \
+    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
+#else
+#define STORE_ROW(value, p) vstorev((value), 0, (p));
+#endif
 
 // Weight gradient of corner i: d/dp [num_i (1/d_i) inv_det].
 #define CORNER_GRADIENT(wi, numi, idi, uix, uiy, uiz, si, gi, sj, gj, sk, gk, out_x, out_y, out_z) \
@@ -361,12 +382,21 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
 //   grad det = grad(n . u_a) idb idc + nu (grad idb idc + idb grad idc),
 //   grad(n . u_a) = (u_a nu - n) / d_a, grad(1/d) = u / d^2;
 // then the weights and gradients of the normalised coordinates: (grad w^ - w grad T) / T.
+#ifdef LOCAL_ACCUMULATE
 #define BEGIN_GRADIENTS                                                                   \
     const size_t plane = (size_t)n_vertices * stride;                                     \
+    for (int v = 0; v < 4 * n_vertices; ++v)                                              \
+        acc[v] = (realv)(REAL)0;                                                          \
+    realv total_x = (realv)(REAL)0, total_y = (realv)(REAL)0, total_z = (realv)(REAL)0;
+#else
+#define BEGIN_GRADIENTS                                                                   \
+    const size_t plane = (size_t)n_vertices * stride;                                     \
+    ZERO_WEIGHTS                                                                          \
     for (int v = 0; v < n_vertices; ++v)                                                  \
         for (int k = 1; k < 4; ++k)                                                       \
             vstorev((realv)(REAL)0, 0, w + v * stride + k * plane);                       \
     realv total_x = (realv)(REAL)0, total_y = (realv)(REAL)0, total_z = (realv)(REAL)0;
+#endif
 
 #define ADD_TRIANGLE_GRADIENT(normal)                                                                                \
     {                                                                                                                \
@@ -399,16 +429,29 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         ACCUMULATE(ic, v2, w2x, w2y, w2z)                                                                            \
     }
 
+#ifdef LOCAL_ACCUMULATE
+#define READ_SUMS(v)                                                                        \
+    const __local realv *r = acc + 4 * v;                                                   \
+    const realv s0 = r[0], s1 = r[1], s2 = r[2], s3 = r[3];
+#else
+#define READ_SUMS(v)                                                                        \
+    const __global REAL *r = w + v * stride;                                                \
+    const realv s0 = vloadv(0, r), s1 = vloadv(0, r + plane), s2 = vloadv(0, r + 2 * plane), \
+                s3 = vloadv(0, r + 3 * plane);
+#endif
 #define END_GRADIENTS                                                                       \
-    const realv inv_total = (REAL)1 / total;                                                \
+    const realv inv_total = (REAL)1 / total, grad_factor = inv_total * grad_scale;          \
+    const bool aligned_out = ((size_t)w % sizeof(realv)) == 0 && (stride % LANES) == 0;     \
     for (int v = 0; v < n_vertices; ++v) {                                                  \
-        __global REAL *r = w + v * stride;                                                  \
-        const realv wv = vloadv(0, r) * inv_total;                                          \
-        vstorev(wv, 0, r);                                                                  \
-        vstorev((vloadv(0, r + plane) - wv * total_x) * inv_total, 0, r + plane);           \
-        vstorev((vloadv(0, r + 2 * plane) - wv * total_y) * inv_total, 0, r + 2 * plane);   \
-        vstorev((vloadv(0, r + 3 * plane) - wv * total_z) * inv_total, 0, r + 3 * plane);   \
+        READ_SUMS(v)                                                                        \
+        __global REAL *o = w + v * stride;                                                  \
+        const realv wv = s0 * inv_total;                                                    \
+        STORE_ROW(wv, o)                                                                    \
+        STORE_ROW((s1 - wv * total_x) * grad_factor, o + plane)                             \
+        STORE_ROW((s2 - wv * total_y) * grad_factor, o + 2 * plane)                         \
+        STORE_ROW((s3 - wv * total_z) * grad_factor, o + 3 * plane)                         \
     }                                                                                       \
+    (void)aligned_out;                                                                      \
     FLAG_POINTS
 
 __kernel void mean_value_weights_gradients(
@@ -416,7 +459,9 @@ __kernel void mean_value_weights_gradients(
     __global const REAL *normals, __global const REAL *triangle_edge_vectors,
     const int n_vertices, const int n_triangles, const int n_padded,
     __global REAL *weights,  // (4 n_vertices, weight_stride): weights, then d/dx, d/dy, d/dz planes
-    const int weight_stride, const int column_offset, __global int *near_cage)
+    const int weight_stride, const int column_offset, __global int *near_cage,
+    const REAL grad_scale,   // gradients stored times this (1 / cage size: the caller's units)
+    __local realv *acc)      // (4 n_vertices) with LOCAL_ACCUMULATE
 {
     BEGIN_POINTS
     BEGIN_GRADIENTS
@@ -448,7 +493,8 @@ __kernel void mean_value_weights_gradients_shared(
     __global const REAL *normals, __global const int *edges, __global const REAL *edge_vectors,
     __global const int *triangle_edges, const int n_vertices, const int n_triangles, const int n_edges,
     const int n_padded, __global REAL *weights, const int weight_stride, const int column_offset,
-    __global int *near_cage, __local realv *corner_data, __local realv *edge_data)
+    __global int *near_cage, const REAL grad_scale, __local realv *corner_data, __local realv *edge_data,
+    __local realv *acc)      // (4 n_vertices) with LOCAL_ACCUMULATE
 {
     BEGIN_POINTS
     BEGIN_GRADIENTS

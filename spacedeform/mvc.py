@@ -43,9 +43,11 @@ KERNEL_TOLERANCES = {
 #: Query points x triangles evaluated per NumPy block.
 TWIN_BLOCK = 1 << 20
 #: The shared-corner kernels keep their corners and edges in local memory when those fit in
-#: about a CPU core's L2 cache; beyond, recomputing them per triangle is faster (measured: the
-#: gradient kernel with a 642-vertex cage, 1.4 MiB of local data, 1.3x slower shared).
-SHARED_BYTES = 1 << 20
+#: about a CPU core's L2 cache (2 MiB here); beyond, recomputing them per triangle is faster.
+#: Measured: the gradient kernel with a 642-vertex cage, 1.6 MiB of local data with its sums,
+#: 100,000 points: 0.70 s shared, 0.83 s per triangle (it was 1.3x slower shared before the
+#: gradient sums moved to local memory).
+SHARED_BYTES = 2 << 20
 #: Where the twin takes one-sided derivatives of points on the cage (cage sizes inside).
 INSIDE_STEP = 1e-6
 #: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
@@ -260,12 +262,11 @@ def weight_storage(n_points, n_vertices, dtype, device=None, *, gradients=False)
     return aligned_empty(((4,) if gradients else ()) + (n_vertices, columns), dtype)
 
 
-def _chunk_views(storage, column, count, scale):
-    """Weights (and gradients, scaled to world units) ``(count, V)`` views of storage columns."""
+def _chunk_views(storage, column, count):
+    """Weights (and gradients) ``(count, V)`` views of storage columns."""
     if storage.ndim == 2:
         return storage[:, column:column + count].T, None
     planes = storage[:, :, column:column + count]
-    planes[1:] /= scale
     return planes[0].T, tuple(planes[k].T for k in (1, 2, 3))
 
 
@@ -278,7 +279,8 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
     Chunks fit the device's max allocation, so memory stays bounded whatever the point count.
     Without ``out`` one chunk's storage is reused by the next, so use each chunk before asking
     for the next; with ``out`` (from :func:`weight_storage` for all the points) the weights are
-    also copied into its columns.
+    also copied into its columns (or, with gradients, written there directly). Gradients are in
+    the caller's units (d/dx of the weights, x in the points' frame).
     """
     points = as_query_points(points)
     dtype = canonical_dtype(dtype)
@@ -288,31 +290,36 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
     if engine == NUMPY:
         kernel, chunk = None, max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
     else:
-        kernel = _OpenCLMeanValue(engine, local_vertices, triangles, dtype, gradients=gradients)
+        kernel = _OpenCLMeanValue(engine, local_vertices, triangles, dtype, gradients=gradients,
+                                  scale=cage.scale)
         chunk = min(kernel.chunk_points, -(-len(points) // kernel.lanes) * kernel.lanes)
-    # Each chunk is computed into storage of its own size: a kernel writing rows as long as the
-    # whole point set thrashes the TLB (measured 1.7x slower at 1e6 points), so several chunks
-    # are computed apart and copied into ``out``.
-    work = out if out is not None and len(points) <= chunk else weight_storage(
-        min(chunk, len(points)), len(local_vertices), dtype, engine, gradients=gradients)
+    # Without gradients each chunk is computed into storage of its own size: a kernel writing
+    # rows as long as the whole point set thrashes the TLB (measured 1.7x slower at 1e6 points),
+    # so several chunks are computed apart and copied into ``out``. With gradients (4x the rows,
+    # written once each) straight into ``out`` is faster: 100,000 points and 642 vertices 0.81 s
+    # against 1.31 s, 1e6 points and 162 vertices 1.92 s against 2.90 s.
+    direct = out is not None and (len(points) <= chunk or gradients)
+    work = out if direct else weight_storage(min(chunk, len(points)), len(local_vertices), dtype, engine,
+                                             gradients=gradients)
     with progress_bar(len(points), "mean value coordinates", progress) as bar:
         for start in range(0, len(points), chunk):
             stop = min(start + chunk, len(points))
             count = stop - start
+            column = start if direct else 0
             if kernel is None:
                 result = mean_value_weights_numpy(local_points[start:stop], local_vertices, triangles,
                                                   gradients=gradients)
                 if gradients:
-                    work[0, :, :count] = result[0].T
-                    work[1:, :, :count] = result[1].transpose(0, 2, 1)
+                    work[0, :, column:column + count] = result[0].T
+                    work[1:, :, column:column + count] = result[1].transpose(0, 2, 1) / cage.scale
                 else:
-                    work[:, :count] = result.T
+                    work[:, column:column + count] = result.T
             else:
-                kernel.evaluate(local_points[start:stop], work, 0)
-            weights, derivatives = _chunk_views(work, 0, count, cage.scale)
-            if out is not None and out is not work:
+                kernel.evaluate(local_points[start:stop], work, column)
+            weights, derivatives = _chunk_views(work, column, count)
+            if out is not None and not direct:
                 out[..., start:stop] = work[..., :count]
-                weights, derivatives = _chunk_views(out, start, count, 1.0)
+                weights, derivatives = _chunk_views(out, start, count)
             bar.update(count)
             yield Chunk(start, stop, weights, derivatives)
 
@@ -347,7 +354,7 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     for _ in mean_value_weight_chunks(points, cage, dtype=used_dtype, device=engine, progress=progress,
                                       out=storage, gradients=gradients):
         pass
-    weights, derivatives = _chunk_views(storage, 0, len(points), 1.0)
+    weights, derivatives = _chunk_views(storage, 0, len(points))
     parameters = {"dtype": used_dtype, "gradients": bool(gradients)}
     return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
@@ -364,13 +371,17 @@ def triangle_edge_table(triangles):
 class _OpenCLMeanValue:
     """The mean value kernel bound to one cage on one device."""
 
-    def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False):
+    def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False, local_sums=None,
+                 scale=1.0):
         """``shared``: force the shared-corner kernel on (True) or off (False); default by device.
-        ``gradients``: the kernel that also writes the weights' gradients."""
+        ``gradients``: the kernel that also writes the weights' gradients, divided by ``scale``
+        (the cage size: gradients in the caller's units). ``local_sums``: their sums in local
+        memory, one work-item per work-group (default on CPUs), or in the output."""
         import pyopencl as cl
 
         self.engine = engine
         self.gradients = gradients
+        self.scale = float(scale)
         self.rows = 4 if gradients else 1  # output planes of (V, ncols): weights [, d/dx, d/dy, d/dz]
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
@@ -378,6 +389,12 @@ class _OpenCLMeanValue:
         defines["GAP_TOLERANCE"] = defines["NEAR_TOLERANCE"]
         if self.dtype == "float64":
             defines["DOUBLE_ASIN"] = 1
+        cpu = bool(engine.device.type & cl.device_type.CPU)
+        self.local_sums = cpu if local_sums is None else bool(local_sums)
+        if self.local_sums:  # gradient kernels: sums in local memory, rows written once
+            defines["LOCAL_ACCUMULATE"] = 1
+        if cpu:  # streaming stores of the rows written once
+            defines["NONTEMPORAL"] = 1
         self.program = engine.program("mvc", self.dtype, **defines)
         self.local_vertices = local_vertices
         self.triangles = triangles
@@ -408,9 +425,12 @@ class _OpenCLMeanValue:
         vector_bytes = itemsize * self.lanes
         edge_values = 10 if gradients else 5  # EDGE_GRADIENT_VALUES, EDGE_VALUES in mvc.cl
         self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
+        # the gradient sums (LOCAL_ACCUMULATE): 4 vectors per vertex, or a placeholder
+        self.accumulator_bytes = 4 * vector_bytes * self.n_vertices if gradients and self.local_sums else vector_bytes
         device = engine.device
-        fits = sum(self.local_bytes) <= min(device.local_mem_size, SHARED_BYTES)
-        self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
+        fits = (sum(self.local_bytes) <= min(device.local_mem_size, SHARED_BYTES) and
+                sum(self.local_bytes) + self.accumulator_bytes <= device.local_mem_size)
+        self.shared = (fits and cpu) if shared is None else (shared and fits)
         name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
         if self.shared:
             self.kernel = cl.Kernel(self.program, name + "_shared")
@@ -447,16 +467,20 @@ class _OpenCLMeanValue:
         weights_buffer, stride, offset = self.output.target(rows, column, padded, len(rows))
         counts = (np.int32(self.n_vertices), np.int32(len(self.triangles)))
         layout = (np.int32(padded), weights_buffer, np.int32(stride), np.int32(offset), flags_buffer)
+        if self.gradients:
+            layout += (self.real(1.0 / self.scale),)
+        accumulator = (cl.LocalMemory(self.accumulator_bytes),) if self.gradients else ()
         if self.shared:
             self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.normals_buffer, self.edges_buffer,
                         self.edge_vectors_buffer, self.triangle_edges_buffer,
                         *counts, np.int32(self.n_edges), *layout,
-                        cl.LocalMemory(self.local_bytes[0]), cl.LocalMemory(self.local_bytes[1]))
-        else:
-            self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
+                        cl.LocalMemory(self.local_bytes[0]), cl.LocalMemory(self.local_bytes[1]), *accumulator)
+        else:  # one work-item per work-group where the gradient sums are in local memory
+            local_size = (1,) if self.gradients and self.local_sums else None
+            self.kernel(queue, (padded // self.lanes,), local_size, points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.normals_buffer, self.triangle_edge_vectors_buffer,
-                        *counts, *layout)
+                        *counts, *layout, *accumulator)
         flags = np.empty(padded, dtype=np.int32)
         cl.enqueue_copy(queue, flags, flags_buffer)
         self.output.finish(weights_buffer, rows, column, count, padded, len(rows))
@@ -473,12 +497,12 @@ class _OpenCLMeanValue:
         if self.dtype == "float32" and self.engine.has_float64:
             if self._precise is None:
                 self._precise = _OpenCLMeanValue(self.engine, self.local_vertices, self.triangles, "float64",
-                                                 gradients=self.gradients)
+                                                 gradients=self.gradients, scale=self.scale)
             storage = weight_storage(count, self.n_vertices, "float64", self.engine, gradients=self.gradients)
             self._precise.evaluate(local_points, storage, 0)
             return storage[..., :count]
         result = mean_value_weights_numpy(local_points, self.local_vertices, self.triangles,
                                           gradients=self.gradients)
         if self.gradients:
-            return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1)])
+            return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1) / self.scale])
         return result.T

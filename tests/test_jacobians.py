@@ -137,17 +137,20 @@ def test_cli_distortion_attribute(tmp_path, cage):
     assert np.all(np.isfinite(out.attributes["jacobian_det"]))
 
 
-@pytest.mark.parametrize("shared,host_memory", [(True, True), (False, True), (False, False)])
-def test_gradient_kernel_storage_paths(cage, shared, host_memory):
+@pytest.mark.parametrize("shared,host_memory,local_sums", [(True, True, True), (False, True, True),
+                                                           (False, False, True), (True, True, False),
+                                                           (False, False, False)])
+def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     """The gradient kernels, shared-corner (CPUs) and plain (any device), writing into host memory
-    (CPUs) or into a device buffer read back (GPUs)."""
+    (CPUs) or into a device buffer read back (GPUs), their sums in local memory (CPUs) or in the
+    output (GPUs)."""
     from spacedeform.engine import resolve_device
     from spacedeform.mvc import _OpenCLMeanValue, weight_storage
 
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True,
-                              shared=shared)
+                              shared=shared, local_sums=local_sums)
     assert kernel.shared == shared
     kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 16, len(cage.vertices), "float64", gradients=True)
