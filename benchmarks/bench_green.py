@@ -5,15 +5,24 @@ float32 on the default OpenCL device. All binds of one cage are timed in turn (b
 repeats), so that they share the machine's conditions. Targets (issue 3): Green float32 at least
 0.8x MVC's triangle-point throughput; with gradients, at most 3x the cost of the bind without.
 
-    python benchmarks/bench_green.py [--quick] [--json PATH]
+Memory. This VM hands freed memory back to its host (virtio-balloon free page reporting), and
+the first touch of such memory costs about 3 s per GiB against 0.18 s for memory the guest
+still holds. So, unless ``--fresh``, each timed bind is preceded by touching and freeing 1.25x
+its output's size: its storage then comes from pages the guest holds, and the time includes
+what any Linux machine pays for fresh pages (faults, zeroing), not the host's reporting.
+
+    python benchmarks/bench_green.py [--quick] [--fresh] [--json PATH]
 """
 import argparse
 import datetime
 import os
 import sys
+import time
+
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_mvc import best_times_interleaved, machine_info, versions, write_json  # noqa: E402
+from bench_mvc import machine_info, versions, write_json  # noqa: E402
 
 import spacedeform as sd  # noqa: E402
 from spacedeform.datasets import icosphere, uniform_ball  # noqa: E402
@@ -23,18 +32,36 @@ SUBDIVISIONS = (1, 2, 3)
 TARGETS = {"green_over_mvc": 0.8, "green_gradients_over_green": 3.0}
 
 
-def bench_cage(subdivisions, points, repeats):
+def best_times_primed(binds, repeats, fresh):
+    """Best wall time of each ``(bind, output bytes)``, run in turn ``repeats`` times; unless
+    ``fresh``, each run is preceded (untimed) by touching and freeing 1.25x its output's size."""
+    best = [float("inf")] * len(binds)
+    for _ in range(repeats):
+        for index, (bind, output_bytes) in enumerate(binds):
+            if not fresh:
+                scratch = np.ones(int(1.25 * output_bytes) // 8 + 1)
+                del scratch
+            start = time.perf_counter()
+            bind()
+            best[index] = min(best[index], time.perf_counter() - start)
+    return best
+
+
+def bench_cage(subdivisions, points, repeats, fresh):
     cage = sd.Cage(*icosphere(subdivisions, 1.3))
-    binds = {
-        "mvc": lambda: sd.mean_value_coordinates(points, cage, progress=False),
-        "mvc_gradients": lambda: sd.mean_value_coordinates(points, cage, gradients=True, progress=False),
-        "green": lambda: sd.green_coordinates(points, cage, progress=False),
-        "green_gradients": lambda: sd.green_coordinates(points, cage, gradients=True, progress=False),
+    V, F, n = len(cage.vertices), len(cage.triangles), len(points)
+    binds = {  # name: (bind, bytes of its float32 output)
+        "mvc": (lambda: sd.mean_value_coordinates(points, cage, progress=False), 4 * V * n),
+        "mvc_gradients": (lambda: sd.mean_value_coordinates(points, cage, gradients=True, progress=False),
+                          16 * V * n),
+        "green": (lambda: sd.green_coordinates(points, cage, progress=False), 4 * (V + F) * n),
+        "green_gradients": (lambda: sd.green_coordinates(points, cage, gradients=True, progress=False),
+                            16 * (V + F) * n),
     }
     for function in (sd.mean_value_coordinates, sd.green_coordinates):  # build the programs first
         for gradients in (False, True):
             function(points[:64], cage, gradients=gradients, progress=False)
-    seconds = dict(zip(binds, best_times_interleaved(list(binds.values()), repeats)))
+    seconds = dict(zip(binds, best_times_primed(list(binds.values()), repeats, fresh)))
     evaluations = len(points) * len(cage.triangles)
     row = {"cage_vertices": len(cage.vertices), "cage_triangles": len(cage.triangles), "points": len(points),
            "seconds": seconds, "triangle_points_per_s": {k: evaluations / v for k, v in seconds.items()}}
@@ -47,6 +74,7 @@ def bench_cage(subdivisions, points, repeats):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="10,000 points, 2 repeats")
+    parser.add_argument("--fresh", action="store_true", help="no memory priming before the binds (docstring)")
     parser.add_argument("--json", default=None, help="output (default benchmarks/results/bench_green-<date>.json)")
     arguments = parser.parse_args()
     n, repeats = (10_000, 2) if arguments.quick else (100_000, 3)
@@ -56,7 +84,8 @@ def main():
     result = {"benchmark": "bench_green", "command": " ".join(["python"] + sys.argv),
               "started": started.isoformat(timespec="seconds"), "machine": machine_info(),
               "device": engine.name, "versions": versions(engine, False), "points": n, "repeats": repeats,
-              "rows": [bench_cage(k, points, repeats) for k in SUBDIVISIONS]}
+              "memory": "fresh" if arguments.fresh else "primed",
+              "rows": [bench_cage(k, points, repeats, arguments.fresh) for k in SUBDIVISIONS]}
     result["targets"] = {
         name: {"target": target, "worst": (min if name == "green_over_mvc" else max)(r[name] for r in result["rows"])}
         for name, target in TARGETS.items()}
