@@ -417,7 +417,23 @@ class _OpenCLGreen:
         return stacked, on_edge
 
 
-def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
+def green_storage(n_points, cage, *, dtype="float32", device=None, gradients=False):
+    """Coordinate-major storage for the Green coordinates of ``n_points`` (the ``out=`` of
+    :func:`green_coordinates`): ``(blocks * (V + F), m)``, blocks 4 with gradients, else 1; ``m``
+    padded to the device's vector lanes; float64 for ``device="numpy"``."""
+    return aligned_empty(*_storage_layout(n_points, cage, dtype, resolve_device(device), gradients))
+
+
+def _storage_layout(n_points, cage, dtype, engine, gradients):
+    """``(shape, dtype)`` of :func:`green_storage`."""
+    rows = (4 if gradients else 1) * (len(cage.vertices) + len(cage.triangles))
+    if engine == NUMPY:
+        return (rows, n_points), np.dtype(np.float64)
+    dtype = engine.check_dtype(canonical_dtype(dtype))
+    return (rows, lane_padded(n_points, LANES[dtype])), np.dtype(dtype)
+
+
+def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False, out=None):
     """Green coordinates of ``points`` with respect to ``cage`` (Lipman, Levin, Cohen-Or 2008),
     inside and outside (module docstring: the exterior rule, points on the cage).
 
@@ -433,6 +449,10 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         Show a progress bar (only on a terminal).
     gradients : bool
         Also compute d(phi)/dx, d(phi)/dy, d(phi)/dz and the same of psi (for ``jacobians``).
+    out : ndarray, optional
+        Storage to write into, from :func:`green_storage` for at least as many points (same
+        cage size, dtype, device and ``gradients``): repeated calls on chunks of points reuse
+        it instead of fresh memory each time (the returned coordinates are views of it).
 
     Returns
     -------
@@ -451,8 +471,17 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     blocks = 4 if gradients else 1
     k = triangle_constants(local_vertices, triangles)
     scale = cage.scale     # psi scales with length, phi's gradients with 1 / length
+    if out is None:
+        storage = green_storage(n, cage, dtype=used_dtype, device=engine, gradients=gradients)
+    else:
+        (rows, width), storage_dtype = _storage_layout(n, cage, used_dtype, engine, gradients)
+        if not (isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[0] == rows and out.shape[1] >= width
+                and out.dtype == storage_dtype and out.flags.c_contiguous):
+            raise ValueError(f"out must be C-contiguous {storage_dtype} storage of shape ({rows}, >= {width}) "
+                             f"from green_storage(); got {getattr(out, 'dtype', type(out).__name__)} "
+                             f"{getattr(out, 'shape', '')}")
+        storage = out
     if engine == NUMPY:
-        storage = np.empty((blocks * (V + F), n))
         chunk = max(1, 8 * TWIN_BLOCK // max(F, 1))
         with progress_bar(n, "green coordinates", progress) as bar:
             winding = np.empty(n)
@@ -465,12 +494,11 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                 storage[:, start:stop] = np.hstack(parts).T
                 bar.update(stop - start)
         on_edge = near < ON_CAGE ** 2
-        storage[blocks * V:blocks * V + F] *= scale
-        storage[V:blocks * V] /= scale
+        storage[blocks * V:blocks * V + F, :n] *= scale
+        storage[V:blocks * V, :n] /= scale
     else:
         # the kernel stores psi and phi's gradients already scaled, and the winding numbers
         kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
-        storage = aligned_empty((kernel.rows, lane_padded(n, kernel.lanes)), kernel.real)
         chunk = min(kernel.chunk_points, lane_padded(n, kernel.lanes))
         on_edge = np.zeros(n, dtype=bool)
         winding = np.empty(n)

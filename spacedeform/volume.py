@@ -213,9 +213,19 @@ class CageMap:
 
         self._chunked = self.function is mean_value_coordinates and not self.options
         self._offsets = np.asarray(posed, dtype=np.float64) - cage.centre
+        self._storage = {}   # Green: storage reused by every chunk, per gradients flag
 
     def _coordinates(self, points, gradients):
         extra = {"gradients": True} if gradients else {}
+        if self.method == "green":
+            # one storage for all the chunks: fresh memory for each would cost more than the
+            # kernel's writes (1.5e6 points, 162 vertices: 1.22 s against 0.88 s kernel time)
+            if gradients not in self._storage:
+                from .green import green_storage
+
+                self._storage[gradients] = green_storage(GRADIENT_CHUNK if gradients else CHUNK, self.cage,
+                                                         dtype=self.dtype, device=self.device, gradients=gradients)
+            extra["out"] = self._storage[gradients]
         return self.function(points, self.cage, dtype=self.dtype, device=self.device, progress=False,
                              **self.options, **extra)
 

@@ -352,3 +352,31 @@ def test_kernel_output_alignment_does_not_matter():
         np.testing.assert_array_equal(aligned, unaligned)
         np.testing.assert_array_equal(results[0][1], results[1][1])
         np.testing.assert_allclose(results[0][1], 1.0, atol=1e-5)   # winding numbers inside
+
+
+@pytest.mark.parametrize("device,gradients", [(None, False), (None, True), ("numpy", True)])
+def test_out_storage_is_reused_and_checked(device, gradients):
+    """``out=`` from green_storage: chunks written into one storage give the coordinates of fresh
+    storage; storage of the wrong shape or dtype is refused with what it must be."""
+    from spacedeform.green import green_storage
+
+    cage = ico_cage()
+    rng = np.random.default_rng(23)
+    points = random_points(cage, rng, n_box=40, n_far=8)
+    storage = green_storage(len(points) + 5, cage, device=device, gradients=gradients)
+    storage[:] = np.nan                       # leftovers of an earlier chunk must not show
+    for chunk in (points[:20], points[20:]):
+        fresh = green_coordinates(chunk, cage, device=device, gradients=gradients, progress=False)
+        reused = green_coordinates(chunk, cage, device=device, gradients=gradients, progress=False, out=storage)
+        assert np.shares_memory(reused.weights, storage)
+        np.testing.assert_array_equal(reused.weights, fresh.weights)
+        np.testing.assert_array_equal(reused.face_weights, fresh.face_weights)
+        if gradients:
+            for mine, theirs in zip(reused.gradients + reused.face_gradients,
+                                    fresh.gradients + fresh.face_gradients):
+                np.testing.assert_array_equal(mine, theirs)
+    with pytest.raises(ValueError, match="green_storage"):
+        green_coordinates(points, cage, device=device, gradients=gradients, progress=False,
+                          out=storage[:, :4].copy())
+    with pytest.raises(ValueError, match="green_storage"):
+        green_coordinates(points[:4], cage, device=device, gradients=not gradients, progress=False, out=storage)
