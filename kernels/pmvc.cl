@@ -485,11 +485,13 @@ __attribute__((always_inline)) inline void raster_pair(__global REAL *depth, __g
 // Margin of the pixel ranges below, in pixels: far above the rounding of the spans and boxes,
 // far below a pixel, so the ranges hold every pixel whose centre passes the exact test.
 #define RANGE_MARGIN ((REAL)0.01)
-// Pixel index range [k0, k1] of the pixel centres within [lo, hi] (face coordinates), widened
-// by the margin and clamped to the face; as vectors, k0 > k1 when empty.
-#define PIXEL_LO(lo) convert_intv(ceil((fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 - RANGE_MARGIN))
-#define PIXEL_HI(hi) convert_intv(floor((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN))
+// Pixel index range [k0, k1] of the pixel centres within [lo, hi] (face coordinates, as
+// vectors), widened by the margin and clamped to the face (k0 > k1 when empty); floors by
+// truncation of x + 4 RES (x >= -4 RES here), not the library's floor.
 #define convert_intv CAT(convert_int, LANES)
+#define FLOOR_INT(x) (convert_intv((x) + (REAL)(4 * RES)) - 4 * RES)
+#define PIXEL_LO(lo) max(-FLOOR_INT((REAL)0.5 + RANGE_MARGIN - (fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES)), 0)
+#define PIXEL_HI(hi) min(FLOOR_INT((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN), RES - 1)
 
 // The span of row v (LANES rows as a vector) allowed by edge E: E.x u + E.y v + E.z >= 0.
 #define EDGE_SPAN(E)                                                                  \
@@ -513,15 +515,14 @@ inline void raster_rows(__global REAL *depth, __global uint *index, const REAL *
         realv lo = (realv)(REAL)-2, hi = (realv)(REAL)2;
         EDGE_SPAN(E0) EDGE_SPAN(E1) EDGE_SPAN(E2)
         const intv lo_pixel = PIXEL_LO(lo), hi_pixel = PIXEL_HI(hi);
-        if (!any((lo_pixel <= hi_pixel) & (lo_pixel < RES) & (hi_pixel >= 0)))
+        if (!any(lo_pixel <= hi_pixel))
             continue;                                   // no pixel in these rows (often a whole face)
         int k0[LANES], k1[LANES];
         CAT(vstore, LANES)(lo_pixel, 0, k0);
         CAT(vstore, LANES)(hi_pixel, 0, k1);
         const int rows = min(LANES, j1 - jb + 1);
         for (int r = 0; r < rows; ++r) {
-            const int i0 = max(k0[r], 0), i1 = min(k1[r], RES - 1);
-            if (i0 <= i1) raster_row(depth, index, centres, id, jb + r, E0, E1, E2, Q, i0, i1);
+            if (k0[r] <= k1[r]) raster_row(depth, index, centres, id, jb + r, E0, E1, E2, Q, k0[r], k1[r]);
         }
     }
 }
@@ -560,11 +561,6 @@ inline real4 face_to_world(real4 r, int f)
         const realv cx_ = xy * yz - xz * yy, cy_ = xz * yx - xx * yz, cz_ = xx * yy - xy * yx; \
         ox = select(cx_, -cx_, swap); oy = select(cy_, -cy_, swap); oz = select(cz_, -cz_, swap); \
     }
-// floor of x >= -4 RES by truncation (no library floor); pixel index ranges of the centres
-// within [lo, hi], widened by RANGE_MARGIN, clamped to the face.
-#define FLOOR_INT(x) (convert_intv((x) + (REAL)(4 * RES)) - 4 * RES)
-#define PIXEL_LO_V(lo) max(-FLOOR_INT((REAL)0.5 + RANGE_MARGIN - (fmax(lo, (REAL)-2) + (REAL)1) * ((REAL)0.5 * (REAL)RES)), 0)
-#define PIXEL_HI_V(hi) min(FLOOR_INT((fmin(hi, (REAL)2) + (REAL)1) * ((REAL)0.5 * (REAL)RES) - (REAL)0.5 + RANGE_MARGIN), RES - 1)
 // Face g's code and mask bit; face frame u = x_U, v = x_V, w = SIGN x_W of the corners.
 #define FACE_CODE(g, U, V, W, SIGN)                                                   \
     {                                                                                 \
@@ -578,8 +574,8 @@ inline real4 face_to_world(real4 r, int f)
         const maskv in_front = (wa > (REAL)1e-30) & (wb > (REAL)1e-30) & (wc > (REAL)1e-30); \
         const realv ia = (REAL)1 / wa, ib = (REAL)1 / wb, ic = (REAL)1 / wc;          \
         const realv pa = ua * ia, pb = ub * ib, pc = uc * ic, qa = va * ia, qb = vb * ib, qc = vc * ic; \
-        const intv i0 = PIXEL_LO_V(fmin(pa, fmin(pb, pc))), i1 = PIXEL_HI_V(fmax(pa, fmax(pb, pc))); \
-        const intv j0 = PIXEL_LO_V(fmin(qa, fmin(qb, qc))), j1 = PIXEL_HI_V(fmax(qa, fmax(qb, qc))); \
+        const intv i0 = PIXEL_LO(fmin(pa, fmin(pb, pc))), i1 = PIXEL_HI(fmax(pa, fmax(pb, pc))); \
+        const intv j0 = PIXEL_LO(fmin(qa, fmin(qb, qc))), j1 = PIXEL_HI(fmax(qa, fmax(qb, qc))); \
         const intv boxed = MASK_INT(in_front);                                        \
         const intv empty = boxed & ((i0 > i1) | (j0 > j1));                           \
         const intv code = select((intv)(int)SPANS, i0 | (i1 << 8) | (j0 << 16) | (j1 << 24), boxed); \
