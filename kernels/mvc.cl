@@ -123,11 +123,19 @@ inline realv asin_ratio(realv z, realv m)
 #define EDGE(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) \
     { EDGE_TERMS(ujx, ujy, ujz, dj, inv_dj, ukx, uky, ukz, dk, delta, theta, q, qm1, G, L) }
 
-// Shared by both kernels: load this work-item's points, clear its weights.
+// Clear this work-item's weight rows (kernels that accumulate in the output).
 #define ZERO_WEIGHTS                                                                   \
     for (int v = 0; v < n_vertices; ++v)                                               \
         vstorev((realv)(REAL)0, 0, w + v * stride);
 
+// The shared-corner kernels: every corner's (u, 1/d, d) once into local memory.
+#define SHARED_CORNERS                                                                 \
+    for (int v = 0; v < n_vertices; ++v) {                                             \
+        __local realv *c = corner_data + CORNER_VALUES * v;                            \
+        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);                     \
+    }
+
+// Shared by every kernel: load this work-item's points, start its sums.
 #define BEGIN_POINTS                                                                   \
     const size_t g = get_global_id(0);                                                 \
     const realv px = vloadv(g, points);                                                \
@@ -250,10 +258,7 @@ __kernel void mean_value_weights_shared(__global const REAL *points,
 {
     BEGIN_POINTS
     ZERO_WEIGHTS
-    for (int v = 0; v < n_vertices; ++v) {
-        __local realv *c = corner_data + CORNER_VALUES * v;
-        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
-    }
+    SHARED_CORNERS
     for (int e = 0; e < n_edges; ++e) {
         const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];
         const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
@@ -363,8 +368,11 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
 #if defined(NONTEMPORAL) && defined(__clang__)
 #define STORE_ROW(value, p)                                                                \
     { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
+#define ALIGNED_OUT                                                                        \
+    const bool aligned_out = ((size_t)w % sizeof(realv)) == 0 && (stride % LANES) == 0;
 #else
 #define STORE_ROW(value, p) vstorev((value), 0, (p));
+#define ALIGNED_OUT
 #endif
 
 // Weight gradient of corner i: d/dp [num_i (1/d_i) inv_det].
@@ -441,7 +449,7 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
 #endif
 #define END_GRADIENTS                                                                       \
     const realv inv_total = (REAL)1 / total, grad_factor = inv_total * grad_scale;          \
-    const bool aligned_out = ((size_t)w % sizeof(realv)) == 0 && (stride % LANES) == 0;     \
+    ALIGNED_OUT                                                                             \
     for (int v = 0; v < n_vertices; ++v) {                                                  \
         READ_SUMS(v)                                                                        \
         __global REAL *o = w + v * stride;                                                  \
@@ -451,7 +459,6 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         STORE_ROW((s2 - wv * total_y) * grad_factor, o + 2 * plane)                         \
         STORE_ROW((s3 - wv * total_z) * grad_factor, o + 3 * plane)                         \
     }                                                                                       \
-    (void)aligned_out;                                                                      \
     FLAG_POINTS
 
 __kernel void mean_value_weights_gradients(
@@ -498,10 +505,7 @@ __kernel void mean_value_weights_gradients_shared(
 {
     BEGIN_POINTS
     BEGIN_GRADIENTS
-    for (int v = 0; v < n_vertices; ++v) {
-        __local realv *c = corner_data + CORNER_VALUES * v;
-        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
-    }
+    SHARED_CORNERS
     for (int e = 0; e < n_edges; ++e) {
         const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];
         const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
