@@ -4,7 +4,8 @@
 //
 // Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1] [-DFLOAT_ATAN2=1]
 // [-DFLOAT_LOG1P=1] (float only: polynomial atan2 and log1p) [-DNONTEMPORAL=1] (CPUs: streaming
-// stores of the rows in the shared kernel).
+// stores of the rows in the shared kernel) [-DPOINT_VECTORS=n] (vectors of points per work-item
+// of the shared kernel, their rows stored side by side).
 //
 // Cost (measured on PoCL, AVX-512, 2 cores; see benchmarks/RESULTS.md, bench_green): one vector
 // division per edge (1/P, the gradients reuse it and 1/|a| 1/|b|) and one per triangle (atan2);
@@ -49,6 +50,9 @@ typedef CAT(REAL, 4) real4;
 #define CORNER_VALUES 5  // ex, ey, ez, r, 1/r
 #ifdef GRADIENTS
 #define EDGE_VALUES 8    // C, a.b, grad C (3), K (3)
+#define K_x 5            // K's place in the edge values
+#define K_y 6
+#define K_z 7
 #else
 #define EDGE_VALUES 2    // C, a.b
 #endif
@@ -159,8 +163,8 @@ inline realv log1p_positive(realv x)
     { EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D) }
 #endif
 
-#define BEGIN_POINTS                                                                   \
-    const size_t g = get_global_id(0);                                                 \
+#define BEGIN_POINTS(vector_index)                                                     \
+    const size_t g = (vector_index);                                                   \
     const realv px = vloadv(g, points);                                                \
     const realv py = vloadv(g, points + n_padded);                                     \
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
@@ -185,7 +189,6 @@ inline realv log1p_positive(realv x)
     for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                  \
         vstorev((realv)(REAL)0, 0, w + v * stride);
 #define ADD_GLOBAL(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
-#define ADD_LOCAL(row, value) { phi_acc[row] += (value); }
 // Row stores (written once): plain, or with NONTEMPORAL (CPUs, clang-based compilers) streaming
 // stores of whole cache lines where the rows are aligned: no read of the lines before the write.
 #define STORE_PLAIN(value, p) vstorev((value), 0, (p));
@@ -219,7 +222,7 @@ inline realv log1p_positive(realv x)
         ADD3(ia, h * s0 - om * l0) ADD3(ib, h * s1 - om * l1) ADD3(ic, h * s2 - om * l2) \
         const realv ps = -om * h - two_area * (C0 * l0 + C1 * l1 + C2 * l2);           \
         wind += om;                                                                    \
-        STORE_ROW(ps * psi_scale, w + (size_t)(psi_row + t) * stride)                  \
+        STORE_ROW(ps * psi_scale, psi_row + t)                  \
         {                                                                              \
             const realv size = fabs(om) * (fabs(l0) + fabs(l1) + fabs(l2)) +           \
                                fabs(h) * (C0 + C1 + C2) * k[5];                        \
@@ -242,22 +245,22 @@ inline realv log1p_positive(realv x)
     }
 #define TRIANGLE_GRADIENTS                                                             \
     {                                                                                  \
-        const realv gox = K0x + K1x + K2x, goy = K0y + K1y + K2y, goz = K0z + K1z + K2z; \
+        const realv gox = GRAD_OMEGA(x), goy = GRAD_OMEGA(y), goz = GRAD_OMEGA(z);     \
+        const realv psx = om * Nx - gox * h + two_area * (C0 * k[8] + C1 * k[11] + C2 * k[14] \
+                          - (g0x * l0 + g1x * l1 + g2x * l2));                         \
+        STORE_ROW(psx, psi_row + n_triangles + t)                                      \
+        const realv psy = om * Ny - goy * h + two_area * (C0 * k[9] + C1 * k[12] + C2 * k[15] \
+                          - (g0y * l0 + g1y * l1 + g2y * l2));                         \
+        STORE_ROW(psy, psi_row + 2 * n_triangles + t)                                  \
+        const realv psz = om * Nz - goz * h + two_area * (C0 * k[10] + C1 * k[13] + C2 * k[16] \
+                          - (g0z * l0 + g1z * l1 + g2z * l2));                         \
+        STORE_ROW(psz, psi_row + 3 * n_triangles + t)                                  \
         const realv W0x = h * g0x - Nx * C0, W0y = h * g0y - Ny * C0, W0z = h * g0z - Nz * C0; \
         const realv W1x = h * g1x - Nx * C1, W1y = h * g1y - Ny * C1, W1z = h * g1z - Nz * C1; \
         const realv W2x = h * g2x - Nx * C2, W2y = h * g2y - Ny * C2, W2z = h * g2z - Nz * C2; \
         GRAD_PHI(ia, l0, 8, 9, 10, 17, 20, 21)                                         \
         GRAD_PHI(ib, l1, 11, 12, 13, 20, 18, 22)                                       \
         GRAD_PHI(ic, l2, 14, 15, 16, 21, 22, 19)                                       \
-        const realv psx = om * Nx - gox * h + two_area * (C0 * k[8] + C1 * k[11] + C2 * k[14] \
-                          - (g0x * l0 + g1x * l1 + g2x * l2));                         \
-        const realv psy = om * Ny - goy * h + two_area * (C0 * k[9] + C1 * k[12] + C2 * k[15] \
-                          - (g0y * l0 + g1y * l1 + g2y * l2));                         \
-        const realv psz = om * Nz - goz * h + two_area * (C0 * k[10] + C1 * k[13] + C2 * k[16] \
-                          - (g0z * l0 + g1z * l1 + g2z * l2));                         \
-        STORE_ROW(psx, w + (size_t)(psi_row + n_triangles + t) * stride)               \
-        STORE_ROW(psy, w + (size_t)(psi_row + 2 * n_triangles + t) * stride)           \
-        STORE_ROW(psz, w + (size_t)(psi_row + 3 * n_triangles + t) * stride)           \
     }
 #else
 #define TRIANGLE_GRADIENTS
@@ -289,9 +292,9 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
                                 __global REAL *winding, const REAL psi_scale, const REAL grad_scale)
 {
 #define ADD3 ADD_GLOBAL
-#define STORE_ROW STORE_PLAIN
+#define STORE_ROW(value, row) STORE_PLAIN((value), w + (size_t)(row) * stride)
 #define ADD3G(row, value) ADD_GLOBAL(row, (value) * grad_scale)
-    BEGIN_POINTS
+    BEGIN_POINTS(get_global_id(0))
     ZERO_PHI_GLOBAL
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
@@ -311,7 +314,9 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
         EDGE(cx, cy, cz, rc, irc, ax, ay, az, ra, ira, L.y, C1, D1)
         EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L.z, C2, D2)
 #endif
+#define GRAD_OMEGA(c) (K0##c + K1##c + K2##c)
         ADD_TRIANGLE
+#undef GRAD_OMEGA
     }
     END_POINTS
 #undef ADD3
@@ -320,7 +325,15 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
 }
 
 // CPUs (one work-item per work-group, large local memory): corners and edges computed once each
-// into local memory; every triangle reads its three of each (edges oriented by a sign).
+// into local memory; every triangle reads its three of each (edges oriented by a sign). A
+// work-item evaluates POINT_VECTORS consecutive vectors of points in turn and stores their rows
+// side by side, POINT_VECTORS cache lines at a time: the rows are a column count apart, each in
+// its own page, and at 642 vertices with gradients (3 GB) the single-line stores' page walks
+// cost more than the stores (benchmarks/RESULTS.md, bench_green). psi rows of the first vectors
+// wait in psi_wait (local), the phi rows of all in phi_acc, until the last vector's.
+#ifndef POINT_VECTORS
+#define POINT_VECTORS 1
+#endif
 __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global const REAL *vertices,      // (n_vertices, 4)
                                        __global const int *triangles,      // (n_triangles, 4)
@@ -335,59 +348,84 @@ __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global REAL *winding,             // (n_padded): sum of the solid angles / 4 pi
                                        const REAL psi_scale, const REAL grad_scale, // cage size, its inverse
                                        __local realv *corner_data, __local realv *edge_data,
-                                       __local realv *phi_acc)             // (PHI_BLOCKS n_vertices)
+                                       __local realv *phi_acc,             // (POINT_VECTORS, PHI_BLOCKS n_vertices)
+                                       __local realv *psi_wait)            // (POINT_VECTORS - 1, PHI_BLOCKS n_triangles)
 {
-#define ADD3 ADD_LOCAL
-#define STORE_ROW STORE_STREAM
-#define ADD3G ADD_LOCAL
-    BEGIN_POINTS
-    ALIGNED_OUT
-    for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)
-        phi_acc[v] = (realv)(REAL)0;
-    for (int v = 0; v < n_vertices; ++v) {
-        __local realv *c = corner_data + CORNER_VALUES * v;
-        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
+#define ADD3(row, value) { acc[row] += (value); }
+#define ADD3G ADD3
+#define PAIRED_STORE(value, row)                                                       \
+    {                                                                                  \
+        const int r_ = (row) - psi_row;                                                \
+        if (j == last) {                                                               \
+            __global REAL *q_ = w + (size_t)(row) * stride;                            \
+            for (int i = 0; i < last; ++i)                                             \
+                STORE_STREAM(psi_wait[i * PHI_BLOCKS * n_triangles + r_], q_ - (j - i) * LANES) \
+            STORE_STREAM((value), q_)                                                  \
+        } else {                                                                       \
+            psi_wait[j * PHI_BLOCKS * n_triangles + r_] = (value);                     \
+        }                                                                              \
     }
-    for (int e = 0; e < n_edges; ++e) {
-        const __local realv *A = corner_data + CORNER_VALUES * edges[2 * e];
-        const __local realv *B = corner_data + CORNER_VALUES * edges[2 * e + 1];
-        __local realv *o = edge_data + EDGE_VALUES * e;
-        const realv ax = A[0], ay = A[1], az = A[2], ra = A[3], ira = A[4];
-        const realv bx = B[0], by = B[1], bz = B[2], rb = B[3], irb = B[4];
-        const REAL L = edge_lengths_e[e];
+#define STORE_ROW PAIRED_STORE
+    const int first_vector = get_global_id(0) * POINT_VECTORS;
+    const int last = min(POINT_VECTORS, n_padded / LANES - first_vector) - 1;
+    for (int j = 0; j <= last; ++j) {
+        BEGIN_POINTS(first_vector + j)
+        ALIGNED_OUT
+        __local realv *acc = phi_acc + j * PHI_BLOCKS * n_vertices;
+        for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)
+            acc[v] = (realv)(REAL)0;
+        for (int v = 0; v < n_vertices; ++v) {
+            __local realv *c = corner_data + CORNER_VALUES * v;
+            CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
+        }
+        for (int e = 0; e < n_edges; ++e) {
+            const __local realv *A = corner_data + CORNER_VALUES * edges[2 * e];
+            const __local realv *B = corner_data + CORNER_VALUES * edges[2 * e + 1];
+            __local realv *o = edge_data + EDGE_VALUES * e;
+            const realv ax = A[0], ay = A[1], az = A[2], ra = A[3], ira = A[4];
+            const realv bx = B[0], by = B[1], bz = B[2], rb = B[3], irb = B[4];
+            const REAL L = edge_lengths_e[e];
 #ifdef GRADIENTS
-        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7])
+            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7])
 #else
-        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1])
+            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1])
 #endif
-    }
-    for (int t = 0; t < n_triangles; ++t) {
-        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
-        const __local realv *A = corner_data + CORNER_VALUES * ia;
-        const __local realv *B = corner_data + CORNER_VALUES * ib;
-        const __local realv *Cc = corner_data + CORNER_VALUES * ic;
-        const realv ax = A[0], ay = A[1], az = A[2], ra = A[3];
-        const realv bx = B[0], by = B[1], bz = B[2], rb = B[3];
-        const realv cx = Cc[0], cy = Cc[1], cz = Cc[2], rc = Cc[3];
-        const int te0 = triangle_edges[4 * t], te1 = triangle_edges[4 * t + 1], te2 = triangle_edges[4 * t + 2];
-        const __local realv *E0 = edge_data + EDGE_VALUES * (te0 < 0 ? ~te0 : te0);
-        const __local realv *E1 = edge_data + EDGE_VALUES * (te1 < 0 ? ~te1 : te1);
-        const __local realv *E2 = edge_data + EDGE_VALUES * (te2 < 0 ? ~te2 : te2);
-        const realv C0 = E0[0], D0 = E0[1], C1 = E1[0], D1 = E1[1], C2 = E2[0], D2 = E2[1];
+        }
+        for (int t = 0; t < n_triangles; ++t) {
+            const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
+            const __local realv *A = corner_data + CORNER_VALUES * ia;
+            const __local realv *B = corner_data + CORNER_VALUES * ib;
+            const __local realv *Cc = corner_data + CORNER_VALUES * ic;
+            const realv ax = A[0], ay = A[1], az = A[2], ra = A[3];
+            const realv bx = B[0], by = B[1], bz = B[2], rb = B[3];
+            const realv cx = Cc[0], cy = Cc[1], cz = Cc[2], rc = Cc[3];
+            const int te0 = triangle_edges[4 * t], te1 = triangle_edges[4 * t + 1], te2 = triangle_edges[4 * t + 2];
+            const __local realv *E0 = edge_data + EDGE_VALUES * (te0 < 0 ? ~te0 : te0);
+            const __local realv *E1 = edge_data + EDGE_VALUES * (te1 < 0 ? ~te1 : te1);
+            const __local realv *E2 = edge_data + EDGE_VALUES * (te2 < 0 ? ~te2 : te2);
+            const realv C0 = E0[0], D0 = E0[1], C1 = E1[0], D1 = E1[1], C2 = E2[0], D2 = E2[1];
 #ifdef GRADIENTS
-        const REAL s0 = te0 < 0 ? (REAL)-1 : (REAL)1, s1 = te1 < 0 ? (REAL)-1 : (REAL)1,
-                   s2 = te2 < 0 ? (REAL)-1 : (REAL)1;
-        const realv g0x = E0[2], g0y = E0[3], g0z = E0[4], K0x = s0 * E0[5], K0y = s0 * E0[6], K0z = s0 * E0[7];
-        const realv g1x = E1[2], g1y = E1[3], g1z = E1[4], K1x = s1 * E1[5], K1y = s1 * E1[6], K1z = s1 * E1[7];
-        const realv g2x = E2[2], g2y = E2[3], g2z = E2[4], K2x = s2 * E2[5], K2y = s2 * E2[6], K2z = s2 * E2[7];
+            const REAL sign0 = te0 < 0 ? (REAL)-1 : (REAL)1, sign1 = te1 < 0 ? (REAL)-1 : (REAL)1,
+                       sign2 = te2 < 0 ? (REAL)-1 : (REAL)1;
+            const realv g0x = E0[2], g0y = E0[3], g0z = E0[4];
+            const realv g1x = E1[2], g1y = E1[3], g1z = E1[4];
+            const realv g2x = E2[2], g2y = E2[3], g2z = E2[4];
 #endif
-        ADD_TRIANGLE
+#define GRAD_OMEGA(c) (sign0 * E0[K_##c] + sign1 * E1[K_##c] + sign2 * E2[K_##c])   // the edges' K, oriented
+            ADD_TRIANGLE
+#undef GRAD_OMEGA
+        }
+        END_POINTS
+        if (j == last) {                         // every vector's phi rows, side by side
+            __global REAL *first = w - j * LANES;
+            for (int v = 0; v < n_vertices; ++v)
+                for (int i = 0; i <= last; ++i)
+                    STORE_STREAM(phi_acc[i * PHI_BLOCKS * n_vertices + v], first + v * stride + i * LANES)
+            for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)    // phi's gradients, scaled
+                for (int i = 0; i <= last; ++i)
+                    STORE_STREAM(phi_acc[i * PHI_BLOCKS * n_vertices + v] * grad_scale, first + v * stride + i * LANES)
+        }
     }
-    for (int v = 0; v < n_vertices; ++v)
-        STORE_ROW(phi_acc[v], w + v * stride)
-    for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)    // phi's gradients, scaled
-        STORE_ROW(phi_acc[v] * grad_scale, w + v * stride)
-    END_POINTS
 #undef ADD3
 #undef ADD3G
 #undef STORE_ROW

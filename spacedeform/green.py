@@ -277,7 +277,11 @@ def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=No
 class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
-    def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0):
+    def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
+                 point_vectors=2):
+        """``shared``: force the shared-corner kernel on or off (default: on CPUs where its local
+        arrays fit); ``point_vectors``: vectors of points it evaluates per work-item and stores side
+        by side (fewer where the local arrays would not fit)."""
         import pyopencl as cl
 
         self.engine = engine
@@ -293,7 +297,6 @@ class _OpenCLGreen:
             defines["FLOAT_LOG1P"] = 1
         if engine.device.type & cl.device_type.CPU:
             defines["NONTEMPORAL"] = 1      # streaming row stores in the shared kernel
-        self.program = engine.program("green", self.dtype, **defines)
         self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
         self.n_vertices, self.n_triangles = len(local_vertices), len(triangles)
@@ -331,11 +334,21 @@ class _OpenCLGreen:
         self.n_edges = len(edges)
         vector_bytes = itemsize * self.lanes
         edge_values = 8 if self.gradients else 2
-        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
-                            blocks * vector_bytes * self.n_vertices)
         device = engine.device
+
+        def local_bytes(vectors):     # the shared kernel's local arrays, evaluating ``vectors`` at a time
+            return (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
+                    vectors * blocks * vector_bytes * self.n_vertices,
+                    max(1, vectors - 1) * blocks * vector_bytes * self.n_triangles)
+
+        self.point_vectors = min(max(1, int(point_vectors)), 16)
+        while self.point_vectors > 1 and sum(local_bytes(self.point_vectors)) > device.local_mem_size:
+            self.point_vectors -= 1
+        self.local_bytes = local_bytes(self.point_vectors)
         fits = sum(self.local_bytes) <= device.local_mem_size
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
+        defines["POINT_VECTORS"] = self.point_vectors
+        self.program = engine.program("green", self.dtype, **defines)
         if self.shared:
             self.kernel = cl.Kernel(self.program, "green_coordinates_shared")
             starts = self.triangles[:, [1, 2, 0]]          # edge v runs from corner v+1 to v+2
@@ -373,7 +386,8 @@ class _OpenCLGreen:
         tail = (np.int32(padded), target, np.int32(stride), np.int32(offset), np.int32(self.psi_row),
                 flags_buffer, winding_buffer, self.real(self.scale), self.real(1.0 / self.scale))
         if self.shared:
-            self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
+            pairs = -(-padded // (self.lanes * self.point_vectors))
+            self.kernel(queue, (pairs,), (1,), points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.constants_buffer, self.edges_buffer,
                         self.edge_lengths_buffer, self.triangle_edges_buffer, np.int32(self.n_vertices),
                         np.int32(self.n_triangles), np.int32(self.n_edges), *tail,

@@ -327,6 +327,36 @@ def test_inputs_are_not_modified_and_bad_points_refused():
         green_coordinates(np.zeros((3, 2)), cage, progress=False)
 
 
+@pytest.mark.parametrize("gradients", [False, True])
+def test_point_vectors_per_work_item_do_not_change_the_output(gradients):
+    """The shared kernel evaluates several vectors of points per work-item and stores their rows
+    side by side; with a vector count that leaves a short last work-item, every count gives the
+    same bits as one vector per work-item, and a count whose local arrays would not fit is lowered."""
+    from spacedeform import green
+    from spacedeform.engine import resolve_device
+    from spacedeform.kernel_host import lane_padded
+    from spacedeform.mvc import normalized_cage_frame
+
+    cage = ico_cage(2)
+    points = np.random.default_rng(31).normal(size=(16 * 7 + 5, 3))
+    points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    outputs = []
+    for vectors in (1, 2, 3):
+        kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
+                                    gradients=gradients, scale=cage.scale, point_vectors=vectors)
+        assert kernel.shared and kernel.point_vectors == vectors
+        out = green.green_storage(len(points), cage, gradients=gradients)
+        outputs.append((kernel.evaluate(local_points, out, 0)[1], out[:, :len(points)]))
+    for winding, out in outputs[1:]:
+        np.testing.assert_array_equal(out, outputs[0][1])
+        np.testing.assert_array_equal(winding, outputs[0][0])
+    big = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
+                             gradients=gradients, scale=cage.scale, point_vectors=10 ** 6)
+    assert 1 <= big.point_vectors < 10 ** 6 and big.shared
+    assert sum(big.local_bytes) <= resolve_device(None).device.local_mem_size
+
+
 def test_kernel_output_alignment_does_not_matter():
     """The shared kernel streams whole-line stores into 64-byte aligned rows and falls back to
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
