@@ -408,14 +408,26 @@ inline uint lane_or(uintv x)
     return (h4.x | h4.y) | (h4.z | h4.w);
 }
 
+// Bit l set where lanes l of x and y differ: an AVX-512 compare into a mask register where the
+// compiler offers it, else a select of per-lane bits and an OR of the lanes.
+#if defined(__AVX512F__) && LANES == 16
+typedef int int_x16 __attribute__((vector_size(64)));
+#define DIFFERENT_BITS(x, y) ((uint)__builtin_ia32_cmpd512_mask((int_x16)(x), (int_x16)(y), 4, 0xFFFF))
+#else
+#define DIFFERENT_BITS(x, y) lane_or(select((uintv)0, LANE_BIT, CAT(as_uint, LANES)((x) != (y))))
+#endif
+// the x of LANES / 2 real4 held in two vectors (shuffle2 masks: as wide as the elements)
+#if DOUBLE_REAL
+#define MOMENT_X ((CAT(ulong, HALF))(0, 4, 8, 12))
+#else
+#define MOMENT_X ((CAT(uint, HALF))(0, 4, 8, 12, 16, 20, 24, 28))
+#endif
 #if LANES == 16
 #define LANE_BIT ((uintv)(1u << 0, 1u << 1, 1u << 2, 1u << 3, 1u << 4, 1u << 5, 1u << 6, 1u << 7, \
                           1u << 8, 1u << 9, 1u << 10, 1u << 11, 1u << 12, 1u << 13, 1u << 14, 1u << 15))
-#define SHIFT_RIGHT ((uintv)(15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30))
 #define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #else
 #define LANE_BIT ((uintv)(1u << 0, 1u << 1, 1u << 2, 1u << 3, 1u << 4, 1u << 5, 1u << 6, 1u << 7))
-#define SHIFT_RIGHT ((uintv)(7, 8, 9, 10, 11, 12, 13, 14))
 #define LANE_INDEX ((realv)(0, 1, 2, 3, 4, 5, 6, 7))
 #endif
 
@@ -624,15 +636,15 @@ __kernel void positive_mean_value_weights_items(
     __global uint *index_out,           // n x 6 RES^2 visible triangles (when keep_index)
     const int keep_index,
     __global REAL *depth_slab,          // MAP_PIXELS + LANES per work-item
-    __global uint *index_slab,          // MAP_PIXELS + LANES per work-item
-    __global real4 *moment_slab,        // F per work-item (zero on entry, left zero)
+    __global uint *index_slab,          // LANES + MAP_PIXELS + LANES per work-item
+    __global real4 *moment_slab,        // n_padded per work-item (zero on entry, left zero)
     __global REAL *record_slab,         // RECORDS x n_padded per work-item
     __global uint *face_record_slab)    // FACE_RECORDS x n_padded per work-item
 {
     const int item = get_global_id(0), items = get_global_size(0);
     __global REAL *depth = depth_slab + (size_t)item * (MAP_PIXELS + LANES);
-    __global uint *index = index_slab + (size_t)item * (MAP_PIXELS + LANES);
-    __global real4 *moments = moment_slab + (size_t)item * n_triangles;
+    __global uint *index = index_slab + (size_t)item * (MAP_PIXELS + 2 * LANES) + LANES;  // row[-1] readable
+    __global real4 *moments = moment_slab + (size_t)item * n_padded;
     __global REAL *records = record_slab + (size_t)item * RECORDS * n_padded;
     __global uint *face_records = face_record_slab + (size_t)item * FACE_RECORDS * n_padded;
     REAL centres[STRIDE];                                     // pixel centre coordinates, by index
@@ -696,15 +708,14 @@ __kernel void positive_mean_value_weights_items(
             // per pixel)
             uint current = row[0];
             int start = 0;
-            uintv previous = (uintv)current;
             for (int i32 = 0; i32 < RES; i32 += 32) {
                 uint bits = 0;
                 for (int k = 0; k < 32 && i32 + k < RES; k += LANES) {
                     const uintv here = CAT(vload, LANES)(0, row + i32 + k);
-                    const uintv before = shuffle2(previous, here, SHIFT_RIGHT);  // row[i - 1 + lane]
-                    previous = here;
-                    bits |= lane_or(select((uintv)0, LANE_BIT, CAT(as_uint, LANES)(here != before))) << k;
+                    const uintv before = CAT(vload, LANES)(0, row + i32 + k - 1);  // row[i - 1 + lane]
+                    bits |= DIFFERENT_BITS(here, before) << k;
                 }
+                if (i32 == 0) bits &= ~1u;                                      // pixel 0 opens the first run
                 if (RES - i32 < 32) bits &= (1u << (RES - i32)) - 1u;          // lanes beyond the face
                 while (bits) {
                     const int i = i32 + 31 - clz(bits & (0u - bits));         // next boundary
@@ -720,23 +731,34 @@ __kernel void positive_mean_value_weights_items(
         }
 
 #endif
-        // 3. weights
+        // 3. weights, LANES triangles at a time: corner k's weight (b x c, c x a, a x b) . M / det =
+        // E_k . M / |det| (the records), then added to the row in triangle order
         __global REAL *out = weights + (size_t)point * n_vertices;
         for (int v = 0; v < n_vertices; ++v) out[v] = (REAL)0;
         REAL total = (REAL)0;
-        for (int t = 0; t < n_triangles; ++t) {
-            const real4 M = moments[t];
-            if (M.x == (REAL)0 && M.y == (REAL)0 && M.z == (REAL)0) continue;
-            moments[t] = (real4)(0);
-            // corner k's weight (b x c, c x a, a x b) . M / det = E_k . M / |det| (the records)
-            const int4 tri = triangles[t];
-#define R(k) records[(k) * n_padded + t]
-            const REAL w0 = fmax((R(0) * M.x + R(1) * M.y + R(2) * M.z) * R(12), (REAL)0);
-            const REAL w1 = fmax((R(3) * M.x + R(4) * M.y + R(5) * M.z) * R(12), (REAL)0);
-            const REAL w2 = fmax((R(6) * M.x + R(7) * M.y + R(8) * M.z) * R(12), (REAL)0);
-#undef R
-            out[tri.x] += w0; out[tri.y] += w1; out[tri.z] += w2;
-            total += w0 + w1 + w2;
+        for (int tb = 0; tb < n_padded; tb += LANES) {
+            __global REAL *mp = (__global REAL *)(moments + tb);     // LANES real4: x y z w x y z w ...
+            const realv m0 = vloadv(0, mp), m1 = vloadv(1, mp), m2 = vloadv(2, mp), m3 = vloadv(3, mp);
+            const realv Mx = (realv)(shuffle2(m0, m1, MOMENT_X), shuffle2(m2, m3, MOMENT_X));
+            const realv My = (realv)(shuffle2(m0, m1, MOMENT_X + 1), shuffle2(m2, m3, MOMENT_X + 1));
+            const realv Mz = (realv)(shuffle2(m0, m1, MOMENT_X + 2), shuffle2(m2, m3, MOMENT_X + 2));
+            uint seen = DIFFERENT_BITS(CAT(as_uint, LANES)(MASK_INT((Mx != (REAL)0) | (My != (REAL)0) | (Mz != (REAL)0))),
+                                       (uintv)0);
+            if (!seen) continue;
+            for (int k = 0; k < 4; ++k) vstorev((realv)(REAL)0, k, mp);
+#define RV(k) vloadv(0, records + (k) * n_padded + tb)
+            REAL w0[LANES], w1[LANES], w2[LANES];
+            vstorev(fmax((RV(0) * Mx + RV(1) * My + RV(2) * Mz) * RV(12), (REAL)0), 0, w0);
+            vstorev(fmax((RV(3) * Mx + RV(4) * My + RV(5) * Mz) * RV(12), (REAL)0), 0, w1);
+            vstorev(fmax((RV(6) * Mx + RV(7) * My + RV(8) * Mz) * RV(12), (REAL)0), 0, w2);
+#undef RV
+            do {
+                const int l = 31 - clz(seen & (0u - seen));            // lowest triangle seen
+                seen &= seen - 1u;
+                const int4 tri = triangles[tb + l];
+                out[tri.x] += w0[l]; out[tri.y] += w1[l]; out[tri.z] += w2[l];
+                total += w0[l] + w1[l] + w2[l];
+            } while (seen);
         }
         const REAL inv_total = total > (REAL)0 ? (REAL)1 / total : (REAL)0;
         for (int v = 0; v < n_vertices; ++v) out[v] *= inv_total;

@@ -275,10 +275,10 @@ class _OpenCLPositiveMeanValue:
             soa = triangle_soa(local_vertices, triangles, self.lanes)
             self.padded_triangles = soa.shape[1]
             self.buffers = [self.t4, buffer(prefix), buffer(soa.astype(self.real))]
-            slab = self.map_pixels + self.lanes
+            slab = self.map_pixels + self.lanes       # kernels/pmvc.cl: the index slab has LANES more in front
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
-                            cl.Buffer(context, mf.READ_WRITE, self.items * slab * 4)]
-            moments = np.zeros((self.items * max(1, self.n_triangles), 4), dtype=self.real)
+                            cl.Buffer(context, mf.READ_WRITE, self.items * (slab + self.lanes) * 4)]
+            moments = np.zeros((self.items * self.padded_triangles, 4), dtype=self.real)
             self.scratch.append(cl.Buffer(context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=moments))
             records = self.items * self.padded_triangles
             self.scratch += [cl.Buffer(context, mf.READ_WRITE, records * TRIANGLE_RECORDS * itemsize),
