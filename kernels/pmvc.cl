@@ -664,17 +664,23 @@ __kernel void positive_mean_value_weights_items(
         for (int t = 0; t < n_triangles; ++t) {
             uint faces = face_records[t];
             if (!faces) continue;                                // back face, edge-on, or no pixel
-#define R(k) records[(k) * n_padded + t]
-            const real4 E0 = (real4)(R(0), R(1), R(2), 0), E1 = (real4)(R(3), R(4), R(5), 0);
-            const real4 E2 = (real4)(R(6), R(7), R(8), 0), Q = (real4)(R(9), R(10), R(11), 0);
-#undef R
             const uint id = (uint)t;
+            __global const REAL *record = records + t;
             do {
                 const int g = 31 - clz(faces & (0u - faces));     // lowest face of the mask
                 faces &= faces - 1u;
                 const uint code = face_records[(1 + g) * n_padded + t];
-                const real4 F0 = face_frame(E0, g), F1 = face_frame(E1, g), F2 = face_frame(E2, g);
-                const real4 FQ = face_frame(Q, g);
+                // face frame (face_frame) of E0, E1, E2, Q straight from the records' rows:
+                // u = x_{axis+1}, v = x_{axis+2}, w = +-x_axis
+                const int axis = g >> 1;
+                __global const REAL *ru = record + (axis == 2 ? 0 : axis + 1) * n_padded;
+                __global const REAL *rv = record + (axis == 0 ? 2 : axis - 1) * n_padded;
+                __global const REAL *rw = record + axis * n_padded;
+                const REAL sw = (g & 1) ? (REAL)-1 : (REAL)1;
+                const int k3 = 3 * n_padded;
+#define FACE_EDGE(k) (real4)(ru[(k) * k3], rv[(k) * k3], sw * rw[(k) * k3], (REAL)0)
+                const real4 F0 = FACE_EDGE(0), F1 = FACE_EDGE(1), F2 = FACE_EDGE(2), FQ = FACE_EDGE(3);
+#undef FACE_EDGE
                 __global REAL *face_depth = depth + g * FACE_PIXELS;
                 __global uint *face_index = index + g * FACE_PIXELS;
                 if (code == SPANS) {
