@@ -625,6 +625,41 @@ inline real4 face_to_world(real4 r, int f)
         CAT(vstore, LANES)(CAT(as_uint, LANES)(faces), 0, face_records + tb);         \
     }
 
+// The integration of face F's rows: each row of the index buffer is cut into runs of one
+// triangle (boundaries found LANES pixels at a time into a 32-pixel bit mask, one step per run,
+// no branch per pixel); a run adds the difference of two prefix sums to M[triangle].
+#define INTEGRATE_FACE(F)                                                                 \
+    for (int j = 0; j < RES; ++j) {                                                       \
+        __global const uint *row = index + (F) * FACE_PIXELS + j * STRIDE;                \
+        __global const real4 *prefix = prefix_table + j * PREFIX;                         \
+        if (keep_index) {                                                                 \
+            __global uint *out = index_out + (size_t)point * (6 * RES * RES) + ((F) * RES + j) * RES; \
+            for (int i = 0; i < RES; ++i) out[i] = row[i];                                \
+        }                                                                                 \
+        uint current = row[0];                                                            \
+        int start = 0;                                                                    \
+        for (int i32 = 0; i32 < RES; i32 += 32) {                                         \
+            uint bits = 0;                                                                \
+            for (int k = 0; k < 32 && i32 + k < RES; k += LANES) {                        \
+                const uintv here = CAT(vload, LANES)(0, row + i32 + k);                   \
+                const uintv before = CAT(vload, LANES)(0, row + i32 + k - 1); /* row[i - 1 + lane] */ \
+                bits |= DIFFERENT_BITS(here, before) << k;                                \
+            }                                                                             \
+            if (i32 == 0) bits &= ~1u;                   /* pixel 0 opens the first run */ \
+            if (RES - i32 < 32) bits &= (1u << (RES - i32)) - 1u;   /* lanes beyond the face */ \
+            while (bits) {                                                                \
+                const int i = i32 + 31 - clz(bits & (0u - bits));     /* next boundary */ \
+                bits &= bits - 1u;                                                        \
+                if (current != NO_TRIANGLE)                                               \
+                    moments[current] += face_to_world(prefix[i] - prefix[start], (F));    \
+                current = row[i];                                                         \
+                start = i;                                                                \
+            }                                                                             \
+        }                                                                                 \
+        if (current != NO_TRIANGLE)                                                       \
+            moments[current] += face_to_world(prefix[RES] - prefix[start], (F));          \
+    }
+
 __kernel void positive_mean_value_weights_items(
     __global const real4 *points,       // n, normalized frame
     __global const int4 *triangles,     // F
@@ -699,43 +734,11 @@ __kernel void positive_mean_value_weights_items(
             } while (faces);
         }
 
-        // 2. integration: runs of one triangle per row, from the prefix sums
+        // 2. integration: runs of one triangle per row, from the prefix sums (a loop per face:
+        // its frame's swizzle is then a constant)
 #ifndef PROFILE_NO_INTEGRATION
-        for (int r = 0; r < 6 * RES; ++r) {
-            const int f = r / RES, j = r - f * RES;
-            __global const uint *row = index + f * FACE_PIXELS + j * STRIDE;
-            __global const real4 *prefix = prefix_table + j * PREFIX;
-            if (keep_index) {
-                __global uint *out = index_out + (size_t)point * (6 * RES * RES) + (f * RES + j) * RES;
-                for (int i = 0; i < RES; ++i) out[i] = row[i];
-            }
-            // run boundaries 32 pixels at a time: a bit per pixel whose triangle differs from its
-            // left neighbour's (found LANES pixels at a time), then one step per run (no branch
-            // per pixel)
-            uint current = row[0];
-            int start = 0;
-            for (int i32 = 0; i32 < RES; i32 += 32) {
-                uint bits = 0;
-                for (int k = 0; k < 32 && i32 + k < RES; k += LANES) {
-                    const uintv here = CAT(vload, LANES)(0, row + i32 + k);
-                    const uintv before = CAT(vload, LANES)(0, row + i32 + k - 1);  // row[i - 1 + lane]
-                    bits |= DIFFERENT_BITS(here, before) << k;
-                }
-                if (i32 == 0) bits &= ~1u;                                      // pixel 0 opens the first run
-                if (RES - i32 < 32) bits &= (1u << (RES - i32)) - 1u;          // lanes beyond the face
-                while (bits) {
-                    const int i = i32 + 31 - clz(bits & (0u - bits));         // next boundary
-                    bits &= bits - 1u;
-                    if (current != NO_TRIANGLE)
-                        moments[current] += face_to_world(prefix[i] - prefix[start], f);
-                    current = row[i];
-                    start = i;
-                }
-            }
-            if (current != NO_TRIANGLE)
-                moments[current] += face_to_world(prefix[RES] - prefix[start], f);
-        }
-
+        INTEGRATE_FACE(0) INTEGRATE_FACE(1) INTEGRATE_FACE(2)
+        INTEGRATE_FACE(3) INTEGRATE_FACE(4) INTEGRATE_FACE(5)
 #endif
         // 3. weights, LANES triangles at a time: corner k's weight (b x c, c x a, a x b) . M / det =
         // E_k . M / |det| (the records), then added to the row in triangle order
