@@ -518,7 +518,7 @@ __attribute__((always_inline)) inline void raster_pair(__global REAL *depth, __g
 // row v a triangle can cover lie in the span where its three edge functions are non-negative,
 // found LANES rows at a time. Directions need no clipping against the face's frustum (the
 // pixels' directions are in it) nor at the point (the test selects forward hits only).
-inline void raster_rows(__global REAL *depth, __global uint *index, const REAL *centres, const uint triangle,
+__attribute__((always_inline)) inline void raster_rows(__global REAL *depth, __global uint *index, const REAL *centres, const uint triangle,
                         const real4 E0, const real4 E1, const real4 E2, const real4 Q, const int j0, const int j1)
 {
     const uintv id = (uintv)triangle;
