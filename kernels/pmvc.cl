@@ -775,7 +775,10 @@ __kernel void positive_mean_value_weights_items(
 }
 
 // Winding numbers (sum of signed solid angles / 4 pi), LANES points per work-item; points as
-// three coordinate arrays padded to a multiple of LANES.
+// three coordinate arrays padded to a multiple of LANES. In float (-DFLOAT_ATAN2=1) with the
+// polynomial atan2 (0.041 -> 0.024 s for 30,000 points, 500 triangles; the host recomputes in float64 the
+// points whose winding number is near 1/2).
+#include "atan2.cl"
 __kernel void winding_numbers(__global const REAL *points, const int n_padded,
                               __global const real4 *vertices, __global const int4 *triangles,
                               const int n_triangles, __global REAL *winding)
@@ -795,7 +798,7 @@ __kernel void winding_numbers(__global const REAL *points, const int n_padded,
         const realv det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
         const realv ab = ax * bx + ay * by + az * bz, ac = ax * cx + ay * cy + az * cz;
         const realv bc = bx * cx + by * cy + bz * cz;
-        sum += atan2(det, la * lb * lc + ab * lc + ac * lb + bc * la);
+        sum += solid_angle_atan2(det, la * lb * lc + ab * lc + ac * lb + bc * la);
     }
     vstorev(sum * (REAL)(2.0 / (4.0 * 3.14159265358979323846)), g, winding);
 }

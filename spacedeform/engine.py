@@ -11,6 +11,7 @@ Programs are built from the ``.cl`` files shipped in ``spacedeform._kernels`` on
 and build options; pyopencl keeps its own on-disk cache of the binaries.
 """
 import os
+import re
 from functools import lru_cache
 from importlib import resources
 
@@ -166,10 +167,15 @@ class Engine:
         return max(lanes, (limit // max(1, bytes_per_point)) // lanes * lanes)
 
 
+INCLUDE = re.compile(r'^#include "([A-Za-z0-9_]+)\.cl"$', re.MULTILINE)
+
+
 @lru_cache(maxsize=None)
 def kernel_source(kernel_file):
-    """Text of a shipped kernel file (works from an installed wheel as from the source tree)."""
-    return resources.files("spacedeform._kernels").joinpath(f"{kernel_file}.cl").read_text()
+    """Text of a shipped kernel file, its ``#include "name.cl"`` lines of other shipped files
+    replaced by their text (works from an installed wheel as from the source tree)."""
+    text = resources.files("spacedeform._kernels").joinpath(f"{kernel_file}.cl").read_text()
+    return INCLUDE.sub(lambda match: kernel_source(match.group(1)), text)
 
 
 def device_report():

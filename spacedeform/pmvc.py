@@ -264,9 +264,11 @@ class _OpenCLPositiveMeanValue:
             self.stride = -(-resolution // self.lanes) * self.lanes
             self.map_pixels = 6 * resolution * self.stride
             self.items = max(1, device.max_compute_units) * 16
+            float_atan2 = {"FLOAT_ATAN2": 1} if self.dtype == "float32" else {}   # the winding numbers
             self.program = engine.program("pmvc", self.dtype, RES=resolution, STRIDE=self.stride,
                                           PREFIX=resolution + 1, ITEMS=1, GROUP=1, LOCAL_MAP=0, ATOMICS=0,
-                                          DOUBLE_REAL=int(self.dtype == "float64"), **(defines or {}))
+                                          DOUBLE_REAL=int(self.dtype == "float64"), **float_atan2,
+                                          **(defines or {}))
             self.kernel = cl.Kernel(self.program, "positive_mean_value_weights_items")
             self.winding_kernel = cl.Kernel(self.program, "winding_numbers")
             prefix = np.zeros((resolution, resolution + 1, 4), dtype=self.real)
