@@ -372,12 +372,14 @@ __kernel void positive_mean_value_weights(
 //      M[triangle]: the cost is per run, not per pixel.
 //   3. triangles with M != 0 scatter their three corner weights E_k . M / |det| (from the
 //      records) into the point's row (and clear M for the next point), which is then normalised.
-// The winding numbers come from a separate kernel (winding_numbers, LANES points per
-// work-item). Build options beyond the common ones: -DLANES, -DPREFIX=<RES + 1>,
-// -DDOUBLE_REAL=0|1.
+// The set-up also sums the triangles' signed solid angles: the winding number, for the inside
+// test (in float with the polynomial atan2 of atan2.cl, -DFLOAT_ATAN2=1: the host recomputes in
+// float64 the points whose winding number is near 1/2). Build options beyond the common ones:
+// -DLANES, -DPREFIX=<RES + 1>, -DDOUBLE_REAL=0|1, -DFLOAT_ATAN2=1.
 
 typedef CAT(REAL, LANES) realv;
 typedef CAT(uint, LANES) uintv;
+#include "atan2.cl"
 typedef CAT(int, LANES) intv;
 // comparison results of realv, and as intv
 #if DOUBLE_REAL
@@ -604,8 +606,14 @@ inline real4 face_to_world(real4 r, int f)
         EDGE_CROSS_V(cx, cy, cz, ax, ay, az, SOA(10) > (REAL)0, e1x, e1y, e1z)        \
         EDGE_CROSS_V(ax, ay, az, bx, by, bz, SOA(11) > (REAL)0, e2x, e2y, e2z)        \
         const realv det = ax * e0x + ay * e0y + az * e0z;                             \
-        const realv scale2 = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz) * \
-                             (cx * cx + cy * cy + cz * cz);                           \
+        const realv la2 = ax * ax + ay * ay + az * az, lb2 = bx * bx + by * by + bz * bz; \
+        const realv lc2 = cx * cx + cy * cy + cz * cz;                                \
+        const realv scale2 = la2 * lb2 * lc2;                                         \
+        {   /* the signed solid angle (Van Oosterom, Strackee), for the winding number */ \
+            const realv la = sqrt(la2), lb = sqrt(lb2), lc = sqrt(lc2);               \
+            angle_sum += solid_angle_atan2(det, la * lb * lc + (ax * bx + ay * by + az * bz) * lc + \
+                                           (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la); \
+        }                                                                             \
         /* back faces are never the nearest hit: the first crossing from inside leaves */ \
         const intv usable = MASK_INT((det * facing >= (REAL)0) & (det * det > (REAL)1e-24 * scale2)); \
         const realv s = select((realv)(REAL)-1, (realv)(REAL)1, det > (REAL)0);       \
@@ -668,6 +676,7 @@ __kernel void positive_mean_value_weights_items(
     const int n_points, const int n_vertices, const int n_triangles, const int n_padded,
     const REAL facing,                  // +1 / -1: sign of det of front faces (0: no culling)
     __global REAL *weights,             // n x V, point-major
+    __global REAL *winding,             // n: winding numbers
     __global uint *index_out,           // n x 6 RES^2 visible triangles (when keep_index)
     const int keep_index,
     __global REAL *depth_slab,          // MAP_PIXELS + LANES per work-item
@@ -691,9 +700,17 @@ __kernel void positive_mean_value_weights_items(
             vstorev((uintv)NO_TRIANGLE, 0, index + k);
         }
 
-        // 1a. set-up, LANES triangles at a time: the records
+        // 1a. set-up, LANES triangles at a time: the records, and the winding number
+        realv angle_sum = (realv)(REAL)0;
         for (int tb = 0; tb < n_padded; tb += LANES)
             SETUP(tb)
+        {
+            REAL angles[LANES];
+            vstorev(angle_sum, 0, angles);
+            REAL total_angle = (REAL)0;
+            for (int l = 0; l < LANES; ++l) total_angle += angles[l];
+            winding[point] = total_angle * (REAL)(2.0 / (4.0 * 3.14159265358979323846));
+        }
 
         // 1b. rasterization, triangles in index order, on the faces of their masks
         for (int t = 0; t < n_triangles; ++t) {
@@ -774,32 +791,4 @@ __kernel void positive_mean_value_weights_items(
     }
 }
 
-// Winding numbers (sum of signed solid angles / 4 pi), LANES points per work-item; points as
-// three coordinate arrays padded to a multiple of LANES. In float (-DFLOAT_ATAN2=1) with the
-// polynomial atan2 (0.041 -> 0.024 s for 30,000 points, 500 triangles; the host recomputes in float64 the
-// points whose winding number is near 1/2).
-#include "atan2.cl"
-__kernel void winding_numbers(__global const REAL *points, const int n_padded,
-                              __global const real4 *vertices, __global const int4 *triangles,
-                              const int n_triangles, __global REAL *winding)
-{
-    const size_t g = get_global_id(0);
-    const realv px = vloadv(g, points), py = vloadv(g, points + n_padded), pz = vloadv(g, points + 2 * n_padded);
-    realv sum = (realv)(REAL)0;
-    for (int t = 0; t < n_triangles; ++t) {
-        const int4 tri = triangles[t];
-        const real4 A = vertices[tri.x], B = vertices[tri.y], C = vertices[tri.z];
-        const realv ax = A.x - px, ay = A.y - py, az = A.z - pz;
-        const realv bx = B.x - px, by = B.y - py, bz = B.z - pz;
-        const realv cx = C.x - px, cy = C.y - py, cz = C.z - pz;
-        const realv la = sqrt(ax * ax + ay * ay + az * az);
-        const realv lb = sqrt(bx * bx + by * by + bz * bz);
-        const realv lc = sqrt(cx * cx + cy * cy + cz * cz);
-        const realv det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx);
-        const realv ab = ax * bx + ay * by + az * bz, ac = ax * cx + ay * cy + az * cz;
-        const realv bc = bx * cx + by * cy + bz * cz;
-        sum += solid_angle_atan2(det, la * lb * lc + ab * lc + ac * lb + bc * la);
-    }
-    vstorev(sum * (REAL)(2.0 / (4.0 * 3.14159265358979323846)), g, winding);
-}
 #endif  // ITEMS

@@ -28,7 +28,7 @@ parameters, so binding files keep them.
 
 Kernel decompositions (``_OpenCLPositiveMeanValue(variant=...)``, chosen by device type):
 ``"items"`` on CPUs (one work-item per point, explicit 16-pixel vectors, back faces culled,
-integration by runs and prefix sums, winding numbers from a vectorised kernel) and
+integration by runs and prefix sums, winding numbers summed in the set-up) and
 ``"work-group"`` on GPUs (one work-group per point, local-memory cube map, atomics); see
 ``kernels/pmvc.cl``.
 
@@ -264,19 +264,17 @@ class _OpenCLPositiveMeanValue:
             self.stride = -(-resolution // self.lanes) * self.lanes
             self.map_pixels = 6 * resolution * self.stride
             self.items = max(1, device.max_compute_units) * 16
-            float_atan2 = {"FLOAT_ATAN2": 1} if self.dtype == "float32" else {}   # the winding numbers
+            float_atan2 = {"FLOAT_ATAN2": 1} if self.dtype == "float32" else {}   # the winding number
             self.program = engine.program("pmvc", self.dtype, RES=resolution, STRIDE=self.stride,
                                           PREFIX=resolution + 1, ITEMS=1, GROUP=1, LOCAL_MAP=0, ATOMICS=0,
                                           DOUBLE_REAL=int(self.dtype == "float64"), **float_atan2,
                                           **(defines or {}))
             self.kernel = cl.Kernel(self.program, "positive_mean_value_weights_items")
-            self.winding_kernel = cl.Kernel(self.program, "winding_numbers")
             prefix = np.zeros((resolution, resolution + 1, 4), dtype=self.real)
             prefix[..., :3] = pixel_prefix_table(resolution, quadrature)
-            self.v4, self.t4 = buffer(v4), buffer(t4)
             soa = triangle_soa(local_vertices, triangles, self.lanes)
             self.padded_triangles = soa.shape[1]
-            self.buffers = [self.t4, buffer(prefix), buffer(soa.astype(self.real))]
+            self.buffers = [buffer(t4), buffer(prefix), buffer(soa.astype(self.real))]
             slab = self.map_pixels + self.lanes       # kernels/pmvc.cl: the index slab has LANES more in front
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
                             cl.Buffer(context, mf.READ_WRITE, self.items * (slab + self.lanes) * 4)]
@@ -325,21 +323,13 @@ class _OpenCLPositiveMeanValue:
         index_size = count * 6 * self.resolution ** 2 if keep_index else 1
         index_buffer = cl.Buffer(context, mf.WRITE_ONLY, 4 * index_size)
         if self.variant == "items":
-            padded = -(-count // self.lanes) * self.lanes
-            soa = np.zeros((3, padded), dtype=self.real)
-            soa[:, :count] = local_points.T
-            soa_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=soa)
-            winding_padded = np.empty(padded, dtype=self.real)
-            winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, winding_padded.nbytes)
-            self.winding_kernel(queue, (padded // self.lanes,), None, soa_buffer, np.int32(padded), self.v4,
-                                self.t4, np.int32(self.n_triangles), winding_buffer)
+            winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, winding.nbytes))
             items = min(self.items, count)
             self.kernel(queue, (items,), (1,), points_buffer, *self.buffers,
                         np.int32(count), np.int32(self.n_vertices), np.int32(self.n_triangles),
                         np.int32(self.padded_triangles), self.real(self.facing),
-                        weights_buffer, index_buffer, np.int32(bool(keep_index)), *self.scratch)
-            cl.enqueue_copy(queue, winding_padded, winding_buffer)
-            winding[:] = winding_padded[:count]
+                        weights_buffer, winding_buffer, index_buffer, np.int32(bool(keep_index)), *self.scratch)
+            cl.enqueue_copy(queue, winding, winding_buffer)
         else:
             winding_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, winding.nbytes))
             groups = min(self.groups, count)
