@@ -307,8 +307,10 @@ class _OpenCLPositiveMeanValue:
         else:
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.groups * b) for b in self.scratch_bytes]
 
-    def evaluate(self, local_points, keep_index=False):
-        """``(weights (m, V), winding (m,), index (m, 6 res^2) or None)`` of normalized points."""
+    def evaluate(self, local_points, keep_index=False, out=None):
+        """``(weights (m, V), winding (m,), index (m, 6 res^2) or None)`` of normalized points;
+        the weights written into ``out`` (C-contiguous ``(m, V)`` of the kernel's dtype) when given.
+        On CPU devices the kernel writes straight into the weights' host memory."""
         import pyopencl as cl
 
         count = len(local_points)
@@ -317,9 +319,15 @@ class _OpenCLPositiveMeanValue:
         p4 = np.zeros((count, 4), dtype=self.real)
         p4[:, :3] = local_points
         points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=p4)
-        weights = np.empty((count, self.n_vertices), dtype=self.real)
+        weights = np.empty((count, self.n_vertices), dtype=self.real) if out is None else out
+        if weights.shape != (count, self.n_vertices) or weights.dtype != self.real or not weights.flags.c_contiguous:
+            raise ValueError(f"out must be C-contiguous {np.dtype(self.real)} of shape {(count, self.n_vertices)}")
         winding = np.empty(count, dtype=self.real)
-        weights_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, weights.nbytes))
+        host_memory = bool(self.engine.device.type & cl.device_type.CPU) and weights.size > 0
+        if host_memory:
+            weights_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=weights)
+        else:
+            weights_buffer = cl.Buffer(context, mf.WRITE_ONLY, max(1, weights.nbytes))
         index_size = count * 6 * self.resolution ** 2 if keep_index else 1
         index_buffer = cl.Buffer(context, mf.WRITE_ONLY, 4 * index_size)
         if self.variant == "items":
@@ -338,7 +346,11 @@ class _OpenCLPositiveMeanValue:
                         weights_buffer, winding_buffer, index_buffer, np.int32(bool(keep_index)),
                         *self.scratch, cl.LocalMemory(np.dtype(self.real).itemsize * self.group))
             cl.enqueue_copy(queue, winding, winding_buffer)
-        cl.enqueue_copy(queue, weights, weights_buffer)
+        if host_memory:
+            mapped, _ = cl.enqueue_map_buffer(queue, weights_buffer, cl.map_flags.READ, 0, weights.shape, weights.dtype)
+            del mapped  # unmapping makes the kernel's writes visible in host memory
+        else:
+            cl.enqueue_copy(queue, weights, weights_buffer)
         index = None
         if keep_index:
             index = np.empty(index_size, dtype=np.uint32)
@@ -420,7 +432,7 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
         with progress_bar(n, "positive mean value coordinates", progress) as bar:
             for start in range(0, n, kernel.chunk_points):
                 stop = min(n, start + kernel.chunk_points)
-                weights[start:stop], winding[start:stop], _ = kernel.evaluate(local_points[start:stop])
+                _, winding[start:stop], _ = kernel.evaluate(local_points[start:stop], out=weights[start:stop])
                 bar.update(stop - start)
         inside = inside_cage(points, cage, winding=winding)
         bad = inside & ~np.all(np.isfinite(weights), axis=1)
