@@ -135,9 +135,10 @@ inline realv asin_ratio(realv z, realv m)
         CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);                     \
     }
 
-// Shared by every kernel: load this work-item's points, start its sums.
-#define BEGIN_POINTS                                                                   \
-    const size_t g = get_global_id(0);                                                 \
+// Shared by every kernel: load this work-item's points (vector ``vector_index``), start its sums.
+#define BEGIN_POINTS BEGIN_POINTS_AT(get_global_id(0))
+#define BEGIN_POINTS_AT(vector_index)                                                  \
+    const size_t g = (vector_index);                                                   \
     const realv px = vloadv(g, points);                                                \
     const realv py = vloadv(g, points + n_padded);                                     \
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
@@ -494,45 +495,83 @@ __kernel void mean_value_weights_gradients(
 
 #define EDGE_GRADIENT_VALUES 10  // theta, q, q - 1, G, L, dq, dG, grad a^2 (3)
 
-// CPUs: corners and edges (with their derivatives) computed once each into local memory.
+// CPUs: corners and edges (with their derivatives) computed once each into local memory. A
+// work-item evaluates POINT_VECTORS consecutive vectors of points in turn, each with its sums in
+// local memory, and stores their rows side by side, POINT_VECTORS cache lines at a time: the
+// rows are a column count apart, each in its own page, and where one vector's rows are more
+// pages than the TLB holds (642 vertices: 2,568 rows) single-line stores miss it every time (the
+// same in green.cl; benchmarks/RESULTS.md).
+#ifndef POINT_VECTORS
+#define POINT_VECTORS 1
+#endif
 __kernel void mean_value_weights_gradients_shared(
     __global const REAL *points, __global const REAL *vertices, __global const int *triangles,
     __global const REAL *normals, __global const int *edges, __global const REAL *edge_vectors,
     __global const int *triangle_edges, const int n_vertices, const int n_triangles, const int n_edges,
     const int n_padded, __global REAL *weights, const int weight_stride, const int column_offset,
     __global int *near_cage, const REAL grad_scale, __local realv *corner_data, __local realv *edge_data,
-    __local realv *acc)      // (4 n_vertices) with LOCAL_ACCUMULATE
+    __local realv *accumulators)   // (POINT_VECTORS, 4 n_vertices) with LOCAL_ACCUMULATE
 {
-    BEGIN_POINTS
-    BEGIN_GRADIENTS
-    SHARED_CORNERS
-    for (int e = 0; e < n_edges; ++e) {
-        const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];
-        const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
-        __local realv *o = edge_data + EDGE_GRADIENT_VALUES * e;
-        EDGE_GRADIENT(j[0], j[1], j[2], j[4], j[3], k[0], k[1], k[2], k[4], k[3], vload4(e, edge_vectors),
-                      o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9]);
+    const int first_vector = get_global_id(0) * POINT_VECTORS;
+    const int last = min(POINT_VECTORS, n_padded / LANES - first_vector) - 1;
+    realv totals[POINT_VECTORS][4];    // per vector: 1 / total, and the total's gradient
+    for (int j = 0; j <= last; ++j) {
+        BEGIN_POINTS_AT(first_vector + j)
+        __local realv *acc = accumulators + j * 4 * n_vertices;
+        BEGIN_GRADIENTS
+        SHARED_CORNERS
+        for (int e = 0; e < n_edges; ++e) {
+            const __local realv *jc = corner_data + CORNER_VALUES * edges[2 * e];
+            const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
+            __local realv *o = edge_data + EDGE_GRADIENT_VALUES * e;
+            EDGE_GRADIENT(jc[0], jc[1], jc[2], jc[4], jc[3], k[0], k[1], k[2], k[4], k[3], vload4(e, edge_vectors),
+                          o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9]);
+        }
+        for (int t = 0; t < n_triangles; ++t) {
+            const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
+            const __local realv *A = corner_data + CORNER_VALUES * ia;
+            const __local realv *B = corner_data + CORNER_VALUES * ib;
+            const __local realv *C = corner_data + CORNER_VALUES * ic;
+            const realv ax = A[0], ay = A[1], az = A[2], ida = A[3];
+            const realv bx = B[0], by = B[1], bz = B[2], idb = B[3];
+            const realv cx = C[0], cy = C[1], cz = C[2], idc = C[3];
+            // the edge opposite corner k, oriented from corner k+1 to k+2 in EDGE_GRADIENT: grad a^2
+            // and every other edge value are symmetric in the two corners
+            const __local realv *E0 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t];
+            const __local realv *E1 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 1];
+            const __local realv *E2 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 2];
+            const realv t0 = E0[0], q0 = E0[1], qm1_0 = E0[2], G0 = E0[3], L0 = E0[4], dq0 = E0[5], dG0 = E0[6];
+            const realv g0x = E0[7], g0y = E0[8], g0z = E0[9];
+            const realv t1 = E1[0], q1 = E1[1], qm1_1 = E1[2], G1 = E1[3], L1 = E1[4], dq1 = E1[5], dG1 = E1[6];
+            const realv g1x = E1[7], g1y = E1[8], g1z = E1[9];
+            const realv t2 = E2[0], q2 = E2[1], qm1_2 = E2[2], G2 = E2[3], L2 = E2[4], dq2 = E2[5], dG2 = E2[6];
+            const realv g2x = E2[7], g2y = E2[8], g2z = E2[9];
+            ADD_TRIANGLE_GRADIENT(vload4(t, normals))
+        }
+#ifdef LOCAL_ACCUMULATE
+        totals[j][0] = (REAL)1 / total;
+        totals[j][1] = total_x; totals[j][2] = total_y; totals[j][3] = total_z;
+        FLAG_POINTS
+#else
+        END_GRADIENTS              // sums in the output rows (POINT_VECTORS 1)
+#endif
     }
-    for (int t = 0; t < n_triangles; ++t) {
-        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
-        const __local realv *A = corner_data + CORNER_VALUES * ia;
-        const __local realv *B = corner_data + CORNER_VALUES * ib;
-        const __local realv *C = corner_data + CORNER_VALUES * ic;
-        const realv ax = A[0], ay = A[1], az = A[2], ida = A[3];
-        const realv bx = B[0], by = B[1], bz = B[2], idb = B[3];
-        const realv cx = C[0], cy = C[1], cz = C[2], idc = C[3];
-        // the edge opposite corner k, oriented from corner k+1 to k+2 in EDGE_GRADIENT: grad a^2
-        // and every other edge value are symmetric in the two corners
-        const __local realv *E0 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t];
-        const __local realv *E1 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 1];
-        const __local realv *E2 = edge_data + EDGE_GRADIENT_VALUES * triangle_edges[4 * t + 2];
-        const realv t0 = E0[0], q0 = E0[1], qm1_0 = E0[2], G0 = E0[3], L0 = E0[4], dq0 = E0[5], dG0 = E0[6];
-        const realv g0x = E0[7], g0y = E0[8], g0z = E0[9];
-        const realv t1 = E1[0], q1 = E1[1], qm1_1 = E1[2], G1 = E1[3], L1 = E1[4], dq1 = E1[5], dG1 = E1[6];
-        const realv g1x = E1[7], g1y = E1[8], g1z = E1[9];
-        const realv t2 = E2[0], q2 = E2[1], qm1_2 = E2[2], G2 = E2[3], L2 = E2[4], dq2 = E2[5], dG2 = E2[6];
-        const realv g2x = E2[7], g2y = E2[8], g2z = E2[9];
-        ADD_TRIANGLE_GRADIENT(vload4(t, normals))
+#ifdef LOCAL_ACCUMULATE
+    __global REAL *w = weights + column_offset + (size_t)first_vector * LANES;   // every vector's rows
+    const size_t stride = (size_t)weight_stride;
+    const size_t plane = (size_t)n_vertices * stride;
+    ALIGNED_OUT
+    for (int v = 0; v < n_vertices; ++v) {
+        __global REAL *o = w + v * stride;
+        for (int i = 0; i <= last; ++i) {
+            const __local realv *r = accumulators + i * 4 * n_vertices + 4 * v;
+            const realv inv_total = totals[i][0], grad_factor = inv_total * grad_scale;
+            const realv wv = r[0] * inv_total;
+            STORE_ROW(wv, o + i * LANES)
+            STORE_ROW((r[1] - wv * totals[i][1]) * grad_factor, o + plane + i * LANES)
+            STORE_ROW((r[2] - wv * totals[i][2]) * grad_factor, o + 2 * plane + i * LANES)
+            STORE_ROW((r[3] - wv * totals[i][3]) * grad_factor, o + 3 * plane + i * LANES)
+        }
     }
-    END_GRADIENTS
+#endif
 }

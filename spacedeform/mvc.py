@@ -372,11 +372,13 @@ class _OpenCLMeanValue:
     """The mean value kernel bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False, local_sums=None,
-                 scale=1.0):
+                 scale=1.0, point_vectors=2):
         """``shared``: force the shared-corner kernel on (True) or off (False); default by device.
         ``gradients``: the kernel that also writes the weights' gradients, divided by ``scale``
         (the cage size: gradients in the caller's units). ``local_sums``: their sums in local
-        memory, one work-item per work-group (default on CPUs), or in the output."""
+        memory, one work-item per work-group (default on CPUs), or in the output. ``point_vectors``:
+        vectors of points per work-item of the shared gradient kernel with local sums (fewer where
+        their sums would not fit; at most 16)."""
         import pyopencl as cl
 
         self.engine = engine
@@ -395,7 +397,6 @@ class _OpenCLMeanValue:
             defines["LOCAL_ACCUMULATE"] = 1
         if cpu:  # streaming stores of the rows written once
             defines["NONTEMPORAL"] = 1
-        self.program = engine.program("mvc", self.dtype, **defines)
         self.local_vertices = local_vertices
         self.triangles = triangles
         itemsize = np.dtype(self.real).itemsize
@@ -431,6 +432,16 @@ class _OpenCLMeanValue:
         fits = (sum(self.local_bytes) <= min(device.local_mem_size, SHARED_BYTES) and
                 sum(self.local_bytes) + self.accumulator_bytes <= device.local_mem_size)
         self.shared = (fits and cpu) if shared is None else (shared and fits)
+        # the shared gradient kernel with local sums: vectors of points per work-item, their rows
+        # stored side by side (kernels/mvc.cl), up to point_vectors whose sums fit
+        self.point_vectors = 1
+        if self.shared and gradients and self.local_sums:
+            while (self.point_vectors < min(16, int(point_vectors)) and sum(self.local_bytes) +
+                   (self.point_vectors + 1) * self.accumulator_bytes <= device.local_mem_size):
+                self.point_vectors += 1
+            self.accumulator_bytes *= self.point_vectors
+        defines["POINT_VECTORS"] = self.point_vectors
+        self.program = engine.program("mvc", self.dtype, **defines)
         name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
         if self.shared:
             self.kernel = cl.Kernel(self.program, name + "_shared")
@@ -471,7 +482,8 @@ class _OpenCLMeanValue:
             layout += (self.real(1.0 / self.scale),)
         accumulator = (cl.LocalMemory(self.accumulator_bytes),) if self.gradients else ()
         if self.shared:
-            self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
+            items = -(-padded // (self.lanes * self.point_vectors))
+            self.kernel(queue, (items,), (1,), points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.normals_buffer, self.edges_buffer,
                         self.edge_vectors_buffer, self.triangle_edges_buffer,
                         *counts, np.int32(self.n_edges), *layout,

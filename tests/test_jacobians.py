@@ -137,9 +137,9 @@ def test_cli_distortion_attribute(tmp_path, cage):
     assert np.all(np.isfinite(out.attributes["jacobian_det"]))
 
 
-@pytest.mark.parametrize("shared,host_memory,local_sums", [(True, True, True), (False, True, True),
-                                                           (False, False, True), (True, True, False),
-                                                           (False, False, False)])
+@pytest.mark.parametrize("shared,host_memory,local_sums", [(True, True, True), (True, False, True),
+                                                           (False, True, True), (False, False, True),
+                                                           (True, True, False), (False, False, False)])
 def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     """The gradient kernels, shared-corner (CPUs) and plain (any device), writing into host memory
     (CPUs) or into a device buffer read back (GPUs), their sums in local memory (CPUs) or in the
@@ -158,3 +158,24 @@ def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     weights, gradients = mean_value_weights_numpy(local_points, local_vertices, cage.triangles, gradients=True)
     np.testing.assert_allclose(storage[0, :, 16:16 + len(points)].T, weights, atol=1e-12)
     np.testing.assert_allclose(storage[1:, :, 16:16 + len(points)].transpose(0, 2, 1), gradients, atol=1e-9)
+
+
+def test_point_vectors_per_work_item_do_not_change_the_gradients(cage):
+    """The shared gradient kernel evaluates several vectors of points per work-item (their sums in
+    local memory) and stores their rows side by side: with a short last work-item, every count
+    gives the bits of one vector per work-item."""
+    from spacedeform.engine import resolve_device
+    from spacedeform.mvc import _OpenCLMeanValue, weight_storage
+
+    points = inside_points(cage, 16 * 7 + 5, np.random.default_rng(29))
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    results = []
+    for vectors in (1, 2, 3):
+        kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float32", gradients=True,
+                                  scale=cage.scale, point_vectors=vectors)
+        assert kernel.shared and kernel.point_vectors == vectors
+        storage = weight_storage(len(points), len(cage.vertices), "float32", gradients=True)
+        kernel.evaluate(local_points, storage, 0)
+        results.append(storage[..., :len(points)])
+    for result in results[1:]:
+        np.testing.assert_array_equal(result, results[0])
