@@ -375,7 +375,7 @@ __kernel void positive_mean_value_weights(
 // The set-up also sums the triangles' signed solid angles: the winding number, for the inside
 // test (in float with the polynomial atan2 of atan2.cl, -DFLOAT_ATAN2=1: the host recomputes in
 // float64 the points whose winding number is near 1/2). Build options beyond the common ones:
-// -DLANES, -DPREFIX=<RES + 1>, -DDOUBLE_REAL=0|1, -DFLOAT_ATAN2=1.
+// -DLANES, -DPREFIX=<RES + 1>, -DDOUBLE_REAL=0|1, -DFLOAT_ATAN2=1, -DPORTABLE_MASKS=1.
 
 typedef CAT(REAL, LANES) realv;
 typedef CAT(uint, LANES) uintv;
@@ -411,8 +411,9 @@ inline uint lane_or(uintv x)
 }
 
 // Bit l set where lanes l of x and y differ: an AVX-512 compare into a mask register where the
-// compiler offers it, else a select of per-lane bits and an OR of the lanes.
-#if defined(__AVX512F__) && LANES == 16
+// compiler offers it (unless -DPORTABLE_MASKS=1), else a select of per-lane bits and an OR of
+// the lanes.
+#if defined(__AVX512F__) && LANES == 16 && !PORTABLE_MASKS
 typedef int int_x16 __attribute__((vector_size(64)));
 #define DIFFERENT_BITS(x, y) ((uint)__builtin_ia32_cmpd512_mask((int_x16)(x), (int_x16)(y), 4, 0xFFFF))
 #else

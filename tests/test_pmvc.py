@@ -141,6 +141,20 @@ def test_kernel_variants_agree(variant):
         assert np.abs(weights - reference).max() < 1e-4
 
 
+@pytest.mark.parametrize("resolution", [8, 32, 40])
+def test_portable_run_masks_match(resolution):
+    """The CPU kernel's run boundaries from an AVX-512 compare mask (where the compiler has it)
+    and from the portable lane select and OR give the same visible triangles and weights."""
+    engine, cage = opencl(), concave()
+    points = inside_points(cage, 40, seed=11)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    results = [_OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", resolution, "midpoint",
+                                        defines=defines).evaluate(local_points, keep_index=True)
+               for defines in ({}, {"PORTABLE_MASKS": 1})]
+    np.testing.assert_array_equal(results[0][0], results[1][0])
+    np.testing.assert_array_equal(results[0][2], results[1][2])
+
+
 @pytest.mark.parametrize("name", sorted(CONCAVE_CAGES))
 def test_concave_real_cage(name):
     """MVC goes negative inside the real concave cages, PMVC does not. The linear-precision error
