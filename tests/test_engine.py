@@ -67,15 +67,18 @@ def test_info_lists_devices_and_versions():
 
 
 def test_installed_package_finds_its_kernels(tmp_path):
-    """A non-editable install (wheel contents in a fresh folder) carries and loads the .cl files."""
+    """A non-editable install (wheel contents in a fresh folder) carries and loads the .cl files,
+    with the shipped files they include (green.cl's atan2.cl) put in place of the include."""
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
                     "--target", str(target), str(ROOT)], check=True, cwd=tmp_path)
     assert (target / "spacedeform" / "_kernels" / "mvc.cl").is_file()
     script = ("import spacedeform, spacedeform.engine as e, spacedeform.datasets as d; "
               "assert spacedeform.__file__.startswith(%r), spacedeform.__file__; "
-              "print(len(e.kernel_source('mvc')) > 1000, d.icosphere(1)[0].shape)" % str(target))
+              "g = e.kernel_source('green'); "
+              "print(len(e.kernel_source('mvc')) > 1000, '#include' not in g and 'solid_angle_atan2(realv y' in g, "
+              "d.icosphere(1)[0].shape)" % str(target))
     result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
                             env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == "True (42, 3)"
+    assert result.stdout.strip() == "True True (42, 3)"
