@@ -1,14 +1,17 @@
 """Positive mean value coordinates against MVC: bind time of 30,000 points inside the bunny cage.
 
-    python benchmarks/bench_pmvc.py [--points N] [--resolutions 16 32 64] [--work-group] [--json PATH]
+    python benchmarks/bench_pmvc.py [--points N] [--resolutions 16 32 64] [--work-group] [--precision] [--json PATH]
 
 The points are sampled uniformly inside ../shared/data/cages-tri-misc/bunny-cage-robust.obj
 (500 triangles); PMVC (float32 kernel) at each resolution and MVC (float32 kernel) bind the same
 points in the same run: PMVC best of --repeats (one at resolution 64 and above), MVC (tens of
 milliseconds) five times before every PMVC bind, its best over the whole run in every ratio. ``--work-group`` also times the work-group kernel
 variant (the GPU decomposition, one work-item per group on a CPU: the CPU default before the
-per-work-item kernel) on the same points, interleaved with the default. Prints a table and writes every figure as JSON to
-benchmarks/results/bench_pmvc-<date>.json.
+per-work-item kernel) on the same points, interleaved with the default. ``--precision`` also
+measures the linear-precision error |sum lambda_i c_i - p| (cage sizes) of PMVC (resolution 32,
+float32 and float64), harmonic coordinates (the default 64 cells along the longest side) and
+MVC on the same 2,000 interior points of each concave cage (bunny, horse, hand; about 25 s).
+Prints tables and writes every figure as JSON to benchmarks/results/bench_pmvc-<date>.json.
 """
 import argparse
 import datetime
@@ -29,6 +32,9 @@ from spacedeform.engine import resolve_device  # noqa: E402
 from spacedeform.outside import inside_cage  # noqa: E402
 
 BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
+CONCAVE_CAGES = {"bunny": BUNNY, "horse": "cages-mvc-horse/Horse_2_Cage.obj",
+                 "hand": "cages-tri-misc/hand_bones_bounding-proxy.obj"}
+PRECISION_POINTS = 2000
 
 
 def shared_path(relative):
@@ -66,9 +72,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=30000)
     parser.add_argument("--resolutions", type=int, nargs="+", default=[16, 32, 64])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--work-group", action="store_true",
                         help="also time the work-group kernel variant (kernel only, interleaved)")
+    parser.add_argument("--precision", action="store_true",
+                        help="also the linear-precision errors of PMVC, harmonic and MVC on the concave cages")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -146,6 +154,8 @@ def main():
         if r["kernel_seconds_by_variant"]:
             print(f"res {r['resolution']} kernel only: " + ", ".join(
                 f"{name} {seconds:.2f} s" for name, seconds in r["kernel_seconds_by_variant"].items()))
+    if args.precision:
+        result["linear_precision"] = linear_precision()
     path = args.json or os.path.join(HERE, "results", f"bench_pmvc-{result['date']}.json")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     temporary = path + ".tmp"
@@ -153,6 +163,39 @@ def main():
         json.dump(result, handle, indent=2)
     os.replace(temporary, path)
     print(f"wrote {path}")
+
+
+def linear_precision():
+    """|sum lambda_i c_i - p| / cage size of each method on the same interior points of each
+    concave cage (median and max), with the bind times; printed as a table."""
+    binds = {
+        "pmvc float32 (res 32)": lambda p, c: sd.positive_mean_value_coordinates(p, c, progress=False),
+        "pmvc float64 (res 32)": lambda p, c: sd.positive_mean_value_coordinates(p, c, dtype="float64",
+                                                                                progress=False),
+        "harmonic (64 cells)": lambda p, c: sd.harmonic_coordinates(p, c, progress=False),
+        "mvc float32": lambda p, c: sd.mean_value_coordinates(p, c, progress=False),
+    }
+    table = []
+    print(f"linear precision |sum lambda_i c_i - p| (cage sizes), {PRECISION_POINTS} interior points per cage")
+    print("| cage | vertices | method | median | max | min weight | bind (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, relative in CONCAVE_CAGES.items():
+        cage = sd.Cage.load(shared_path(relative), orient=True)
+        points = sample_inside(cage, PRECISION_POINTS, seed=3)
+        for method, bind in binds.items():
+            start = time.perf_counter()
+            coordinates = bind(points, cage)
+            seconds = time.perf_counter() - start
+            weights = coordinates.weights
+            weights = (weights.toarray() if hasattr(weights, "toarray") else np.asarray(weights)).astype(np.float64)
+            error = np.linalg.norm(weights @ cage.vertices - points, axis=1) / cage.scale
+            row = {"cage": name, "vertices": len(cage.vertices), "method": method,
+                   "median": float(np.median(error)), "max": float(error.max()),
+                   "min_weight": float(weights.min()), "seconds": seconds}
+            table.append(row)
+            print(f"| {name} | {row['vertices']} | {method} | {row['median']:.1e} | {row['max']:.1e} | "
+                  f"{row['min_weight']:.2g} | {seconds:.2f} |")
+    return table
 
 
 if __name__ == "__main__":

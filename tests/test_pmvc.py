@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
-from spacedeform import Binding, Cage, bind, mean_value_coordinates, positive_mean_value_coordinates
+from spacedeform import (Binding, Cage, bind, harmonic_coordinates, mean_value_coordinates,
+                         positive_mean_value_coordinates)
 from spacedeform.datasets import icosphere, scan_cage
 from spacedeform.engine import resolve_device
 from spacedeform.mvc import normalized_cage_frame
@@ -161,7 +162,9 @@ def test_concave_real_cage(name):
     |sum lambda_i c_i - p| (cage sizes) stays at float32 rounding (measured max 4e-7): the visible
     surface is star-shaped about p, so the integral of (x - p) / |x - p| = omega over the sphere
     vanishes, in the continuous form and, by the cube map's antipodal symmetry, in the discrete
-    one. The displacement form reproduces the rest cage and translations exactly (no rounding)."""
+    one: float64 PMVC is exact to rounding, as harmonic coordinates (Shortley-Weller grid) are on
+    the same points. The displacement form reproduces the rest cage and translations exactly (no
+    rounding)."""
     engine = opencl()
     cage = Cage.load(shared_data(CONCAVE_CAGES[name]), orient=True)
     points = inside_points(cage, 150, seed=11)
@@ -172,8 +175,15 @@ def test_concave_real_cage(name):
     assert pmvc.weights.min() >= 0
     assert np.allclose(pmvc.weights.sum(axis=1), 1, atol=1e-5)
     error = np.linalg.norm(pmvc.deform(cage.vertices) - points, axis=1) / cage.scale
-    print(f"{name}: linear-precision error, cage sizes: median {np.median(error):.2e}, max {error.max():.2e}")
-    assert error.max() < 5e-6
+    # beside harmonic coordinates on the same points (the issue's comparison), and PMVC in float64
+    harmonic = harmonic_coordinates(points, cage, resolution=32, progress=False).weights
+    harmonic_error = np.linalg.norm(harmonic @ cage.vertices - points, axis=1) / cage.scale
+    exact = positive_mean_value_coordinates(points, cage, resolution=16, dtype="float64", device=engine,
+                                            progress=False, form="position")
+    exact_error = np.linalg.norm(exact.deform(cage.vertices) - points, axis=1) / cage.scale
+    print(f"{name}: linear-precision error, cage sizes: PMVC float32 median {np.median(error):.2e}, "
+          f"max {error.max():.2e}; float64 max {exact_error.max():.2e}; harmonic max {harmonic_error.max():.2e}")
+    assert error.max() < 5e-6 and exact_error.max() < 1e-12 and harmonic_error.max() < 1e-6
     displacement = AnchoredDisplacement(pmvc)
     shift = np.array([3.0, -1.0, 0.5]) * cage.scale
     assert np.allclose(displacement.deform(cage.vertices), points, atol=1e-9 * cage.scale)
