@@ -49,10 +49,7 @@ typedef CAT(REAL, 4) real4;
 #define vstorev CAT(vstore, LANES)
 #define CORNER_VALUES 5  // ex, ey, ez, r, 1/r
 #ifdef GRADIENTS
-#define EDGE_VALUES 8    // C, a.b, grad C (3), K (3)
-#define K_x 5            // K's place in the edge values
-#define K_y 6
-#define K_z 7
+#define EDGE_VALUES 6    // C, a.b, grad C (3), S (K = (a x b) S)
 #else
 #define EDGE_VALUES 2    // C, a.b
 #endif
@@ -120,7 +117,8 @@ inline realv log1p_positive(realv x)
     }
 
 // Edge from corner a to corner b, exact length L: C, the dot a.b, and with GRADIENTS grad C and
-// the Biot-Savart vector K = (a x b) R / (|a||b| P) / (4 pi).
+// S = R / (|a||b| P) / (4 pi), the scale of the Biot-Savart vector K = (a x b) S (computed per
+// triangle from its own corners, oriented: storing K would take 3 values per edge, not 1).
 #define EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)      \
         D = ax * bx + ay * by + az * bz;                               \
         const realv ab = ra * rb;                                      \
@@ -133,13 +131,12 @@ inline realv log1p_positive(realv x)
         near_edge = fmin(near_edge, select((realv)(REAL)1e30, c2, D < (REAL)0) * ((REAL)1 / ((L) * (L))));
 
 #ifdef GRADIENTS
-#define EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D, gx, gy, gz, kx, ky, kz) \
+#define EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D, gx, gy, gz, S) \
     {                                                                  \
         EDGE_COMMON(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)      \
         const realv iP4 = INV_4PI * iP;                                \
         gx = (ax * ira + bx * irb) * iP4; gy = (ay * ira + by * irb) * iP4; gz = (az * ira + bz * irb) * iP4; \
-        const realv s = R * iP * (ira * irb) * INV_4PI;                \
-        kx = w_x * s; ky = w_y * s; kz = w_z * s;                      \
+        S = R * iP * (ira * irb) * INV_4PI;                            \
     }
 #else
 #define EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, C, D)        \
@@ -228,7 +225,11 @@ inline realv log1p_positive(realv x)
     }
 #define TRIANGLE_GRADIENTS                                                             \
     {                                                                                  \
-        const realv gox = GRAD_OMEGA(x), goy = GRAD_OMEGA(y), goz = GRAD_OMEGA(z);     \
+        /* grad Omega: the edges' K = (e_{v+1} x e_{v+2}) S_v, oriented by this triangle */ \
+        const realv K0x = (by * cz - bz * cy) * S0, K0y = (bz * cx - bx * cz) * S0, K0z = (bx * cy - by * cx) * S0; \
+        const realv K1x = (cy * az - cz * ay) * S1, K1y = (cz * ax - cx * az) * S1, K1z = (cx * ay - cy * ax) * S1; \
+        const realv K2x = (ay * bz - az * by) * S2, K2y = (az * bx - ax * bz) * S2, K2z = (ax * by - ay * bx) * S2; \
+        const realv gox = K0x + K1x + K2x, goy = K0y + K1y + K2y, goz = K0z + K1z + K2z; \
         const realv psx = om * Nx - gox * h + two_area * (C0 * k[8] + C1 * k[11] + C2 * k[14] \
                           - (g0x * l0 + g1x * l1 + g2x * l2));                         \
         STORE_ROW(psx, psi_row + n_triangles + t)                                      \
@@ -288,18 +289,16 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
         const real4 L = vload4(t, edge_lengths);
         realv C0, D0, C1, D1, C2, D2;
 #ifdef GRADIENTS
-        realv g0x, g0y, g0z, K0x, K0y, K0z, g1x, g1y, g1z, K1x, K1y, K1z, g2x, g2y, g2z, K2x, K2y, K2z;
-        EDGE(bx, by, bz, rb, irb, cx, cy, cz, rc, irc, L.x, C0, D0, g0x, g0y, g0z, K0x, K0y, K0z)
-        EDGE(cx, cy, cz, rc, irc, ax, ay, az, ra, ira, L.y, C1, D1, g1x, g1y, g1z, K1x, K1y, K1z)
-        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L.z, C2, D2, g2x, g2y, g2z, K2x, K2y, K2z)
+        realv g0x, g0y, g0z, S0, g1x, g1y, g1z, S1, g2x, g2y, g2z, S2;
+        EDGE(bx, by, bz, rb, irb, cx, cy, cz, rc, irc, L.x, C0, D0, g0x, g0y, g0z, S0)
+        EDGE(cx, cy, cz, rc, irc, ax, ay, az, ra, ira, L.y, C1, D1, g1x, g1y, g1z, S1)
+        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L.z, C2, D2, g2x, g2y, g2z, S2)
 #else
         EDGE(bx, by, bz, rb, irb, cx, cy, cz, rc, irc, L.x, C0, D0)
         EDGE(cx, cy, cz, rc, irc, ax, ay, az, ra, ira, L.y, C1, D1)
         EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L.z, C2, D2)
 #endif
-#define GRAD_OMEGA(c) (K0##c + K1##c + K2##c)
         ADD_TRIANGLE
-#undef GRAD_OMEGA
     }
     END_POINTS
 #undef ADD3
@@ -369,7 +368,7 @@ __kernel void green_coordinates_shared(__global const REAL *points,
             const realv bx = B[0], by = B[1], bz = B[2], rb = B[3], irb = B[4];
             const REAL L = edge_lengths_e[e];
 #ifdef GRADIENTS
-            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7])
+            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5])
 #else
             EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1])
 #endif
@@ -388,15 +387,11 @@ __kernel void green_coordinates_shared(__global const REAL *points,
             const __local realv *E2 = edge_data + EDGE_VALUES * (te2 < 0 ? ~te2 : te2);
             const realv C0 = E0[0], D0 = E0[1], C1 = E1[0], D1 = E1[1], C2 = E2[0], D2 = E2[1];
 #ifdef GRADIENTS
-            const REAL sign0 = te0 < 0 ? (REAL)-1 : (REAL)1, sign1 = te1 < 0 ? (REAL)-1 : (REAL)1,
-                       sign2 = te2 < 0 ? (REAL)-1 : (REAL)1;
-            const realv g0x = E0[2], g0y = E0[3], g0z = E0[4];
-            const realv g1x = E1[2], g1y = E1[3], g1z = E1[4];
-            const realv g2x = E2[2], g2y = E2[3], g2z = E2[4];
+            const realv g0x = E0[2], g0y = E0[3], g0z = E0[4], S0 = E0[5];
+            const realv g1x = E1[2], g1y = E1[3], g1z = E1[4], S1 = E1[5];
+            const realv g2x = E2[2], g2y = E2[3], g2z = E2[4], S2 = E2[5];
 #endif
-#define GRAD_OMEGA(c) (sign0 * E0[K_##c] + sign1 * E1[K_##c] + sign2 * E2[K_##c])   // the edges' K, oriented
             ADD_TRIANGLE
-#undef GRAD_OMEGA
         }
         END_POINTS
         if (j == last) {                         // every vector's phi rows, side by side

@@ -278,7 +278,7 @@ class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
-                 point_vectors=2):
+                 point_vectors=3):
         """``shared``: force the shared-corner kernel on or off (default: on CPUs where its local
         arrays fit); ``point_vectors``: vectors of points it evaluates per work-item and stores side
         by side (fewer where the local arrays would not fit)."""
@@ -333,7 +333,7 @@ class _OpenCLGreen:
         edges, triangle_edges = triangle_edge_table(self.triangles)
         self.n_edges = len(edges)
         vector_bytes = itemsize * self.lanes
-        edge_values = 8 if self.gradients else 2
+        edge_values = 6 if self.gradients else 2
         device = engine.device
 
         def local_bytes(vectors):     # the shared kernel's local arrays, evaluating ``vectors`` at a time
