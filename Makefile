@@ -32,6 +32,10 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PIP) -e '.[test,bench]'
 	$(PY) benchmarks/bench_mvc.py
+	$(PY) benchmarks/bench_green.py
+	$(PY) benchmarks/bench_harmonic.py
+	$(PY) benchmarks/bench_pmvc.py --work-group --precision
+	$(PY) benchmarks/bench_volume.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info
