@@ -274,14 +274,24 @@ def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=No
             gpsi[axis][target, face] += gN[:, axis]
 
 
+def point_vectors_for(rows, gradients):
+    """Vectors of points per work-item of the shared kernel, by what measured fastest (100,000 or
+    65,536 points, benchmarks/RESULTS.md): one without gradients (42-642 vertices: 1-6% faster
+    than two); with gradients two (42 and 162 vertices: 1-5% faster than one or three), three
+    beyond 4,096 rows per point (642 vertices, 7,688 rows: 4-6% faster than two)."""
+    if not gradients:
+        return 1
+    return 3 if rows > 4096 else 2
+
+
 class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
-                 point_vectors=3):
+                 point_vectors=None):
         """``shared``: force the shared-corner kernel on or off (default: on CPUs where its local
         arrays fit); ``point_vectors``: vectors of points it evaluates per work-item and stores side
-        by side (fewer where the local arrays would not fit)."""
+        by side (fewer where the local arrays would not fit); by default :func:`point_vectors_for`."""
         import pyopencl as cl
 
         self.engine = engine
@@ -341,6 +351,8 @@ class _OpenCLGreen:
                     vectors * blocks * vector_bytes * self.n_vertices,
                     max(1, vectors - 1) * blocks * vector_bytes * self.n_triangles)
 
+        if point_vectors is None:
+            point_vectors = point_vectors_for(self.rows, self.gradients)
         self.point_vectors = min(max(1, int(point_vectors)), 16)
         while self.point_vectors > 1 and sum(local_bytes(self.point_vectors)) > device.local_mem_size:
             self.point_vectors -= 1
