@@ -349,7 +349,7 @@ class _OpenCLGreen:
         def local_bytes(vectors):     # the shared kernel's local arrays, evaluating ``vectors`` at a time
             return (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
                     vectors * blocks * vector_bytes * self.n_vertices,
-                    max(1, vectors - 1) * blocks * vector_bytes * self.n_triangles)
+                    max(1, (vectors - 1) * blocks * self.n_triangles) * vector_bytes)   # psi_wait: none for one
 
         if point_vectors is None:
             point_vectors = point_vectors_for(self.rows, self.gradients)
