@@ -4,8 +4,8 @@
 //
 // Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1] [-DFLOAT_ATAN2=1]
 // [-DFLOAT_LOG1P=1] (float only: polynomial atan2 and log1p) [-DNONTEMPORAL=1] (CPUs: streaming
-// stores of the rows in the shared kernel) [-DPOINT_VECTORS=n] (vectors of points per work-item
-// of the shared kernel, their rows stored side by side).
+// stores of the rows in the shared kernel) [-DPORTABLE_SHUFFLES=1] (the shared kernel's
+// transposes with OpenCL's shuffle2 instead of clang's __builtin_shufflevector).
 //
 // Cost (measured on PoCL, AVX-512, 2 cores; see benchmarks/RESULTS.md, bench_green): one vector
 // division per edge (1/P, the gradients reuse it and 1/|a| 1/|b|) and one per triangle (atan2);
@@ -13,10 +13,12 @@
 // phi rows accumulated in local memory and written once (rows of out are a column count apart
 // and alias in cache); rows written with streaming stores into 64-byte aligned storage
 // (-30% without gradients, -50% with: no read of each output line before its write).
-// One work-item evaluates LANES consecutive points held as explicit vectors (realv); outputs are
-// stored row-major by coordinate: out[row * stride + column_offset + point], with
-//   phi_v at row v, psi_t at row psi_row + t, and with GRADIENTS d/dx_k phi_v at row
-//   (k + 1) * n_vertices + v and d/dx_k psi_t at row psi_row + (k + 1) * n_triangles + t.
+// One work-item evaluates LANES consecutive points held as explicit vectors (realv). A point's
+// rows are: phi_v at row v, psi_t at row psi_row + t, and with GRADIENTS d/dx_k phi_v at row
+// (k + 1) * n_vertices + v and d/dx_k psi_t at row psi_row + (k + 1) * n_triangles + t. The shared
+// kernel stores them point-major, out[(first_point + point) * out_stride + row]; the other one
+// row-major by coordinate, out[row * stride + column_offset + point], and rows_to_points
+// transposes that into point-major storage.
 // Points and cage are in the normalized frame (units of the cage size); psi is stored times
 // psi_scale and the gradients of phi times grad_scale, i.e. in the caller's units. Also stored per
 // point: the winding number (sum of the signed solid angles / 4 pi, = sum of phi) and the flags.
@@ -148,8 +150,6 @@ inline realv log1p_positive(realv x)
     const realv px = vloadv(g, points);                                                \
     const realv py = vloadv(g, points + n_padded);                                     \
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
-    __global REAL *w = out + column_offset + g * LANES;                                \
-    const size_t stride = (size_t)out_stride;                                          \
     realv roundoff = (realv)(REAL)0;                                                   \
     realv near_face = (realv)(REAL)0;                                                  \
     realv near_edge = (realv)(REAL)1e30;                                               \
@@ -169,18 +169,7 @@ inline realv log1p_positive(realv x)
     for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                  \
         vstorev((realv)(REAL)0, 0, w + v * stride);
 #define ADD_GLOBAL(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
-// Row stores (written once): plain, or with NONTEMPORAL (CPUs, clang-based compilers) streaming
-// stores of whole cache lines where the rows are aligned: no read of the lines before the write.
 #define STORE_PLAIN(value, p) vstorev((value), 0, (p));
-#if defined(NONTEMPORAL) && defined(__clang__)
-#define STORE_STREAM(value, p)                                                         \
-    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
-#define ALIGNED_OUT                                                                    \
-    const bool aligned_out = ((size_t)(out + column_offset) % sizeof(realv)) == 0 && (stride % LANES) == 0;
-#else
-#define STORE_STREAM STORE_PLAIN
-#define ALIGNED_OUT
-#endif
 
 // One triangle: corners (e*, r*) as a*, b*, c* (corners 0, 1, 2), edges 0, 1, 2 (opposite corners)
 // with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2, K* / 4 pi).
@@ -279,6 +268,8 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
 #define STORE_ROW(value, row) STORE_PLAIN((value), w + (size_t)(row) * stride)
 #define ADD3G(row, value) ADD_GLOBAL(row, (value) * grad_scale)
     BEGIN_POINTS(get_global_id(0))
+    __global REAL *w = out + column_offset + g * LANES;
+    const size_t stride = (size_t)out_stride;
     ZERO_PHI_GLOBAL
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
@@ -306,16 +297,75 @@ __kernel void green_coordinates(__global const REAL *points,        // x[n_padde
 #undef STORE_ROW
 }
 
-// CPUs (one work-item per work-group, large local memory): corners and edges computed once each
-// into local memory; every triangle reads its three of each (edges oriented by a sign). A
-// work-item evaluates POINT_VECTORS consecutive vectors of points in turn and stores their rows
-// side by side, POINT_VECTORS cache lines at a time: the rows are a column count apart, each in
-// its own page, and at 642 vertices with gradients (3 GB) the single-line stores' page walks
-// cost more than the stores (benchmarks/RESULTS.md, bench_green). psi rows of the first vectors
-// wait in psi_wait (local), the phi rows of all in phi_acc, until the last vector's.
-#ifndef POINT_VECTORS
-#define POINT_VECTORS 1
+// The transpose of LANES x LANES values in registers: log2(LANES) stages, each swapping the
+// off-diagonal blocks of size d between rows i and i + d with two-input shuffles (stage d swaps
+// bit d of the row and lane indices; after every stage, m[q] holds lane q of every input row).
+#if LANES == 16
+#define SHUFFLE_8A 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23
+#define SHUFFLE_8B 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31
+#define SHUFFLE_4A 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27
+#define SHUFFLE_4B 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31
+#define SHUFFLE_2A 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29
+#define SHUFFLE_2B 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31
+#define SHUFFLE_1A 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30
+#define SHUFFLE_1B 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31
+#elif LANES == 8
+#define SHUFFLE_4A 0, 1, 2, 3, 8, 9, 10, 11
+#define SHUFFLE_4B 4, 5, 6, 7, 12, 13, 14, 15
+#define SHUFFLE_2A 0, 1, 8, 9, 4, 5, 12, 13
+#define SHUFFLE_2B 2, 3, 10, 11, 6, 7, 14, 15
+#define SHUFFLE_1A 0, 8, 2, 10, 4, 12, 6, 14
+#define SHUFFLE_1B 1, 9, 3, 11, 5, 13, 7, 15
+#else
+#error "the shared kernel's transposes are written for LANES 8 and 16"
 #endif
+#if defined(__clang__) && !defined(PORTABLE_SHUFFLES)
+#define SHUFFLE(x, y, mask) __builtin_shufflevector(x, y, mask)
+#else
+#define REAL_BITS_float int
+#define REAL_BITS_double long
+typedef CAT(CAT(u, CAT(REAL_BITS_, REAL)), LANES) maskv;   // uint16, ulong8
+#define SHUFFLE(x, y, mask) shuffle2(x, y, (maskv)(mask))
+#endif
+#define SWAP_BLOCKS(x, y, d)                                                           \
+    { const realv t_ = SHUFFLE(x, y, CAT(CAT(SHUFFLE_, d), A)); y = SHUFFLE(x, y, CAT(CAT(SHUFFLE_, d), B)); x = t_; }
+#define TRANSPOSE_STAGE(d) for (int i = 0; i < LANES; ++i) if (!(i & d)) SWAP_BLOCKS(m[i], m[i + d], d)
+
+// rows[0 .. row_count) (row_count a multiple of LANES; lane q is point q) to point-major storage:
+// point q's rows at base[q * row_count ...], LANES rows at a time, with streaming stores (CPUs,
+// NONTEMPORAL) where base is aligned: each point's rows are contiguous, so one work-item writes
+// one contiguous block of memory.
+inline void store_transposed(__local const realv *rows, __global REAL *base, const int row_count)
+{
+#if defined(NONTEMPORAL) && defined(__clang__)
+    const bool aligned = ((size_t)base % sizeof(realv)) == 0;
+#endif
+    for (int r0 = 0; r0 < row_count; r0 += LANES) {
+        realv m[LANES];
+        for (int i = 0; i < LANES; ++i)
+            m[i] = rows[r0 + i];
+#if LANES == 16
+        TRANSPOSE_STAGE(8)
+#endif
+        TRANSPOSE_STAGE(4)
+        TRANSPOSE_STAGE(2)
+        TRANSPOSE_STAGE(1)
+        for (int q = 0; q < LANES; ++q) {
+            __global REAL *p = base + (size_t)q * row_count + r0;
+#if defined(NONTEMPORAL) && defined(__clang__)
+            if (aligned) { __builtin_nontemporal_store(m[q], (__global realv *)p); continue; }
+#endif
+            vstorev(m[q], 0, p);
+        }
+    }
+}
+
+// CPUs (one work-item per work-group, large local memory): corners and edges computed once each
+// into local memory; every triangle reads its three of each (edges oriented by a sign). The
+// work-item's rows (phi and their gradients summed, psi and theirs as they come) wait in local
+// memory, then go out transposed into point-major storage (out_stride = rows padded to LANES):
+// rows a column count apart would each be a page of their own, and at 642 vertices with
+// gradients (7,688 rows) their stores cost a page walk each (benchmarks/RESULTS.md, bench_green).
 __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global const REAL *vertices,      // (n_vertices, 4)
                                        __global const int *triangles,      // (n_triangles, 4)
@@ -325,86 +375,70 @@ __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global const int *triangle_edges, // (n_triangles, 4): edge, or ~edge when reversed
                                        const int n_vertices, const int n_triangles, const int n_edges,
                                        const int n_padded,
-                                       __global REAL *out, const int out_stride, const int column_offset,
+                                       __global REAL *out, const int out_stride, const int first_point,
                                        const int psi_row, __global int *flags,
                                        __global REAL *winding,             // (n_padded): sum of the solid angles / 4 pi
                                        const REAL psi_scale, const REAL grad_scale, // cage size, its inverse
                                        __local realv *corner_data, __local realv *edge_data,
-                                       __local realv *phi_acc,             // (POINT_VECTORS, PHI_BLOCKS n_vertices)
-                                       __local realv *psi_wait)            // (POINT_VECTORS - 1, PHI_BLOCKS n_triangles)
+                                       __local realv *rows)                // (out_stride)
 {
-#define ADD3(row, value) { acc[row] += (value); }
+#define ADD3(row, value) { rows[row] += (value); }
 #define ADD3G ADD3
-#define PAIRED_STORE(value, row)                                                       \
-    {                                                                                  \
-        const int r_ = (row) - psi_row;                                                \
-        if (j == last) {                                                               \
-            __global REAL *q_ = w + (size_t)(row) * stride;                            \
-            for (int i = 0; i < last; ++i)                                             \
-                STORE_STREAM(psi_wait[i * PHI_BLOCKS * n_triangles + r_], q_ - (j - i) * LANES) \
-            STORE_STREAM((value), q_)                                                  \
-        } else {                                                                       \
-            psi_wait[j * PHI_BLOCKS * n_triangles + r_] = (value);                     \
-        }                                                                              \
+#define STORE_ROW(value, row) { rows[row] = (value); }
+    BEGIN_POINTS(get_global_id(0))
+    for (int r = 0; r < out_stride; ++r)       // phi's sums, and the padding rows
+        rows[r] = (realv)(REAL)0;
+    for (int v = 0; v < n_vertices; ++v) {
+        __local realv *c = corner_data + CORNER_VALUES * v;
+        CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
     }
-#define STORE_ROW PAIRED_STORE
-    const int first_vector = get_global_id(0) * POINT_VECTORS;
-    const int last = min(POINT_VECTORS, n_padded / LANES - first_vector) - 1;
-    for (int j = 0; j <= last; ++j) {
-        BEGIN_POINTS(first_vector + j)
-        ALIGNED_OUT
-        __local realv *acc = phi_acc + j * PHI_BLOCKS * n_vertices;
-        for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)
-            acc[v] = (realv)(REAL)0;
-        for (int v = 0; v < n_vertices; ++v) {
-            __local realv *c = corner_data + CORNER_VALUES * v;
-            CORNER(vload4(v, vertices), c[0], c[1], c[2], c[3], c[4]);
-        }
-        for (int e = 0; e < n_edges; ++e) {
-            const __local realv *A = corner_data + CORNER_VALUES * edges[2 * e];
-            const __local realv *B = corner_data + CORNER_VALUES * edges[2 * e + 1];
-            __local realv *o = edge_data + EDGE_VALUES * e;
-            const realv ax = A[0], ay = A[1], az = A[2], ra = A[3], ira = A[4];
-            const realv bx = B[0], by = B[1], bz = B[2], rb = B[3], irb = B[4];
-            const REAL L = edge_lengths_e[e];
+    for (int e = 0; e < n_edges; ++e) {
+        const __local realv *A = corner_data + CORNER_VALUES * edges[2 * e];
+        const __local realv *B = corner_data + CORNER_VALUES * edges[2 * e + 1];
+        __local realv *o = edge_data + EDGE_VALUES * e;
+        const realv ax = A[0], ay = A[1], az = A[2], ra = A[3], ira = A[4];
+        const realv bx = B[0], by = B[1], bz = B[2], rb = B[3], irb = B[4];
+        const REAL L = edge_lengths_e[e];
 #ifdef GRADIENTS
-            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5])
+        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1], o[2], o[3], o[4], o[5])
 #else
-            EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1])
+        EDGE(ax, ay, az, ra, ira, bx, by, bz, rb, irb, L, o[0], o[1])
 #endif
-        }
-        for (int t = 0; t < n_triangles; ++t) {
-            const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
-            const __local realv *A = corner_data + CORNER_VALUES * ia;
-            const __local realv *B = corner_data + CORNER_VALUES * ib;
-            const __local realv *Cc = corner_data + CORNER_VALUES * ic;
-            const realv ax = A[0], ay = A[1], az = A[2], ra = A[3];
-            const realv bx = B[0], by = B[1], bz = B[2], rb = B[3];
-            const realv cx = Cc[0], cy = Cc[1], cz = Cc[2], rc = Cc[3];
-            const int te0 = triangle_edges[4 * t], te1 = triangle_edges[4 * t + 1], te2 = triangle_edges[4 * t + 2];
-            const __local realv *E0 = edge_data + EDGE_VALUES * (te0 < 0 ? ~te0 : te0);
-            const __local realv *E1 = edge_data + EDGE_VALUES * (te1 < 0 ? ~te1 : te1);
-            const __local realv *E2 = edge_data + EDGE_VALUES * (te2 < 0 ? ~te2 : te2);
-            const realv C0 = E0[0], D0 = E0[1], C1 = E1[0], D1 = E1[1], C2 = E2[0], D2 = E2[1];
-#ifdef GRADIENTS
-            const realv g0x = E0[2], g0y = E0[3], g0z = E0[4], S0 = E0[5];
-            const realv g1x = E1[2], g1y = E1[3], g1z = E1[4], S1 = E1[5];
-            const realv g2x = E2[2], g2y = E2[3], g2z = E2[4], S2 = E2[5];
-#endif
-            ADD_TRIANGLE
-        }
-        END_POINTS
-        if (j == last) {                         // every vector's phi rows, side by side
-            __global REAL *first = w - j * LANES;
-            for (int v = 0; v < n_vertices; ++v)
-                for (int i = 0; i <= last; ++i)
-                    STORE_STREAM(phi_acc[i * PHI_BLOCKS * n_vertices + v], first + v * stride + i * LANES)
-            for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)    // phi's gradients, scaled
-                for (int i = 0; i <= last; ++i)
-                    STORE_STREAM(phi_acc[i * PHI_BLOCKS * n_vertices + v] * grad_scale, first + v * stride + i * LANES)
-        }
     }
+    for (int t = 0; t < n_triangles; ++t) {
+        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
+        const __local realv *A = corner_data + CORNER_VALUES * ia;
+        const __local realv *B = corner_data + CORNER_VALUES * ib;
+        const __local realv *Cc = corner_data + CORNER_VALUES * ic;
+        const realv ax = A[0], ay = A[1], az = A[2], ra = A[3];
+        const realv bx = B[0], by = B[1], bz = B[2], rb = B[3];
+        const realv cx = Cc[0], cy = Cc[1], cz = Cc[2], rc = Cc[3];
+        const int te0 = triangle_edges[4 * t], te1 = triangle_edges[4 * t + 1], te2 = triangle_edges[4 * t + 2];
+        const __local realv *E0 = edge_data + EDGE_VALUES * (te0 < 0 ? ~te0 : te0);
+        const __local realv *E1 = edge_data + EDGE_VALUES * (te1 < 0 ? ~te1 : te1);
+        const __local realv *E2 = edge_data + EDGE_VALUES * (te2 < 0 ? ~te2 : te2);
+        const realv C0 = E0[0], D0 = E0[1], C1 = E1[0], D1 = E1[1], C2 = E2[0], D2 = E2[1];
+#ifdef GRADIENTS
+        const realv g0x = E0[2], g0y = E0[3], g0z = E0[4], S0 = E0[5];
+        const realv g1x = E1[2], g1y = E1[3], g1z = E1[4], S1 = E1[5];
+        const realv g2x = E2[2], g2y = E2[3], g2z = E2[4], S2 = E2[5];
+#endif
+        ADD_TRIANGLE
+    }
+    END_POINTS
+    for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)      // phi's gradients, scaled
+        rows[v] *= grad_scale;
+    store_transposed(rows, out + (size_t)(first_point + g * LANES) * out_stride, out_stride);
 #undef ADD3
 #undef ADD3G
 #undef STORE_ROW
+}
+
+// The other kernel's coordinate-major rows (rows x columns, stride src_stride) into point-major
+// storage: row r of point p at dst[(first_point + p) * dst_stride + r]. Global size (columns, rows).
+__kernel void rows_to_points(__global const REAL *src, const int src_stride,
+                             __global REAL *dst, const int dst_stride, const int first_point)
+{
+    const size_t p = get_global_id(0), r = get_global_id(1);
+    dst[(first_point + p) * (size_t)dst_stride + r] = src[r * (size_t)src_stride + p];
 }

@@ -35,7 +35,7 @@ from scipy import sparse
 
 from .coordinates import Coordinates, as_query_points
 from .engine import LANES, NUMPY, canonical_dtype, resolve_device
-from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
+from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
 from .mvc import normalized_cage_frame, triangle_edge_table
 from .progress import progress_bar
 
@@ -274,24 +274,14 @@ def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=No
             gpsi[axis][target, face] += gN[:, axis]
 
 
-def point_vectors_for(rows, gradients):
-    """Vectors of points per work-item of the shared kernel, by what measured fastest (100,000 or
-    65,536 points, benchmarks/RESULTS.md): one without gradients (42-642 vertices: 1-6% faster
-    than two); with gradients two (42 and 162 vertices: 1-5% faster than one or three), three
-    beyond 4,096 rows per point (642 vertices, 7,688 rows: 4-6% faster than two)."""
-    if not gradients:
-        return 1
-    return 3 if rows > 4096 else 2
-
-
 class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
-                 point_vectors=None):
+                 defines=None):
         """``shared``: force the shared-corner kernel on or off (default: on CPUs where its local
-        arrays fit); ``point_vectors``: vectors of points it evaluates per work-item and stores side
-        by side (fewer where the local arrays would not fit); by default :func:`point_vectors_for`."""
+        arrays fit). Either kernel writes point-major storage (:func:`green_storage`). ``defines``:
+        more build options (tests: ``PORTABLE_SHUFFLES``)."""
         import pyopencl as cl
 
         self.engine = engine
@@ -299,14 +289,14 @@ class _OpenCLGreen:
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
         self.gradients = bool(gradients)
-        defines = dict(KERNEL_TOLERANCES[self.dtype])
+        options = dict(KERNEL_TOLERANCES[self.dtype], **(defines or {}))
         if self.gradients:
-            defines["GRADIENTS"] = 1
+            options["GRADIENTS"] = 1
         if self.dtype == "float32":
-            defines["FLOAT_ATAN2"] = 1
-            defines["FLOAT_LOG1P"] = 1
+            options["FLOAT_ATAN2"] = 1
+            options["FLOAT_LOG1P"] = 1
         if engine.device.type & cl.device_type.CPU:
-            defines["NONTEMPORAL"] = 1      # streaming row stores in the shared kernel
+            options["NONTEMPORAL"] = 1      # streaming row stores in the shared kernel
         self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
         self.n_vertices, self.n_triangles = len(local_vertices), len(triangles)
@@ -314,8 +304,9 @@ class _OpenCLGreen:
         self.rows = blocks * (self.n_vertices + self.n_triangles)
         self.psi_row = blocks * self.n_vertices
         self.lanes = LANES[self.dtype]
+        self.row_stride = lane_padded(self.rows, self.lanes)    # a point's values in the storage
         itemsize = np.dtype(self.real).itemsize
-        self.chunk_points = engine.chunk_points(self.rows * itemsize + 4 * itemsize + 4, self.dtype)
+        self.chunk_points = engine.chunk_points(self.row_stride * itemsize + 4 * itemsize + 4, self.dtype)
         k = triangle_constants(self.local_vertices, self.triangles)
         constants = np.zeros((self.n_triangles, 24))
         constants[:, 0:3] = k["normal"]
@@ -345,22 +336,11 @@ class _OpenCLGreen:
         vector_bytes = itemsize * self.lanes
         edge_values = 6 if self.gradients else 2
         device = engine.device
-
-        def local_bytes(vectors):     # the shared kernel's local arrays, evaluating ``vectors`` at a time
-            return (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
-                    vectors * blocks * vector_bytes * self.n_vertices,
-                    max(1, (vectors - 1) * blocks * self.n_triangles) * vector_bytes)   # psi_wait: none for one
-
-        if point_vectors is None:
-            point_vectors = point_vectors_for(self.rows, self.gradients)
-        self.point_vectors = min(max(1, int(point_vectors)), 16)
-        while self.point_vectors > 1 and sum(local_bytes(self.point_vectors)) > device.local_mem_size:
-            self.point_vectors -= 1
-        self.local_bytes = local_bytes(self.point_vectors)
+        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
+                            self.row_stride * vector_bytes)     # the shared kernel's corners, edges, rows
         fits = sum(self.local_bytes) <= device.local_mem_size
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
-        defines["POINT_VECTORS"] = self.point_vectors
-        self.program = engine.program("green", self.dtype, **defines)
+        self.program = engine.program("green", self.dtype, **options)
         if self.shared:
             self.kernel = cl.Kernel(self.program, "green_coordinates_shared")
             starts = self.triangles[:, [1, 2, 0]]          # edge v runs from corner v+1 to v+2
@@ -371,21 +351,24 @@ class _OpenCLGreen:
             self.triangle_edges_buffer = buffer(signed, np.int32, 4)
         else:
             self.kernel = cl.Kernel(self.program, "green_coordinates")
+            self.transpose = cl.Kernel(self.program, "rows_to_points")
             self.edge_lengths_buffer = buffer(k["length"], self.real, 4)
-        self.output = KernelOutput(engine)
+        self.output = KernelOutput(engine, point_major=True)
         self._precise = None
 
-    def evaluate(self, local_points, out, column):
-        """Interior coordinates of normalized points into columns ``column:column + m`` of ``out``
-        ``(rows, ncols)`` (psi times ``scale``, phi's gradients divided by it); re-evaluates flagged
-        points in float64. Returns ``(on_edge, winding)``: ``(m,)`` bool, the points within ON_CAGE
-        of an edge or a corner (found by the twin), to finish on the host, and ``(m,)`` float64, the
-        winding numbers (sum of phi; zero for the points on an edge)."""
+    def evaluate(self, local_points, out, start):
+        """Interior coordinates of normalized points into rows ``start:start + m`` of point-major
+        ``out`` ``(points, row_stride)`` (psi times ``scale``, phi's gradients divided by it);
+        re-evaluates flagged points in float64. Returns ``(on_edge, winding)``: ``(m,)`` bool, the
+        points within ON_CAGE of an edge or a corner (found by the twin), to finish on the host, and
+        ``(m,)`` float64, the winding numbers (sum of phi; zero for the points on an edge)."""
         import pyopencl as cl
 
         count = len(local_points)
         padded = lane_padded(count, self.lanes)
-        self.output.check(out, column, padded, self.lanes)
+        self.output.check(out, start, padded, self.lanes)
+        if out.shape[1] != self.row_stride:
+            raise ValueError(f"output storage must have {self.row_stride} values per point, got {out.shape[1]}")
         context, queue = self.engine.context, self.engine.queue
         mf = cl.mem_flags
         points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
@@ -394,59 +377,63 @@ class _OpenCLGreen:
         winding = np.empty(padded, dtype=self.real)
         flags_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=flags)
         winding_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=winding)
-        target, stride, offset = self.output.target(out, column, padded, self.rows)
-        tail = (np.int32(padded), target, np.int32(stride), np.int32(offset), np.int32(self.psi_row),
-                flags_buffer, winding_buffer, self.real(self.scale), self.real(1.0 / self.scale))
+        target, stride, offset = self.output.target(out, start, padded, self.rows)
+        tail = (np.int32(self.psi_row), flags_buffer, winding_buffer, self.real(self.scale), self.real(1.0 / self.scale))
         if self.shared:
-            pairs = -(-padded // (self.lanes * self.point_vectors))
-            self.kernel(queue, (pairs,), (1,), points_buffer, self.vertices_buffer,
+            self.kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.constants_buffer, self.edges_buffer,
                         self.edge_lengths_buffer, self.triangle_edges_buffer, np.int32(self.n_vertices),
-                        np.int32(self.n_triangles), np.int32(self.n_edges), *tail,
+                        np.int32(self.n_triangles), np.int32(self.n_edges), np.int32(padded),
+                        target, np.int32(stride), np.int32(offset), *tail,
                         *(cl.LocalMemory(size) for size in self.local_bytes))
-        else:
+        else:   # coordinate-major rows, then transposed into the target
+            rows = cl.Buffer(context, mf.READ_WRITE, self.rows * padded * np.dtype(self.real).itemsize)
             self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
                         self.triangles_buffer, self.constants_buffer, self.edge_lengths_buffer,
-                        np.int32(self.n_vertices), np.int32(self.n_triangles), *tail)
+                        np.int32(self.n_vertices), np.int32(self.n_triangles), np.int32(padded),
+                        rows, np.int32(padded), np.int32(0), *tail)
+            self.transpose(queue, (padded, self.rows), None, rows, np.int32(padded), target, np.int32(stride),
+                           np.int32(offset))
         for buffer, array in ((flags_buffer, flags), (winding_buffer, winding)):
             mapped, _ = cl.enqueue_map_buffer(queue, buffer, cl.map_flags.READ, 0, array.shape, array.dtype)
             del mapped  # unmapping makes the kernel's writes visible in host memory
-        self.output.finish(target, out, column, count, padded, self.rows)
+        self.output.finish(target, out, start, count, padded, self.rows)
         flagged = np.flatnonzero(flags[:count])
         self.flagged = flagged.size
         on_edge = np.zeros(count, dtype=bool)
         winding = winding[:count].astype(np.float64)
         if flagged.size:
-            rows, on_edge[flagged] = self._reevaluate(local_points[flagged])
-            out[:, column + flagged] = rows
-            winding[flagged] = rows[:self.n_vertices].sum(axis=0)
+            values, on_edge[flagged] = self._reevaluate(local_points[flagged])
+            out[start + flagged, :self.rows] = values
+            winding[flagged] = values[:, :self.n_vertices].sum(axis=1)
         return on_edge, winding
 
     def _reevaluate(self, local_points):
-        """float64 interior rows ``(rows, m)`` of flagged points: the float64 kernel where this one
+        """float64 interior values ``(m, rows)`` of flagged points: the float64 kernel where this one
         is float32 and the device has float64, else the NumPy twin (interior part only; points on
         an edge or corner are finished on the host)."""
         if self.dtype == "float32" and self.engine.has_float64:
             if self._precise is None:
                 self._precise = _OpenCLGreen(self.engine, self.local_vertices, self.triangles, "float64",
                                              gradients=self.gradients, scale=self.scale)
-            storage = np.empty((self.rows, lane_padded(len(local_points), LANES["float64"])))
+            storage = np.empty((lane_padded(len(local_points), LANES["float64"]), self._precise.row_stride))
             on_edge, _ = self._precise.evaluate(local_points, storage, 0)
-            return storage[:, :len(local_points)], on_edge
+            return storage[:len(local_points), :self.rows], on_edge
         k = triangle_constants(self.local_vertices, self.triangles)
         phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
-        blocks = [phi.T] + ([g.T / self.scale for g in gphi] if self.gradients else []) + \
-                 [psi.T * self.scale] + ([g.T for g in gpsi] if self.gradients else [])
+        blocks = [phi] + ([g / self.scale for g in gphi] if self.gradients else []) + \
+                 [psi * self.scale] + ([g for g in gpsi] if self.gradients else [])
         on_edge = near < ON_CAGE ** 2
-        stacked = np.vstack(blocks)
-        stacked[:, on_edge] = 0.0          # finished on the host (moved with the nearest face)
+        stacked = np.hstack(blocks)
+        stacked[on_edge] = 0.0             # finished on the host (moved with the nearest face)
         return stacked, on_edge
 
 
 def green_storage(n_points, cage, *, dtype="float32", device=None, gradients=False):
-    """Coordinate-major storage for the Green coordinates of ``n_points`` (the ``out=`` of
-    :func:`green_coordinates`): ``(blocks * (V + F), m)``, blocks 4 with gradients, else 1; ``m``
-    padded to the device's vector lanes; float64 for ``device="numpy"``."""
+    """Point-major storage for the Green coordinates of ``n_points`` (the ``out=`` of
+    :func:`green_coordinates`): ``(m, r)``, one row of ``blocks * (V + F)`` values per point (phi,
+    with gradients their d/dx, d/dy, d/dz, then psi and theirs: blocks 4 with gradients, else 1),
+    ``m`` and ``r`` padded to the device's vector lanes; float64 for ``device="numpy"``."""
     return aligned_empty(*_storage_layout(n_points, cage, dtype, resolve_device(device), gradients))
 
 
@@ -454,9 +441,10 @@ def _storage_layout(n_points, cage, dtype, engine, gradients):
     """``(shape, dtype)`` of :func:`green_storage`."""
     rows = (4 if gradients else 1) * (len(cage.vertices) + len(cage.triangles))
     if engine == NUMPY:
-        return (rows, n_points), np.dtype(np.float64)
+        return (n_points, rows), np.dtype(np.float64)
     dtype = engine.check_dtype(canonical_dtype(dtype))
-    return (rows, lane_padded(n_points, LANES[dtype])), np.dtype(dtype)
+    lanes = LANES[dtype]
+    return (lane_padded(n_points, lanes), lane_padded(rows, lanes)), np.dtype(dtype)
 
 
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False, out=None):
@@ -485,8 +473,8 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     Coordinates
         ``weights`` phi ``(n, V)`` (sum to one inside, zero plus the extension's barycentric
         coordinates outside), ``face_weights`` psi ``(n, F)``, ``inside`` ``(n,)`` bool, and with
-        ``gradients`` ``gradients``/``face_gradients``. Matrices are transposed views of
-        coordinate-major storage, in ``dtype`` (float64 for ``device="numpy"``).
+        ``gradients`` ``gradients``/``face_gradients``. Matrices are views of point-major storage
+        (:func:`green_storage`), in ``dtype`` (float64 for ``device="numpy"``).
     """
     points = as_query_points(points)
     engine = resolve_device(device)
@@ -500,10 +488,10 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     if out is None:
         storage = green_storage(n, cage, dtype=used_dtype, device=engine, gradients=gradients)
     else:
-        (rows, width), storage_dtype = _storage_layout(n, cage, used_dtype, engine, gradients)
-        if not (isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[0] == rows and out.shape[1] >= width
+        (length, width), storage_dtype = _storage_layout(n, cage, used_dtype, engine, gradients)
+        if not (isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[0] >= length and out.shape[1] == width
                 and out.dtype == storage_dtype and out.flags.c_contiguous):
-            raise ValueError(f"out must be C-contiguous {storage_dtype} storage of shape ({rows}, >= {width}) "
+            raise ValueError(f"out must be C-contiguous {storage_dtype} storage of shape (>= {length}, {width}) "
                              f"from green_storage(); got {getattr(out, 'dtype', type(out).__name__)} "
                              f"{getattr(out, 'shape', '')}")
         storage = out
@@ -517,11 +505,11 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                 phi, psi, gphi, gpsi, winding[start:stop], near[start:stop] = _interior_numpy(
                     local_points[start:stop], k, gradients)
                 parts = [phi] + (list(gphi) if gradients else []) + [psi] + (list(gpsi) if gradients else [])
-                storage[:, start:stop] = np.hstack(parts).T
+                storage[start:stop] = np.hstack(parts)
                 bar.update(stop - start)
         on_edge = near < ON_CAGE ** 2
-        storage[blocks * V:blocks * V + F, :n] *= scale
-        storage[V:blocks * V, :n] /= scale
+        storage[:n, blocks * V:blocks * V + F] *= scale
+        storage[:n, V:blocks * V] /= scale
     else:
         # the kernel stores psi and phi's gradients already scaled, and the winding numbers
         kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
@@ -531,11 +519,15 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         with progress_bar(n, "green coordinates", progress) as bar:
             for start in range(0, n, chunk):
                 stop = min(start + chunk, n)
+                # fresh storage: the next chunk's pages are first touched while this one computes
+                toucher = touch_in_background(storage[stop:stop + chunk]) if out is None and stop < n else None
                 on_edge[start:stop], winding[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
+                if toucher is not None:
+                    toucher.join()
                 bar.update(stop - start)
     inside = winding > 0.5
-    views = [storage[b * V:(b + 1) * V, :n].T for b in range(blocks)]
-    face_views = [storage[blocks * V + b * F:blocks * V + (b + 1) * F, :n].T for b in range(blocks)]
+    views = [storage[:n, b * V:(b + 1) * V] for b in range(blocks)]
+    face_views = [storage[:n, blocks * V + b * F:blocks * V + (b + 1) * F] for b in range(blocks)]
     finish_coordinates(local_points, k, views[0], face_views[0], views[1:] if gradients else None,
                        face_views[1:] if gradients else None, inside, on_edge, scale=scale)
     return Coordinates(views[0], cage, "green", {"dtype": used_dtype}, face_weights=face_views[0],

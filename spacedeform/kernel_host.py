@@ -2,10 +2,12 @@
 structure-of-arrays, and outputs written straight into host memory on CPU devices.
 
 A kernel stores its results row-major by coordinate, ``out[row, column]`` with one column per
-point. On a CPU device the kernel writes into the caller's array itself (a buffer over its host
-memory, made once per array); elsewhere into a device buffer that is read back by a
-rectangular copy into the requested columns.
+point, or point-major, ``out[point, row]`` (Green coordinates). On a CPU device the kernel writes
+into the caller's array itself (a buffer over its host memory, made once per array); elsewhere
+into a device buffer that is copied back into the requested points.
 """
+import threading
+
 import numpy as np
 
 
@@ -34,18 +36,22 @@ def points_soa(local_points, lanes, real, fill=0.5):
 
 
 class KernelOutput:
-    """Where a kernel writes rows ``0:rows`` of columns ``column:column + padded`` of ``out``."""
+    """Where a kernel writes the coordinates of points ``column:column + padded`` into ``out``:
+    rows ``0:rows`` of those columns (coordinate-major storage) or, with ``point_major``, those
+    rows of ``out`` (point-major storage, each point's ``out.shape[1]`` values contiguous)."""
 
-    def __init__(self, engine):
+    def __init__(self, engine, point_major=False):
         import pyopencl as cl
 
         self.engine = engine
+        self.point_major = point_major
         self.host_memory = bool(engine.device.type & cl.device_type.CPU)
         self._host = (None, None)
 
     def check(self, out, column, padded, lanes):
-        if column % lanes or column + padded > out.shape[1] or not out.flags.c_contiguous:
-            raise ValueError("output storage must be C-contiguous with lane-aligned, padded columns")
+        points = out.shape[0 if self.point_major else 1]
+        if column % lanes or column + padded > points or not out.flags.c_contiguous:
+            raise ValueError("output storage must be C-contiguous with lane-aligned, padded points")
 
     def target(self, out, column, padded, rows):
         """``(buffer, stride, offset)`` for the kernel: the host array itself where possible."""
@@ -56,6 +62,9 @@ class KernelOutput:
                 flags = cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR
                 self._host = (out, cl.Buffer(self.engine.context, flags, hostbuf=out))
             return self._host[1], out.shape[1], column
+        if self.point_major:
+            buffer = cl.Buffer(self.engine.context, cl.mem_flags.READ_WRITE, padded * out.shape[1] * out.itemsize)
+            return buffer, out.shape[1], 0
         buffer = cl.Buffer(self.engine.context, cl.mem_flags.READ_WRITE, rows * padded * out.itemsize)
         return buffer, padded, 0
 
@@ -67,9 +76,23 @@ class KernelOutput:
         if buffer is self._host[1]:
             mapped, _ = cl.enqueue_map_buffer(queue, buffer, cl.map_flags.READ, 0, out.shape, out.dtype)
             del mapped  # unmapping makes the kernel's writes visible in host memory
+        elif self.point_major:
+            cl.enqueue_copy(queue, out[column:column + count], buffer)
         else:
             itemsize = out.itemsize
             cl.enqueue_copy(queue, out, buffer, buffer_origin=(0, 0), host_origin=(column * itemsize, 0),
                             region=(count * itemsize, rows), buffer_pitches=(padded * itemsize,),
                             host_pitches=(out.strides[0],))
         queue.finish()
+
+
+def touch_in_background(array):
+    """Start and return a thread writing a zero into every 4 KiB page of ``array`` (a C-contiguous
+    region about to be overwritten; ``join`` the thread before that): the first touch of fresh
+    memory, the system zeroing each page, then runs beside the kernel computing the previous chunk
+    rather than inside the next one (benchmarks/RESULTS.md, bench_green)."""
+    flat = array.reshape(-1)
+    thread = threading.Thread(target=flat.__setitem__, args=(slice(None, None, 4096 // flat.itemsize), 0),
+                              daemon=True)
+    thread.start()
+    return thread

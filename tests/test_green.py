@@ -328,10 +328,11 @@ def test_inputs_are_not_modified_and_bad_points_refused():
 
 
 @pytest.mark.parametrize("gradients", [False, True])
-def test_point_vectors_per_work_item_do_not_change_the_output(gradients):
-    """The shared kernel evaluates several vectors of points per work-item and stores their rows
-    side by side; with a vector count that leaves a short last work-item, every count gives the
-    same bits as one vector per work-item, and a count whose local arrays would not fit is lowered."""
+def test_kernels_write_the_same_point_major_storage(gradients):
+    """The shared kernel transposes its rows in registers into point-major storage; the other one
+    writes coordinate-major rows that rows_to_points transposes. Into host memory or through a
+    device buffer, at an offset, with a short last vector, with clang's shuffles or OpenCL's
+    shuffle2, they agree (the shared variants bit for bit) and write no other point."""
     from spacedeform import green
     from spacedeform.engine import resolve_device
     from spacedeform.kernel_host import lane_padded
@@ -341,24 +342,33 @@ def test_point_vectors_per_work_item_do_not_change_the_output(gradients):
     points = np.random.default_rng(31).normal(size=(16 * 7 + 5, 3))
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    outputs = []
-    for vectors in (1, 2, 3):
+    start, end = 16, 16 + lane_padded(len(points), 16)
+    variants = {"shared": ({}, True), "portable shuffles": ({"defines": {"PORTABLE_SHUFFLES": 1}}, True),
+                "shared, device buffer": ({}, False), "rows": ({"shared": False}, True),
+                "rows, device buffer": ({"shared": False}, False)}
+    results = {}
+    for name, (options, host_memory) in variants.items():
         kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
-                                    gradients=gradients, scale=cage.scale, point_vectors=vectors)
-        assert kernel.shared and kernel.point_vectors == vectors
-        out = green.green_storage(len(points), cage, gradients=gradients)
-        outputs.append((kernel.evaluate(local_points, out, 0)[1], out[:, :len(points)]))
-    for winding, out in outputs[1:]:
-        np.testing.assert_array_equal(out, outputs[0][1])
-        np.testing.assert_array_equal(winding, outputs[0][0])
-    big = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
-                             gradients=gradients, scale=cage.scale, point_vectors=10 ** 6)
-    assert 1 <= big.point_vectors < 10 ** 6 and big.shared
-    assert sum(big.local_bytes) <= resolve_device(None).device.local_mem_size
+                                    gradients=gradients, scale=cage.scale, **options)
+        assert kernel.shared == name.startswith(("shared", "portable"))
+        kernel.output.host_memory = host_memory
+        out = green.green_storage(len(points) + 40, cage, gradients=gradients)
+        out[:] = np.nan
+        winding = kernel.evaluate(local_points, out, start)[1]
+        assert np.isnan(out[:start]).all() and np.isnan(out[end:]).all()
+        results[name] = winding, out[start:start + len(points), :kernel.rows]
+        assert np.isfinite(results[name][1]).all()
+    winding, values = results["shared"]
+    for name in ("portable shuffles", "shared, device buffer"):
+        np.testing.assert_array_equal(results[name][1], values)
+        np.testing.assert_array_equal(results[name][0], winding)
+    for name in ("rows", "rows, device buffer"):
+        np.testing.assert_allclose(results[name][1], values, rtol=0, atol=1e-6 * np.abs(values).max())
+        np.testing.assert_allclose(results[name][0], winding, rtol=0, atol=1e-6)
 
 
 def test_kernel_output_alignment_does_not_matter():
-    """The shared kernel streams whole-line stores into 64-byte aligned rows and falls back to
+    """The shared kernel streams whole-line stores into 64-byte aligned storage and falls back to
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
     from spacedeform import green
     from spacedeform.engine import resolve_device
@@ -373,7 +383,7 @@ def test_kernel_output_alignment_does_not_matter():
     for gradients in (False, True):
         kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale)
-        shape = (kernel.rows, lane_padded(len(points), kernel.lanes))
+        shape = (lane_padded(len(points), kernel.lanes), kernel.row_stride)
         aligned = kernel_host.aligned_empty(shape, kernel.real)
         raw = np.empty(aligned.size + 16, dtype=kernel.real)
         unaligned = raw[1:1 + aligned.size].reshape(shape)   # 4 bytes past a 16-byte boundary
