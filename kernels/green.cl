@@ -5,7 +5,8 @@
 // Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1] [-DFLOAT_ATAN2=1]
 // [-DFLOAT_LOG1P=1] (float only: polynomial atan2 and log1p) [-DNONTEMPORAL=1] (CPUs: streaming
 // stores of the rows in the shared kernel) [-DPORTABLE_SHUFFLES=1] (the shared kernel's
-// transposes with OpenCL's shuffle2 instead of clang's __builtin_shufflevector).
+// transposes with OpenCL's shuffle2 instead of clang's __builtin_shufflevector) [-DPOINT_MAJOR=1]
+// (point-major storage, below).
 //
 // Cost (measured on PoCL, AVX-512, 2 cores; see benchmarks/RESULTS.md, bench_green): one vector
 // division per edge (1/P, the gradients reuse it and 1/|a| 1/|b|) and one per triangle (atan2);
@@ -15,10 +16,10 @@
 // (-30% without gradients, -50% with: no read of each output line before its write).
 // One work-item evaluates LANES consecutive points held as explicit vectors (realv). A point's
 // rows are: phi_v at row v, psi_t at row psi_row + t, and with GRADIENTS d/dx_k phi_v at row
-// (k + 1) * n_vertices + v and d/dx_k psi_t at row psi_row + (k + 1) * n_triangles + t. The shared
-// kernel stores them point-major, out[(first_point + point) * out_stride + row]; the other one
-// row-major by coordinate, out[row * stride + column_offset + point], and rows_to_points
-// transposes that into point-major storage.
+// (k + 1) * n_vertices + v and d/dx_k psi_t at row psi_row + (k + 1) * n_triangles + t. They are
+// stored row-major by coordinate, out[row * stride + column_offset + point], or with POINT_MAJOR
+// point-major, out[(first_point + point) * out_stride + row]: the shared kernel writes that
+// itself, the other one's rows are transposed by rows_to_points.
 // Points and cage are in the normalized frame (units of the cage size); psi is stored times
 // psi_scale and the gradients of phi times grad_scale, i.e. in the caller's units. Also stored per
 // point: the winding number (sum of the signed solid angles / 4 pi, = sum of phi) and the flags.
@@ -169,7 +170,15 @@ inline realv log1p_positive(realv x)
     for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                  \
         vstorev((realv)(REAL)0, 0, w + v * stride);
 #define ADD_GLOBAL(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
+// Row stores (written once): plain, or with NONTEMPORAL (CPUs, clang-based compilers) streaming
+// stores of whole cache lines where the rows are aligned: no read of the lines before the write.
 #define STORE_PLAIN(value, p) vstorev((value), 0, (p));
+#if defined(NONTEMPORAL) && defined(__clang__)
+#define STORE_STREAM(value, p)                                                         \
+    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
+#else
+#define STORE_STREAM STORE_PLAIN
+#endif
 
 // One triangle: corners (e*, r*) as a*, b*, c* (corners 0, 1, 2), edges 0, 1, 2 (opposite corners)
 // with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2, K* / 4 pi).
@@ -337,9 +346,7 @@ typedef CAT(CAT(u, CAT(REAL_BITS_, REAL)), LANES) maskv;   // uint16, ulong8
 // one contiguous block of memory.
 inline void store_transposed(__local const realv *rows, __global REAL *base, const int row_count)
 {
-#if defined(NONTEMPORAL) && defined(__clang__)
-    const bool aligned = ((size_t)base % sizeof(realv)) == 0;
-#endif
+    const bool aligned_out = ((size_t)base % sizeof(realv)) == 0;
     for (int r0 = 0; r0 < row_count; r0 += LANES) {
         realv m[LANES];
         for (int i = 0; i < LANES; ++i)
@@ -350,22 +357,19 @@ inline void store_transposed(__local const realv *rows, __global REAL *base, con
         TRANSPOSE_STAGE(4)
         TRANSPOSE_STAGE(2)
         TRANSPOSE_STAGE(1)
-        for (int q = 0; q < LANES; ++q) {
-            __global REAL *p = base + (size_t)q * row_count + r0;
-#if defined(NONTEMPORAL) && defined(__clang__)
-            if (aligned) { __builtin_nontemporal_store(m[q], (__global realv *)p); continue; }
-#endif
-            vstorev(m[q], 0, p);
-        }
+        for (int q = 0; q < LANES; ++q)
+            STORE_STREAM(m[q], base + (size_t)q * row_count + r0)
     }
 }
 
 // CPUs (one work-item per work-group, large local memory): corners and edges computed once each
-// into local memory; every triangle reads its three of each (edges oriented by a sign). The
-// work-item's rows (phi and their gradients summed, psi and theirs as they come) wait in local
-// memory, then go out transposed into point-major storage (out_stride = rows padded to LANES):
-// rows a column count apart would each be a page of their own, and at 642 vertices with
-// gradients (7,688 rows) their stores cost a page walk each (benchmarks/RESULTS.md, bench_green).
+// into local memory; every triangle reads its three of each (edges oriented by a sign). phi rows
+// (and their gradients) are summed in local memory and written at the end; psi rows are streamed
+// out as they come or, with POINT_MAJOR, wait in local memory too, and all rows go out transposed
+// into point-major storage (out_stride = rows padded to LANES): one contiguous block per
+// work-item. Rows a column count apart are each a page of their own, and beyond a few thousand
+// rows their single-line stores cost a page walk each (benchmarks/RESULTS.md, bench_green); below
+// that the row-major stores, spread over the triangle loop, cost less than the transposes.
 __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global const REAL *vertices,      // (n_vertices, 4)
                                        __global const int *triangles,      // (n_triangles, 4)
@@ -380,13 +384,22 @@ __kernel void green_coordinates_shared(__global const REAL *points,
                                        __global REAL *winding,             // (n_padded): sum of the solid angles / 4 pi
                                        const REAL psi_scale, const REAL grad_scale, // cage size, its inverse
                                        __local realv *corner_data, __local realv *edge_data,
-                                       __local realv *rows)                // (out_stride)
+                                       __local realv *rows)    // phi's rows, with POINT_MAJOR all (out_stride)
 {
 #define ADD3(row, value) { rows[row] += (value); }
 #define ADD3G ADD3
-#define STORE_ROW(value, row) { rows[row] = (value); }
     BEGIN_POINTS(get_global_id(0))
-    for (int r = 0; r < out_stride; ++r)       // phi's sums, and the padding rows
+#ifdef POINT_MAJOR
+#define STORE_ROW(value, row) { rows[row] = (value); }
+    for (int r = psi_row + PHI_BLOCKS * n_triangles; r < out_stride; ++r)   // padding rows
+        rows[r] = (realv)(REAL)0;
+#else
+#define STORE_ROW(value, row) STORE_STREAM((value), w + (size_t)(row) * stride)
+    __global REAL *w = out + first_point + g * LANES;
+    const size_t stride = (size_t)out_stride;
+    const bool aligned_out = ((size_t)w % sizeof(realv)) == 0 && (stride % LANES) == 0;
+#endif
+    for (int r = 0; r < n_vertices * PHI_BLOCKS; ++r)
         rows[r] = (realv)(REAL)0;
     for (int v = 0; v < n_vertices; ++v) {
         __local realv *c = corner_data + CORNER_VALUES * v;
@@ -428,7 +441,12 @@ __kernel void green_coordinates_shared(__global const REAL *points,
     END_POINTS
     for (int v = n_vertices; v < n_vertices * PHI_BLOCKS; ++v)      // phi's gradients, scaled
         rows[v] *= grad_scale;
+#ifdef POINT_MAJOR
     store_transposed(rows, out + (size_t)(first_point + g * LANES) * out_stride, out_stride);
+#else
+    for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)
+        STORE_STREAM(rows[v], w + v * stride)
+#endif
 #undef ADD3
 #undef ADD3G
 #undef STORE_ROW

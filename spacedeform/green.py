@@ -50,6 +50,11 @@ KERNEL_TOLERANCES = {
 }
 #: Query points x triangles per NumPy block.
 TWIN_BLOCK = 1 << 17
+#: Coordinates per point (blocks x (V + F)) beyond which the storage is point-major, each point's
+#: coordinates contiguous, instead of coordinate-major (benchmarks/RESULTS.md, bench_green:
+#: 7,688 per point at 642 vertices with gradients, a bind 15-20% faster; 1,922 and fewer, 4-15%
+#: slower, the transposes costing more than the row stores they replace).
+POINT_MAJOR_ROWS = 4096
 FOUR_PI = 4.0 * np.pi
 
 
@@ -274,6 +279,26 @@ def finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, on_edge, rows=No
             gpsi[axis][target, face] += gN[:, axis]
 
 
+def point_major(rows):
+    """Whether storage of ``rows`` coordinates per point is point-major (:func:`storage_shape`)."""
+    return rows > POINT_MAJOR_ROWS
+
+
+def storage_shape(rows, points, lanes=1):
+    """Shape of the storage of ``points`` points' ``rows`` coordinates each: ``(rows, points)``
+    coordinate-major, or beyond :data:`POINT_MAJOR_ROWS` ``(points, rows)`` point-major, both
+    padded to ``lanes``."""
+    if point_major(rows):
+        return lane_padded(points, lanes), lane_padded(rows, lanes)
+    return rows, lane_padded(points, lanes)
+
+
+def coordinates_of(storage, major, rows, points):
+    """``(points, rows)`` coordinates (slices or index arrays) of storage of :func:`storage_shape`,
+    point-major if ``major``: a view of it for slices (transposed if coordinate-major)."""
+    return storage[points, rows] if major else storage[rows, points].T
+
+
 class _OpenCLGreen:
     """The Green kernel bound to one cage on one device."""
 
@@ -304,9 +329,12 @@ class _OpenCLGreen:
         self.rows = blocks * (self.n_vertices + self.n_triangles)
         self.psi_row = blocks * self.n_vertices
         self.lanes = LANES[self.dtype]
-        self.row_stride = lane_padded(self.rows, self.lanes)    # a point's values in the storage
+        self.point_major = point_major(self.rows)
+        if self.point_major:
+            options["POINT_MAJOR"] = 1
         itemsize = np.dtype(self.real).itemsize
-        self.chunk_points = engine.chunk_points(self.row_stride * itemsize + 4 * itemsize + 4, self.dtype)
+        self.chunk_points = engine.chunk_points(lane_padded(self.rows, self.lanes) * itemsize + 4 * itemsize + 4,
+                                                self.dtype)
         k = triangle_constants(self.local_vertices, self.triangles)
         constants = np.zeros((self.n_triangles, 24))
         constants[:, 0:3] = k["normal"]
@@ -336,8 +364,9 @@ class _OpenCLGreen:
         vector_bytes = itemsize * self.lanes
         edge_values = 6 if self.gradients else 2
         device = engine.device
+        local_rows = lane_padded(self.rows, self.lanes) if self.point_major else blocks * self.n_vertices
         self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
-                            self.row_stride * vector_bytes)     # the shared kernel's corners, edges, rows
+                            local_rows * vector_bytes)     # the shared kernel's corners, edges, rows
         fits = sum(self.local_bytes) <= device.local_mem_size
         self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
         self.program = engine.program("green", self.dtype, **options)
@@ -353,12 +382,12 @@ class _OpenCLGreen:
             self.kernel = cl.Kernel(self.program, "green_coordinates")
             self.transpose = cl.Kernel(self.program, "rows_to_points")
             self.edge_lengths_buffer = buffer(k["length"], self.real, 4)
-        self.output = KernelOutput(engine, point_major=True)
+        self.output = KernelOutput(engine, point_major=self.point_major)
         self._precise = None
 
     def evaluate(self, local_points, out, start):
-        """Interior coordinates of normalized points into rows ``start:start + m`` of point-major
-        ``out`` ``(points, row_stride)`` (psi times ``scale``, phi's gradients divided by it);
+        """Interior coordinates of normalized points ``start:start + m`` into ``out`` (of
+        :func:`storage_shape`; psi times ``scale``, phi's gradients divided by it);
         re-evaluates flagged points in float64. Returns ``(on_edge, winding)``: ``(m,)`` bool, the
         points within ON_CAGE of an edge or a corner (found by the twin), to finish on the host, and
         ``(m,)`` float64, the winding numbers (sum of phi; zero for the points on an edge)."""
@@ -367,8 +396,9 @@ class _OpenCLGreen:
         count = len(local_points)
         padded = lane_padded(count, self.lanes)
         self.output.check(out, start, padded, self.lanes)
-        if out.shape[1] != self.row_stride:
-            raise ValueError(f"output storage must have {self.row_stride} values per point, got {out.shape[1]}")
+        rows = storage_shape(self.rows, 0, self.lanes)[1 if self.point_major else 0]
+        if out.shape[1 if self.point_major else 0] != rows:
+            raise ValueError(f"output storage must have {rows} coordinates per point, got shape {out.shape}")
         context, queue = self.engine.context, self.engine.queue
         mf = cl.mem_flags
         points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
@@ -386,14 +416,17 @@ class _OpenCLGreen:
                         np.int32(self.n_triangles), np.int32(self.n_edges), np.int32(padded),
                         target, np.int32(stride), np.int32(offset), *tail,
                         *(cl.LocalMemory(size) for size in self.local_bytes))
-        else:   # coordinate-major rows, then transposed into the target
-            rows = cl.Buffer(context, mf.READ_WRITE, self.rows * padded * np.dtype(self.real).itemsize)
-            self.kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
-                        self.triangles_buffer, self.constants_buffer, self.edge_lengths_buffer,
-                        np.int32(self.n_vertices), np.int32(self.n_triangles), np.int32(padded),
-                        rows, np.int32(padded), np.int32(0), *tail)
-            self.transpose(queue, (padded, self.rows), None, rows, np.int32(padded), target, np.int32(stride),
-                           np.int32(offset))
+        else:
+            common = (points_buffer, self.vertices_buffer, self.triangles_buffer, self.constants_buffer,
+                      self.edge_lengths_buffer, np.int32(self.n_vertices), np.int32(self.n_triangles), np.int32(padded))
+            if self.point_major:   # coordinate-major rows, then transposed into the target
+                rows = cl.Buffer(context, mf.READ_WRITE, self.rows * padded * np.dtype(self.real).itemsize)
+                self.kernel(queue, (padded // self.lanes,), None, *common, rows, np.int32(padded), np.int32(0), *tail)
+                self.transpose(queue, (padded, self.rows), None, rows, np.int32(padded), target, np.int32(stride),
+                               np.int32(offset))
+            else:
+                self.kernel(queue, (padded // self.lanes,), None, *common, target, np.int32(stride), np.int32(offset),
+                            *tail)
         for buffer, array in ((flags_buffer, flags), (winding_buffer, winding)):
             mapped, _ = cl.enqueue_map_buffer(queue, buffer, cl.map_flags.READ, 0, array.shape, array.dtype)
             del mapped  # unmapping makes the kernel's writes visible in host memory
@@ -404,7 +437,10 @@ class _OpenCLGreen:
         winding = winding[:count].astype(np.float64)
         if flagged.size:
             values, on_edge[flagged] = self._reevaluate(local_points[flagged])
-            out[start + flagged, :self.rows] = values
+            if self.point_major:
+                out[start + flagged, :self.rows] = values
+            else:
+                out[:self.rows, start + flagged] = values.T
             winding[flagged] = values[:, :self.n_vertices].sum(axis=1)
         return on_edge, winding
 
@@ -416,9 +452,9 @@ class _OpenCLGreen:
             if self._precise is None:
                 self._precise = _OpenCLGreen(self.engine, self.local_vertices, self.triangles, "float64",
                                              gradients=self.gradients, scale=self.scale)
-            storage = np.empty((lane_padded(len(local_points), LANES["float64"]), self._precise.row_stride))
+            storage = np.empty(storage_shape(self.rows, len(local_points), LANES["float64"]))
             on_edge, _ = self._precise.evaluate(local_points, storage, 0)
-            return storage[:len(local_points), :self.rows], on_edge
+            return coordinates_of(storage, self.point_major, slice(0, self.rows), slice(0, len(local_points))), on_edge
         k = triangle_constants(self.local_vertices, self.triangles)
         phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
         blocks = [phi] + ([g / self.scale for g in gphi] if self.gradients else []) + \
@@ -430,10 +466,11 @@ class _OpenCLGreen:
 
 
 def green_storage(n_points, cage, *, dtype="float32", device=None, gradients=False):
-    """Point-major storage for the Green coordinates of ``n_points`` (the ``out=`` of
-    :func:`green_coordinates`): ``(m, r)``, one row of ``blocks * (V + F)`` values per point (phi,
-    with gradients their d/dx, d/dy, d/dz, then psi and theirs: blocks 4 with gradients, else 1),
-    ``m`` and ``r`` padded to the device's vector lanes; float64 for ``device="numpy"``."""
+    """Storage for the Green coordinates of ``n_points`` (the ``out=`` of :func:`green_coordinates`):
+    ``blocks * (V + F)`` coordinates per point (phi, with gradients their d/dx, d/dy, d/dz, then psi
+    and theirs: blocks 4 with gradients, else 1), coordinate-major ``(rows, m)`` or, beyond
+    :data:`POINT_MAJOR_ROWS` coordinates, point-major ``(m, r)`` (:func:`storage_shape`), padded to
+    the device's vector lanes; float64 for ``device="numpy"``."""
     return aligned_empty(*_storage_layout(n_points, cage, dtype, resolve_device(device), gradients))
 
 
@@ -441,10 +478,9 @@ def _storage_layout(n_points, cage, dtype, engine, gradients):
     """``(shape, dtype)`` of :func:`green_storage`."""
     rows = (4 if gradients else 1) * (len(cage.vertices) + len(cage.triangles))
     if engine == NUMPY:
-        return (n_points, rows), np.dtype(np.float64)
+        return storage_shape(rows, n_points), np.dtype(np.float64)
     dtype = engine.check_dtype(canonical_dtype(dtype))
-    lanes = LANES[dtype]
-    return (lane_padded(n_points, lanes), lane_padded(rows, lanes)), np.dtype(dtype)
+    return storage_shape(rows, n_points, LANES[dtype]), np.dtype(dtype)
 
 
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False, out=None):
@@ -473,7 +509,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     Coordinates
         ``weights`` phi ``(n, V)`` (sum to one inside, zero plus the extension's barycentric
         coordinates outside), ``face_weights`` psi ``(n, F)``, ``inside`` ``(n,)`` bool, and with
-        ``gradients`` ``gradients``/``face_gradients``. Matrices are views of point-major storage
+        ``gradients`` ``gradients``/``face_gradients``. Matrices are views of the storage
         (:func:`green_storage`), in ``dtype`` (float64 for ``device="numpy"``).
     """
     points = as_query_points(points)
@@ -483,15 +519,19 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     triangles = cage.triangles
     V, F, n = len(local_vertices), len(triangles), len(points)
     blocks = 4 if gradients else 1
+    major = point_major(blocks * (V + F))
     k = triangle_constants(local_vertices, triangles)
     scale = cage.scale     # psi scales with length, phi's gradients with 1 / length
     if out is None:
         storage = green_storage(n, cage, dtype=used_dtype, device=engine, gradients=gradients)
     else:
-        (length, width), storage_dtype = _storage_layout(n, cage, used_dtype, engine, gradients)
-        if not (isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[0] >= length and out.shape[1] == width
+        shape, storage_dtype = _storage_layout(n, cage, used_dtype, engine, gradients)
+        points_axis = 0 if major else 1
+        expected = tuple(f">= {size}" if axis == points_axis else str(size) for axis, size in enumerate(shape))
+        if not (isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[points_axis] >= shape[points_axis]
+                and out.shape[1 - points_axis] == shape[1 - points_axis]
                 and out.dtype == storage_dtype and out.flags.c_contiguous):
-            raise ValueError(f"out must be C-contiguous {storage_dtype} storage of shape (>= {length}, {width}) "
+            raise ValueError(f"out must be C-contiguous {storage_dtype} storage of shape ({', '.join(expected)}) "
                              f"from green_storage(); got {getattr(out, 'dtype', type(out).__name__)} "
                              f"{getattr(out, 'shape', '')}")
         storage = out
@@ -505,11 +545,11 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                 phi, psi, gphi, gpsi, winding[start:stop], near[start:stop] = _interior_numpy(
                     local_points[start:stop], k, gradients)
                 parts = [phi] + (list(gphi) if gradients else []) + [psi] + (list(gpsi) if gradients else [])
-                storage[start:stop] = np.hstack(parts)
+                coordinates_of(storage, major, slice(None), slice(start, stop))[...] = np.hstack(parts)
                 bar.update(stop - start)
         on_edge = near < ON_CAGE ** 2
-        storage[:n, blocks * V:blocks * V + F] *= scale
-        storage[:n, V:blocks * V] /= scale
+        coordinates_of(storage, major, slice(blocks * V, blocks * V + F), slice(0, n))[...] *= scale
+        coordinates_of(storage, major, slice(V, blocks * V), slice(0, n))[...] /= scale
     else:
         # the kernel stores psi and phi's gradients already scaled, and the winding numbers
         kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
@@ -519,15 +559,17 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         with progress_bar(n, "green coordinates", progress) as bar:
             for start in range(0, n, chunk):
                 stop = min(start + chunk, n)
-                # fresh storage: the next chunk's pages are first touched while this one computes
-                toucher = touch_in_background(storage[stop:stop + chunk]) if out is None and stop < n else None
+                # fresh point-major storage: the next chunk's pages are first touched while this one computes
+                toucher = (touch_in_background(storage[stop:stop + chunk]) if major and out is None and stop < n
+                           else None)
                 on_edge[start:stop], winding[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
                 if toucher is not None:
                     toucher.join()
                 bar.update(stop - start)
     inside = winding > 0.5
-    views = [storage[:n, b * V:(b + 1) * V] for b in range(blocks)]
-    face_views = [storage[:n, blocks * V + b * F:blocks * V + (b + 1) * F] for b in range(blocks)]
+    views = [coordinates_of(storage, major, slice(b * V, (b + 1) * V), slice(0, n)) for b in range(blocks)]
+    face_views = [coordinates_of(storage, major, slice(blocks * V + b * F, blocks * V + (b + 1) * F), slice(0, n))
+                  for b in range(blocks)]
     finish_coordinates(local_points, k, views[0], face_views[0], views[1:] if gradients else None,
                        face_views[1:] if gradients else None, inside, on_edge, scale=scale)
     return Coordinates(views[0], cage, "green", {"dtype": used_dtype}, face_weights=face_views[0],

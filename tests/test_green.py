@@ -125,7 +125,7 @@ def test_twin_agrees_with_the_reference_code():
 
 @pytest.mark.parametrize("dtype,atol", [("float64", 1e-12), ("float32", FLOAT32_PHI_ATOL)])
 @pytest.mark.parametrize("shared", [True, False])
-def test_kernels_match_the_twin(dtype, atol, shared, monkeypatch):
+def test_kernels_match_the_twin(dtype, atol, shared, layout, monkeypatch):
     from spacedeform import green
 
     rng = np.random.default_rng(6)
@@ -327,12 +327,22 @@ def test_inputs_are_not_modified_and_bad_points_refused():
         green_coordinates(np.zeros((3, 2)), cage, progress=False)
 
 
+@pytest.fixture(params=["coordinate-major", "point-major"])
+def layout(request, monkeypatch):
+    """Both storage layouts on small cages: point-major beyond POINT_MAJOR_ROWS coordinates per point."""
+    from spacedeform import green
+
+    monkeypatch.setattr(green, "POINT_MAJOR_ROWS", 10 ** 9 if request.param == "coordinate-major" else 0)
+    return request.param
+
+
 @pytest.mark.parametrize("gradients", [False, True])
-def test_kernels_write_the_same_point_major_storage(gradients):
-    """The shared kernel transposes its rows in registers into point-major storage; the other one
-    writes coordinate-major rows that rows_to_points transposes. Into host memory or through a
-    device buffer, at an offset, with a short last vector, with clang's shuffles or OpenCL's
-    shuffle2, they agree (the shared variants bit for bit) and write no other point."""
+def test_kernels_write_the_same_storage(gradients, layout):
+    """The shared kernel writes coordinate-major rows or transposes them in registers into
+    point-major storage; the other kernel's rows go through rows_to_points for the latter. Into
+    host memory or through a device buffer, at an offset, with a short last vector, with clang's
+    shuffles or OpenCL's shuffle2, they agree (the shared variants bit for bit) and write no
+    other point."""
     from spacedeform import green
     from spacedeform.engine import resolve_device
     from spacedeform.kernel_host import lane_padded
@@ -351,12 +361,16 @@ def test_kernels_write_the_same_point_major_storage(gradients):
         kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale, **options)
         assert kernel.shared == name.startswith(("shared", "portable"))
+        assert kernel.point_major == (layout == "point-major")
         kernel.output.host_memory = host_memory
         out = green.green_storage(len(points) + 40, cage, gradients=gradients)
         out[:] = np.nan
         winding = kernel.evaluate(local_points, out, start)[1]
-        assert np.isnan(out[:start]).all() and np.isnan(out[end:]).all()
-        results[name] = winding, out[start:start + len(points), :kernel.rows]
+        everything = slice(0, kernel.rows)
+        assert np.isnan(green.coordinates_of(out, kernel.point_major, everything, slice(0, start))).all()
+        assert np.isnan(green.coordinates_of(out, kernel.point_major, everything, slice(end, None))).all()
+        results[name] = winding, green.coordinates_of(out, kernel.point_major, everything,
+                                                      slice(start, start + len(points)))
         assert np.isfinite(results[name][1]).all()
     winding, values = results["shared"]
     for name in ("portable shuffles", "shared, device buffer"):
@@ -367,7 +381,7 @@ def test_kernels_write_the_same_point_major_storage(gradients):
         np.testing.assert_allclose(results[name][0], winding, rtol=0, atol=1e-6)
 
 
-def test_kernel_output_alignment_does_not_matter():
+def test_kernel_output_alignment_does_not_matter(layout):
     """The shared kernel streams whole-line stores into 64-byte aligned storage and falls back to
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
     from spacedeform import green
@@ -383,7 +397,7 @@ def test_kernel_output_alignment_does_not_matter():
     for gradients in (False, True):
         kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale)
-        shape = (lane_padded(len(points), kernel.lanes), kernel.row_stride)
+        shape = green.storage_shape(kernel.rows, len(points), kernel.lanes)
         aligned = kernel_host.aligned_empty(shape, kernel.real)
         raw = np.empty(aligned.size + 16, dtype=kernel.real)
         unaligned = raw[1:1 + aligned.size].reshape(shape)   # 4 bytes past a 16-byte boundary
@@ -395,7 +409,7 @@ def test_kernel_output_alignment_does_not_matter():
 
 
 @pytest.mark.parametrize("device,gradients", [(None, False), (None, True), ("numpy", True)])
-def test_out_storage_is_reused_and_checked(device, gradients):
+def test_out_storage_is_reused_and_checked(device, gradients, layout):
     """``out=`` from green_storage: chunks written into one storage give the coordinates of fresh
     storage; storage of the wrong shape or dtype is refused with what it must be."""
     from spacedeform.green import green_storage
@@ -417,6 +431,6 @@ def test_out_storage_is_reused_and_checked(device, gradients):
                 np.testing.assert_array_equal(mine, theirs)
     with pytest.raises(ValueError, match="green_storage"):
         green_coordinates(points, cage, device=device, gradients=gradients, progress=False,
-                          out=storage[:, :4].copy())
+                          out=storage[:4, :4].copy())
     with pytest.raises(ValueError, match="green_storage"):
         green_coordinates(points[:4], cage, device=device, gradients=not gradients, progress=False, out=storage)
