@@ -2,8 +2,9 @@
 
 100,000 points in the unit ball, icosphere cages of radius 1.3 with 42, 162 and 642 vertices,
 float32 on the default OpenCL device. All binds of one cage are timed in turn (best of the
-repeats), so that they share the machine's conditions. Targets (issue 3): Green float32 at least
-0.8x MVC's triangle-point throughput; with gradients, at most 3x the cost of the bind without.
+repeats, more for the small cages), so that they share the machine's conditions. Targets
+(issue 3): Green float32 at least 0.8x MVC's triangle-point throughput; with gradients, at most
+3x the cost of the bind without.
 
 Memory. This VM hands freed memory back to its host (virtio-balloon free page reporting), and
 the first touch of such memory costs about 3 s per GiB against 0.18 s for memory the guest
@@ -32,11 +33,15 @@ SUBDIVISIONS = (1, 2, 3)
 TARGETS = {"green_over_mvc": 0.8, "green_gradients_over_green": 3.0}
 
 
-def best_times_primed(binds, repeats, fresh):
-    """Best wall time of each ``(bind, output bytes)``, run in turn ``repeats`` times; unless
-    ``fresh``, each run is preceded (untimed) by touching and freeing 1.25x its output's size."""
+def best_times_primed(binds, repeats, fresh, min_seconds=2.0, max_repeats=20):
+    """Best wall time of each ``(bind, output bytes)``, and the rounds run: all in turn, ``repeats``
+    rounds and more (up to ``max_repeats``) until they took ``min_seconds`` (a bind of 25 ms is as
+    exposed to this shared machine's noise as one of a second: best of 3 is not enough for it).
+    Unless ``fresh``, each run is preceded (untimed) by touching and freeing 1.25x its output's size."""
     best = [float("inf")] * len(binds)
-    for _ in range(repeats):
+    rounds, started = 0, time.perf_counter()
+    while rounds < repeats or (rounds < max_repeats and time.perf_counter() - started < min_seconds):
+        rounds += 1
         for index, (bind, output_bytes) in enumerate(binds):
             if not fresh:
                 scratch = np.ones(int(1.25 * output_bytes) // 8 + 1)
@@ -44,7 +49,7 @@ def best_times_primed(binds, repeats, fresh):
             start = time.perf_counter()
             bind()
             best[index] = min(best[index], time.perf_counter() - start)
-    return best
+    return best, rounds
 
 
 def bench_cage(subdivisions, points, repeats, fresh):
@@ -61,10 +66,12 @@ def bench_cage(subdivisions, points, repeats, fresh):
     for function in (sd.mean_value_coordinates, sd.green_coordinates):  # build the programs first
         for gradients in (False, True):
             function(points[:64], cage, gradients=gradients, progress=False)
-    seconds = dict(zip(binds, best_times_primed(list(binds.values()), repeats, fresh)))
+    best, rounds = best_times_primed(list(binds.values()), repeats, fresh)
+    seconds = dict(zip(binds, best))
     evaluations = len(points) * len(cage.triangles)
     row = {"cage_vertices": len(cage.vertices), "cage_triangles": len(cage.triangles), "points": len(points),
-           "seconds": seconds, "triangle_points_per_s": {k: evaluations / v for k, v in seconds.items()}}
+           "rounds": rounds, "seconds": seconds,
+           "triangle_points_per_s": {k: evaluations / v for k, v in seconds.items()}}
     row["green_over_mvc"] = seconds["mvc"] / seconds["green"]
     row["green_gradients_over_green"] = seconds["green_gradients"] / seconds["green"]
     row["mvc_gradients_over_mvc"] = seconds["mvc_gradients"] / seconds["mvc"]
