@@ -237,7 +237,7 @@ def jacobian_by_differences(points, cage, posed, step=1e-6):
 
 @pytest.mark.parametrize("device,dtype,rtol", [("numpy", "float64", 1e-6), (None, "float64", 1e-6),
                                                (None, "float32", 2e-4)])
-def test_gradients_match_central_differences(device, dtype, rtol):
+def test_gradients_match_central_differences(device, dtype, rtol, layout):
     rng = np.random.default_rng(11)
     cage = ico_cage(1)
     posed = random_pose(cage, rng)
@@ -294,7 +294,7 @@ def test_real_cages(relative):
     _check_real(cage, points, rng)
 
 
-def test_bind_deform_and_binding_file(tmp_path):
+def test_bind_deform_and_binding_file(tmp_path, layout):
     rng = np.random.default_rng(14)
     cage = ico_cage(1)
     points = random_points(cage, rng, 200, 20)
@@ -379,6 +379,29 @@ def test_kernels_write_the_same_storage(gradients, layout):
     for name in ("rows", "rows, device buffer"):
         np.testing.assert_allclose(results[name][1], values, rtol=0, atol=1e-6 * np.abs(values).max())
         np.testing.assert_allclose(results[name][0], winding, rtol=0, atol=1e-6)
+
+
+def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
+    """At the benchmark's largest cage with gradients (7,688 coordinates per point) the storage is
+    point-major and the shared kernel's local arrays fit: the coordinates match the twin."""
+    from spacedeform import green
+    from spacedeform.engine import resolve_device
+    from spacedeform.mvc import normalized_cage_frame
+
+    cage = ico_cage(3)
+    points = np.random.default_rng(41).normal(size=(37, 3))
+    points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
+    kernel = green._OpenCLGreen(resolve_device(None), normalized_cage_frame(cage, points)[1], cage.triangles,
+                                "float32", gradients=True, scale=cage.scale)
+    assert kernel.point_major and kernel.shared
+    assert green.green_storage(len(points), cage, gradients=True).shape == (48, 7696)
+    coordinates = green_coordinates(points, cage, progress=False, gradients=True)
+    reference = twin(points, cage, gradients=True)
+    np.testing.assert_allclose(coordinates.weights, reference.weights, atol=FLOAT32_PHI_ATOL)
+    np.testing.assert_allclose(coordinates.face_weights, reference.face_weights, atol=FLOAT32_PHI_ATOL * cage.scale)
+    for mine, theirs in zip(coordinates.gradients + coordinates.face_gradients,
+                            reference.gradients + reference.face_gradients):
+        np.testing.assert_allclose(mine, theirs, atol=10 * FLOAT32_PHI_ATOL * np.abs(theirs).max())
 
 
 def test_kernel_output_alignment_does_not_matter(layout):
