@@ -52,7 +52,7 @@ KERNEL_TOLERANCES = {
 TWIN_BLOCK = 1 << 17
 #: Coordinates per point (blocks x (V + F)) beyond which the storage is point-major, each point's
 #: coordinates contiguous, instead of coordinate-major (benchmarks/RESULTS.md, bench_green:
-#: 7,688 per point at 642 vertices with gradients, a bind 15-20% faster; 1,922 and fewer, 4-15%
+#: 7,688 per point at 642 vertices with gradients, a bind 20-25% faster; 1,922 and fewer, 6-17%
 #: slower, the transposes costing more than the row stores they replace).
 POINT_MAJOR_ROWS = 4096
 FOUR_PI = 4.0 * np.pi
