@@ -305,8 +305,9 @@ class _OpenCLGreen:
     def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
                  defines=None):
         """``shared``: force the shared-corner kernel on or off (default: on CPUs where its local
-        arrays fit). Either kernel writes point-major storage (:func:`green_storage`). ``defines``:
-        more build options (tests: ``PORTABLE_SHUFFLES``)."""
+        arrays fit). Either kernel writes storage of :func:`storage_shape`, point-major beyond
+        :data:`POINT_MAJOR_ROWS` coordinates per point. ``defines``: more build options (tests:
+        ``PORTABLE_SHUFFLES``)."""
         import pyopencl as cl
 
         self.engine = engine
@@ -396,9 +397,9 @@ class _OpenCLGreen:
         count = len(local_points)
         padded = lane_padded(count, self.lanes)
         self.output.check(out, start, padded, self.lanes)
-        rows = storage_shape(self.rows, 0, self.lanes)[1 if self.point_major else 0]
-        if out.shape[1 if self.point_major else 0] != rows:
-            raise ValueError(f"output storage must have {rows} coordinates per point, got shape {out.shape}")
+        per_point = lane_padded(self.rows, self.lanes) if self.point_major else self.rows
+        if out.shape[1 if self.point_major else 0] != per_point:
+            raise ValueError(f"output storage must have {per_point} coordinates per point, got shape {out.shape}")
         context, queue = self.engine.context, self.engine.queue
         mf = cl.mem_flags
         points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
@@ -420,10 +421,11 @@ class _OpenCLGreen:
             common = (points_buffer, self.vertices_buffer, self.triangles_buffer, self.constants_buffer,
                       self.edge_lengths_buffer, np.int32(self.n_vertices), np.int32(self.n_triangles), np.int32(padded))
             if self.point_major:   # coordinate-major rows, then transposed into the target
-                rows = cl.Buffer(context, mf.READ_WRITE, self.rows * padded * np.dtype(self.real).itemsize)
-                self.kernel(queue, (padded // self.lanes,), None, *common, rows, np.int32(padded), np.int32(0), *tail)
-                self.transpose(queue, (padded, self.rows), None, rows, np.int32(padded), target, np.int32(stride),
-                               np.int32(offset))
+                scratch = cl.Buffer(context, mf.READ_WRITE, self.rows * padded * np.dtype(self.real).itemsize)
+                self.kernel(queue, (padded // self.lanes,), None, *common, scratch, np.int32(padded), np.int32(0),
+                            *tail)
+                self.transpose(queue, (padded, self.rows), None, scratch, np.int32(padded), target,
+                               np.int32(stride), np.int32(offset))
             else:
                 self.kernel(queue, (padded // self.lanes,), None, *common, target, np.int32(stride), np.int32(offset),
                             *tail)
@@ -458,7 +460,7 @@ class _OpenCLGreen:
         k = triangle_constants(self.local_vertices, self.triangles)
         phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
         blocks = [phi] + ([g / self.scale for g in gphi] if self.gradients else []) + \
-                 [psi * self.scale] + ([g for g in gpsi] if self.gradients else [])
+                 [psi * self.scale] + (list(gpsi) if self.gradients else [])
         on_edge = near < ON_CAGE ** 2
         stacked = np.hstack(blocks)
         stacked[on_edge] = 0.0             # finished on the host (moved with the nearest face)
