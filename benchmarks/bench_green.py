@@ -27,7 +27,7 @@ from bench_mvc import machine_info, versions, write_json  # noqa: E402
 
 import spacedeform as sd  # noqa: E402
 from spacedeform.datasets import icosphere, uniform_ball  # noqa: E402
-from spacedeform.engine import resolve_device  # noqa: E402
+from spacedeform.backend.engine import resolve_device  # noqa: E402
 
 SUBDIVISIONS = (1, 2, 3)
 TARGETS = {"green_over_mvc": 0.8, "green_gradients_over_green": 3.0}

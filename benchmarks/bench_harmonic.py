@@ -56,8 +56,8 @@ def _direct(resolution, n_cage, queue):
     import spacedeform as sd
     from scipy.sparse.linalg import splu
     from spacedeform.datasets import icosphere
-    from spacedeform.grid import UNKNOWN, Grid, boundary_scheme, classify_cells
-    from spacedeform.laplace import laplace_system
+    from spacedeform.coordinates.harmonic.grid import UNKNOWN, Grid, boundary_scheme, classify_cells
+    from spacedeform.coordinates.harmonic.laplace import laplace_system
 
     cage = sd.Cage(*icosphere(CAGES[n_cage], 1.3))
     grid = Grid.around(cage, resolution)
@@ -91,7 +91,7 @@ def main():
     import scipy
 
     import spacedeform
-    from spacedeform.engine import resolve_device
+    from spacedeform.backend.engine import resolve_device
 
     engine = resolve_device(None)
     runs = []

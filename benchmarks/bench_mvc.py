@@ -26,7 +26,7 @@ import psutil
 
 import spacedeform as sd
 from spacedeform.datasets import icosphere, uniform_ball
-from spacedeform.engine import resolve_device
+from spacedeform.backend.engine import resolve_device
 
 CAGE_RADIUS = 1.3
 SUBDIVISIONS = (1, 2, 3)  # 42, 162, 642 cage vertices

@@ -28,8 +28,8 @@ sys.path.insert(0, HERE)
 
 import spacedeform as sd  # noqa: E402
 from bench_mvc import machine_info, versions  # noqa: E402
-from spacedeform.engine import resolve_device  # noqa: E402
-from spacedeform.outside import inside_cage  # noqa: E402
+from spacedeform.backend.engine import resolve_device  # noqa: E402
+from spacedeform.mesh.queries import inside_cage  # noqa: E402
 
 BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
 CONCAVE_CAGES = {"bunny": BUNNY, "horse": "cages-mvc-horse/Horse_2_Cage.obj",
@@ -102,8 +102,8 @@ def main():
         weights = np.asarray(pmvc.weights, dtype=np.float64)
         variants = {}
         if args.work_group:
-            from spacedeform.mvc import normalized_cage_frame
-            from spacedeform.pmvc import _OpenCLPositiveMeanValue
+            from spacedeform.mesh.queries import normalized_cage_frame
+            from spacedeform.coordinates.pmvc import _OpenCLPositiveMeanValue
 
             local_points, local_vertices = normalized_cage_frame(cage, points)
             kernels = {v: _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res,

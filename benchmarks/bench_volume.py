@@ -25,9 +25,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_mvc import machine_info, peak_rss_bytes, reset_peak_rss, versions  # noqa: E402
 
 import spacedeform as sd  # noqa: E402
-from spacedeform.binding import METHODS  # noqa: E402
+from spacedeform.coordinates import METHODS  # noqa: E402
 from spacedeform.datasets import volume_cage  # noqa: E402
-from spacedeform.engine import resolve_device  # noqa: E402
+from spacedeform.backend.engine import resolve_device  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SMOKE = "vdb/smoke.vdb"
@@ -67,7 +67,7 @@ def bind_seconds(points, cage, repeats=2):
 def gradient_chunks_seconds(points, cage, repeats=2):
     """MVC with gradients of the points, chunk by chunk (mean_value_weight_chunks, as the volume
     deformation uses them: weights and gradients applied to a posed cage, never all held)."""
-    from spacedeform.mvc import mean_value_weight_chunks
+    from spacedeform.coordinates.mvc import mean_value_weight_chunks
 
     offsets = (cage.vertices - cage.centre).astype(np.float32)
     best = np.inf

@@ -76,7 +76,7 @@ def swirl_velocity(radius=1.0, voxel_size=0.1, *, centre=(0.0, 0.0, 0.0), name="
 
 def sample_volume(radius=1.0, voxel_size=0.1):
     """A :class:`spacedeform.Volume` with the three grids above (``density``, ``surface``, ``vel``)."""
-    from spacedeform.volume import Volume
+    from spacedeform.geometry import Volume
 
     return Volume([fog_sphere(radius, voxel_size), level_set_sphere(0.7 * radius, voxel_size),
                    swirl_velocity(radius, voxel_size)], {"creator": "spacedeform.datasets.sample_volume"})

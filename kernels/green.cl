@@ -44,12 +44,8 @@
 // independent per-triangle rounding errors (the worst case, sum |terms|, grows with the triangle
 // count and would flag every point of a fine cage while the measured errors stay near 1e-7).
 
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-typedef CAT(REAL, LANES) realv;
-typedef CAT(REAL, 4) real4;
-#define vloadv CAT(vload, LANES)
-#define vstorev CAT(vstore, LANES)
+#include "prelude.cl"
+#include "tolerances.cl"
 #define CORNER_VALUES 5  // ex, ey, ez, r, 1/r
 #ifdef GRADIENTS
 #define EDGE_VALUES 6    // C, a.b, grad C (3), S (K = (a x b) S)
@@ -58,18 +54,6 @@ typedef CAT(REAL, 4) real4;
 #endif
 #define TRIANGLE_VALUES 24
 
-#ifndef NEAR_TOLERANCE
-#define NEAR_TOLERANCE 1e-3
-#endif
-#ifndef FAR_TOLERANCE
-#define FAR_TOLERANCE 50
-#endif
-#ifndef ERROR_TOLERANCE
-#define ERROR_TOLERANCE 1e-5
-#endif
-#ifndef ROUNDING
-#define ROUNDING 6e-8
-#endif
 
 #define INV_2PI ((REAL)0.15915494309189535)
 
@@ -170,15 +154,7 @@ inline realv log1p_positive(realv x)
     for (int v = 0; v < n_vertices * PHI_BLOCKS; ++v)                                  \
         vstorev((realv)(REAL)0, 0, w + v * stride);
 #define ADD_GLOBAL(row, value) { __global REAL *q_ = w + (size_t)(row) * stride; vstorev(vloadv(0, q_) + (value), 0, q_); }
-// Row stores (written once): plain, or with NONTEMPORAL (CPUs, clang-based compilers) streaming
-// stores of whole cache lines where the rows are aligned: no read of the lines before the write.
-#define STORE_PLAIN(value, p) vstorev((value), 0, (p));
-#if defined(NONTEMPORAL) && defined(__clang__)
-#define STORE_STREAM(value, p)                                                         \
-    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
-#else
-#define STORE_STREAM STORE_PLAIN
-#endif
+// Row stores (written once): STORE_PLAIN, or STORE_STREAM (prelude.cl) where rows are aligned.
 
 // One triangle: corners (e*, r*) as a*, b*, c* (corners 0, 1, 2), edges 0, 1, 2 (opposite corners)
 // with C*, D* (and gradients g*, K* already oriented from corner v+1 to corner v+2, K* / 4 pi).

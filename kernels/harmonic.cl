@@ -17,11 +17,7 @@
 // being in the right-hand side); on coarse levels (spacing 2h) diag = 6 and every neighbour is
 // linked (the coarse right-hand side is 4 R r, R: full weighting). A is symmetric positive definite.
 
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-typedef CAT(REAL, LANES) realv;
-#define vloadv CAT(vload, LANES)
-#define vstorev CAT(vstore, LANES)
+#include "prelude.cl"
 #define UNKNOWN 2
 
 #define NODE(i, j, k) (((size_t)(k) * ny + (j)) * nx + (i))

@@ -26,30 +26,12 @@
 // GAP_TOLERANCE of pi: on a face or an edge; a corner nearer than NEAR_TOLERANCE) and points
 // farther than FAR_TOLERANCE from every corner. The host re-evaluates flagged points in float64.
 
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-typedef CAT(REAL, LANES) realv;
-typedef CAT(REAL, 4) real4;
-#define vloadv CAT(vload, LANES)
-#define vstorev CAT(vstore, LANES)
+#include "prelude.cl"
+#include "tolerances.cl"
 #define CORNER_VALUES 5  // ux, uy, uz, 1/d, d
 #define EDGE_VALUES 5    // theta, q, q - 1, G, L
 
-#ifndef GAP_TOLERANCE
-#define GAP_TOLERANCE 1e-3
-#endif
-#ifndef NEAR_TOLERANCE
-#define NEAR_TOLERANCE 1e-3
-#endif
-#ifndef FAR_TOLERANCE
-#define FAR_TOLERANCE 50
-#endif
-#ifndef ERROR_TOLERANCE
-#define ERROR_TOLERANCE 1e-4
-#endif
-#ifndef ROUNDING
-#define ROUNDING 6e-8
-#endif
+#define GAP_TOLERANCE NEAR_TOLERANCE
 
 #define PI_R ((REAL)3.14159265358979323846)
 
@@ -366,13 +348,11 @@ inline realv asin_ratio_derivative(realv z, realv m, realv P)
         vstorev(vloadv(0, r + 3 * plane) + (wz), 0, r + 3 * plane);                       \
     }
 #endif
+#define STORE_ROW STORE_STREAM
 #if defined(NONTEMPORAL) && defined(__clang__)
-#define STORE_ROW(value, p)                                                                \
-    { if (aligned_out) __builtin_nontemporal_store((value), (__global realv *)(p)); else vstorev((value), 0, (p)); }
 #define ALIGNED_OUT                                                                        \
     const bool aligned_out = ((size_t)w % sizeof(realv)) == 0 && (stride % LANES) == 0;
 #else
-#define STORE_ROW(value, p) vstorev((value), 0, (p));
 #define ALIGNED_OUT
 #endif
 

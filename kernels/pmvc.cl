@@ -45,9 +45,7 @@
 #pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
 #endif
 
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-typedef CAT(REAL, 4) real4;
+#include "prelude.cl"
 typedef CAT(REAL, 8) real8;
 #if LOCAL_MAP
 #define SCRATCH __local
@@ -377,7 +375,6 @@ __kernel void positive_mean_value_weights(
 // float64 the points whose winding number is near 1/2). Build options beyond the common ones:
 // -DLANES, -DPREFIX=<RES + 1>, -DDOUBLE_REAL=0|1, -DFLOAT_ATAN2=1, -DPORTABLE_MASKS=1.
 
-typedef CAT(REAL, LANES) realv;
 typedef CAT(uint, LANES) uintv;
 #include "atan2.cl"
 typedef CAT(int, LANES) intv;
@@ -389,8 +386,6 @@ typedef CAT(long, LANES) maskv;
 typedef CAT(int, LANES) maskv;
 #define MASK_INT(m) (m)
 #endif
-#define vloadv CAT(vload, LANES)
-#define vstorev CAT(vstore, LANES)
 #if DOUBLE_REAL
 #define UMASK(m) CAT(as_uint, LANES)(CAT(convert_int, LANES)(m))
 #else

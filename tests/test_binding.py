@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import spacedeform as sd
-from spacedeform.binding import FORMAT_VERSION
+from spacedeform.deformation.binding import FORMAT_VERSION
 from spacedeform.datasets import icosphere, posed_cage, scan_cage, synthetic_scan
 
 
@@ -34,7 +34,7 @@ def test_bind_apply_equals_one_shot_deform(cage, scan):
 
 
 def test_deform_is_chunked_and_matches_full_coordinates(cage, monkeypatch):
-    import spacedeform.engine as engine
+    import spacedeform.backend.engine as engine
 
     points = synthetic_scan(3000, seed=4).points
     posed = posed_cage(cage.vertices)
@@ -124,7 +124,7 @@ def test_truncated_and_foreign_binding_files(tmp_path, cage, scan):
 
 
 def test_binding_file_version_is_checked(tmp_path, cage, scan, monkeypatch):
-    import spacedeform.binding as binding_module
+    import spacedeform.deformation.binding as binding_module
 
     path = tmp_path / "future.npz"
     monkeypatch.setattr(binding_module, "FORMAT_VERSION", FORMAT_VERSION + 1)

@@ -1,4 +1,4 @@
-"""Tests of spacedeform.cage: validation of closed triangle cages, orientation, hashing, loading."""
+"""Tests of spacedeform.mesh.cage: validation of closed triangle cages, orientation, hashing, loading."""
 import re
 import warnings
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
-from spacedeform.cage import Cage, CageError, validate_cage_file
+from spacedeform.mesh.cage import Cage, CageError, validate_cage_file
 
 
 # --- shapes --------------------------------------------------------------------------------------------

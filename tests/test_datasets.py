@@ -133,7 +133,7 @@ def test_synthetic_scan_deterministic():
 
 
 def test_scan_cage_encloses_scan_and_validates(scan):
-    from spacedeform.cage import Cage
+    from spacedeform.mesh.cage import Cage
 
     v, t = ds.scan_cage()
     assert v.dtype == np.float64 and t.dtype == np.int64 and len(v) <= 400
@@ -149,7 +149,7 @@ def test_scan_cage_encloses_scan_and_validates(scan):
 
 
 def test_posed_cage(scan):
-    from spacedeform.cage import Cage
+    from spacedeform.mesh.cage import Cage
 
     v, t = ds.scan_cage()
     v_before = v.copy()
@@ -227,7 +227,7 @@ def _png_ok(path):
 
 def test_demo_picture_and_ply_with_stand_in(tmp_path):
     """The picture and the PLY outputs, with a stand-in deformation (the cage map applied to the points)."""
-    from spacedeform.demo import before_after_picture
+    from spacedeform.cli.demo import before_after_picture
     from spacedeform.geometry import TriangleMesh
 
     scan = ds.synthetic_scan(5000, seed=0)
@@ -250,10 +250,10 @@ def test_demo_picture_and_ply_with_stand_in(tmp_path):
 
 def test_run_demo(tmp_path):
     try:
-        importlib.import_module("spacedeform.binding").deform
+        importlib.import_module("spacedeform.deformation.one_pass").deform
     except (ImportError, AttributeError):
-        pytest.skip("spacedeform.binding.deform not ready")
-    from spacedeform.demo import run_demo
+        pytest.skip("spacedeform.deformation.one_pass.deform not ready")
+    from spacedeform.cli.demo import run_demo
 
     result = run_demo(tmp_path / "out", n_points=5000, device="numpy", dtype="float64", progress=False)
     for name in ("scan_rest.ply", "scan_deformed.ply", "cage_rest.ply", "cage_posed.ply", "before_after.png"):

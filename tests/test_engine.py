@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import spacedeform.engine as engine
+import spacedeform.backend.engine as engine
 from spacedeform import Cage, DeviceError, mean_value_coordinates
 from spacedeform.datasets import icosphere
 
@@ -73,7 +73,7 @@ def test_installed_package_finds_its_kernels(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
                     "--target", str(target), str(ROOT)], check=True, cwd=tmp_path)
     assert (target / "spacedeform" / "_kernels" / "mvc.cl").is_file()
-    script = ("import spacedeform, spacedeform.engine as e, spacedeform.datasets as d; "
+    script = ("import spacedeform, spacedeform.backend.engine as e, spacedeform.datasets as d; "
               "assert spacedeform.__file__.startswith(%r), spacedeform.__file__; "
               "g = e.kernel_source('green'); "
               "print(len(e.kernel_source('mvc')) > 1000, '#include' not in g and 'solid_angle_atan2(realv y' in g, "

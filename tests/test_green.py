@@ -5,7 +5,7 @@ import pytest
 
 from conftest import shared_data
 from spacedeform import Cage, bind, deform, green_coordinates
-from spacedeform.binding import Binding
+from spacedeform.deformation.binding import Binding
 from spacedeform.datasets import icosphere, scan_cage
 from spacedeform.io import read
 
@@ -74,8 +74,8 @@ def test_interior_phi_sums_to_one_and_outside_interior_part_to_zero():
     rng = np.random.default_rng(4)
     cage = concave_cage()
     points = random_points(cage, rng)
-    from spacedeform.green import _interior_numpy, triangle_constants
-    from spacedeform.mvc import normalized_cage_frame
+    from spacedeform.coordinates.green import _interior_numpy, triangle_constants
+    from spacedeform.mesh.queries import normalized_cage_frame
     local, vertices = normalized_cage_frame(cage, points)
     phi, psi, _, _, winding, _ = _interior_numpy(local, triangle_constants(vertices, cage.triangles), False)
     inside = twin(points, cage).inside
@@ -126,7 +126,7 @@ def test_twin_agrees_with_the_reference_code():
 @pytest.mark.parametrize("dtype,atol", [("float64", 1e-12), ("float32", FLOAT32_PHI_ATOL)])
 @pytest.mark.parametrize("shared", [True, False])
 def test_kernels_match_the_twin(dtype, atol, shared, layout, monkeypatch):
-    from spacedeform import green
+    from spacedeform.coordinates import green
 
     rng = np.random.default_rng(6)
     cage = concave_cage()
@@ -330,7 +330,7 @@ def test_inputs_are_not_modified_and_bad_points_refused():
 @pytest.fixture(params=["coordinate-major", "point-major"])
 def layout(request, monkeypatch):
     """Both storage layouts on small cages: point-major beyond POINT_MAJOR_ROWS coordinates per point."""
-    from spacedeform import green
+    from spacedeform.coordinates import green
 
     monkeypatch.setattr(green, "POINT_MAJOR_ROWS", 10 ** 9 if request.param == "coordinate-major" else 0)
     return request.param
@@ -343,10 +343,10 @@ def test_kernels_write_the_same_storage(gradients, layout):
     host memory or through a device buffer, at an offset, with a short last vector, with clang's
     shuffles or OpenCL's shuffle2, they agree (the shared variants bit for bit) and write no
     other point."""
-    from spacedeform import green
-    from spacedeform.engine import resolve_device
-    from spacedeform.kernel_host import lane_padded
-    from spacedeform.mvc import normalized_cage_frame
+    from spacedeform.coordinates import green
+    from spacedeform.backend.engine import resolve_device
+    from spacedeform.backend.kernel_host import lane_padded
+    from spacedeform.mesh.queries import normalized_cage_frame
 
     cage = ico_cage(2)
     points = np.random.default_rng(31).normal(size=(16 * 7 + 5, 3))
@@ -383,17 +383,23 @@ def test_kernels_write_the_same_storage(gradients, layout):
 
 def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
     """At the benchmark's largest cage with gradients (7,688 coordinates per point) the storage is
-    point-major and the shared kernel's local arrays fit: the coordinates match the twin."""
-    from spacedeform import green
-    from spacedeform.engine import resolve_device
-    from spacedeform.mvc import normalized_cage_frame
+    point-major, the shared kernel is chosen on a CPU exactly when its local arrays fit (they do
+    with 1 MiB or more of local memory, not with this Haswell-class PoCL's 512 KiB), and the
+    coordinates match the twin."""
+    from spacedeform.coordinates import green
+    from spacedeform.backend.engine import resolve_device
+    from spacedeform.mesh.queries import normalized_cage_frame
 
     cage = ico_cage(3)
     points = np.random.default_rng(41).normal(size=(37, 3))
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
     kernel = green._OpenCLGreen(resolve_device(None), normalized_cage_frame(cage, points)[1], cage.triangles,
                                 "float32", gradients=True, scale=cage.scale)
-    assert kernel.point_major and kernel.shared
+    import pyopencl as cl
+
+    device = kernel.engine.device
+    fits = sum(kernel.local_bytes) <= device.local_mem_size
+    assert kernel.point_major and kernel.shared == (fits and bool(device.type & cl.device_type.CPU))
     assert green.green_storage(len(points), cage, gradients=True).shape == (48, 7696)
     coordinates = green_coordinates(points, cage, progress=False, gradients=True)
     reference = twin(points, cage, gradients=True)
@@ -407,11 +413,11 @@ def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
 def test_kernel_output_alignment_does_not_matter(layout):
     """The shared kernel streams whole-line stores into 64-byte aligned storage and falls back to
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
-    from spacedeform import green
-    from spacedeform.engine import resolve_device
-    from spacedeform import kernel_host
-    from spacedeform.kernel_host import lane_padded
-    from spacedeform.mvc import normalized_cage_frame
+    from spacedeform.coordinates import green
+    from spacedeform.backend.engine import resolve_device
+    from spacedeform.backend import kernel_host
+    from spacedeform.backend.kernel_host import lane_padded
+    from spacedeform.mesh.queries import normalized_cage_frame
 
     cage = ico_cage(2)
     points = np.random.default_rng(9).normal(size=(1000, 3))
@@ -435,7 +441,7 @@ def test_kernel_output_alignment_does_not_matter(layout):
 def test_out_storage_is_reused_and_checked(device, gradients, layout):
     """``out=`` from green_storage: chunks written into one storage give the coordinates of fresh
     storage; storage of the wrong shape or dtype is refused with what it must be."""
-    from spacedeform.green import green_storage
+    from spacedeform.coordinates.green import green_storage
 
     cage = ico_cage()
     rng = np.random.default_rng(23)

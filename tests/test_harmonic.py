@@ -8,10 +8,10 @@ from scipy.sparse.linalg import spsolve
 import spacedeform as sd
 from conftest import shared_data
 from spacedeform.datasets import icosphere, uniform_ball
-from spacedeform.engine import resolve_device
-from spacedeform.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, THETA_MIN, UNKNOWN, Grid, boundary_scheme,
+from spacedeform.backend.engine import resolve_device
+from spacedeform.coordinates.harmonic.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, THETA_MIN, UNKNOWN, Grid, boundary_scheme,
                               classify_cells, interpolation_matrices, locate)
-from spacedeform.laplace import LaplaceSolver, laplace_system
+from spacedeform.coordinates.harmonic.laplace import LaplaceSolver, laplace_system
 
 REAL_CAGES = {
     "horse": "cages-mvc-horse/Horse_2_Cage.obj",
@@ -79,7 +79,7 @@ def inside_points(cage, n, rng, shrink=1.0):
     lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
     centre = 0.5 * (lo + hi)
     candidates = centre + shrink * (rng.uniform(lo, hi, size=(30 * n, 3)) - centre)
-    from spacedeform.outside import inside_cage
+    from spacedeform.mesh.queries import inside_cage
     return candidates[inside_cage(candidates, cage)][:n]
 
 

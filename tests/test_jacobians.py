@@ -5,7 +5,8 @@ import pytest
 import spacedeform as sd
 from spacedeform.coordinates import GradientsMissing
 from spacedeform.datasets import icosphere, posed_cage, scan_cage
-from spacedeform.mvc import mean_value_weights_numpy, normalized_cage_frame
+from spacedeform.coordinates.mvc import mean_value_weights_numpy
+from spacedeform.mesh.queries import normalized_cage_frame
 from test_mvc import inside_points
 
 
@@ -144,8 +145,8 @@ def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     """The gradient kernels, shared-corner (CPUs) and plain (any device), writing into host memory
     (CPUs) or into a device buffer read back (GPUs), their sums in local memory (CPUs) or in the
     output (GPUs)."""
-    from spacedeform.engine import resolve_device
-    from spacedeform.mvc import _OpenCLMeanValue, weight_storage
+    from spacedeform.backend.engine import resolve_device
+    from spacedeform.coordinates.mvc import _OpenCLMeanValue, weight_storage
 
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
@@ -164,8 +165,8 @@ def test_point_vectors_per_work_item_do_not_change_the_gradients(cage):
     """The shared gradient kernel evaluates several vectors of points per work-item (their sums in
     local memory) and stores their rows side by side: with a short last work-item, every count
     gives the bits of one vector per work-item."""
-    from spacedeform.engine import resolve_device
-    from spacedeform.mvc import _OpenCLMeanValue, weight_storage
+    from spacedeform.backend.engine import resolve_device
+    from spacedeform.coordinates.mvc import _OpenCLMeanValue, weight_storage
 
     points = inside_points(cage, 16 * 7 + 5, np.random.default_rng(29))
     local_points, local_vertices = normalized_cage_frame(cage, points)

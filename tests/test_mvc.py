@@ -5,9 +5,9 @@ import pytest
 from conftest import shared_data
 from spacedeform import Cage, mean_value_coordinates
 from spacedeform.datasets import icosphere, posed_cage, scan_cage, uniform_ball
-from spacedeform.engine import resolve_device
-from spacedeform.mvc import (_OpenCLMeanValue, mean_value_weights_numpy, normalized_cage_frame,
-                             weight_storage)
+from spacedeform.backend.engine import resolve_device
+from spacedeform.coordinates.mvc import _OpenCLMeanValue, mean_value_weights_numpy, weight_storage
+from spacedeform.mesh.queries import normalized_cage_frame
 
 REAL_CAGES = {
     "horse": "cages-mvc-horse/Horse_2_Cage.obj",
@@ -236,7 +236,7 @@ def test_bad_points_are_refused():
 
 def test_many_chunks_equal_one(monkeypatch):
     """Chunking (forced small) gives the same weights as one chunk."""
-    import spacedeform.engine as engine
+    import spacedeform.backend.engine as engine
 
     cage = ico_cage(2)
     points = uniform_ball(1000, 1.0, seed=9)

@@ -7,10 +7,10 @@ from conftest import shared_data
 from spacedeform import (Binding, Cage, bind, harmonic_coordinates, mean_value_coordinates,
                          positive_mean_value_coordinates)
 from spacedeform.datasets import icosphere, scan_cage
-from spacedeform.engine import resolve_device
-from spacedeform.mvc import normalized_cage_frame
-from spacedeform.outside import inside_cage, winding_numbers
-from spacedeform.pmvc import (_OpenCLPositiveMeanValue, pixel_moments, pixel_solid_angles,
+from spacedeform.backend.engine import resolve_device
+from spacedeform.mesh.queries import normalized_cage_frame
+from spacedeform.mesh.queries import inside_cage, winding_numbers
+from spacedeform.coordinates.pmvc import (_OpenCLPositiveMeanValue, pixel_moments, pixel_solid_angles,
                               positive_mean_value_weights_numpy)
 
 BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
@@ -192,7 +192,7 @@ def test_concave_real_cage(name):
 
 def AnchoredDisplacement(coordinates):
     """The same weights in the displacement form."""
-    from spacedeform.outside import AnchoredCoordinates
+    from spacedeform.coordinates.outside import AnchoredCoordinates
 
     parameters = dict(coordinates.parameters, form="displacement")
     return AnchoredCoordinates(coordinates.weights, coordinates.cage, "pmvc", parameters,

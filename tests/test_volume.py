@@ -1,4 +1,4 @@
-"""OpenVDB volumes deformed through a cage by inverse mapping (spacedeform.volume, spacedeform.io.vdb)."""
+"""OpenVDB volumes deformed through a cage by inverse mapping (spacedeform.deformation.volume, spacedeform.io.vdb)."""
 import os
 import shutil
 import subprocess
@@ -10,11 +10,12 @@ import pytest
 pyopenvdb = pytest.importorskip("pyopenvdb")
 
 import spacedeform as sd  # noqa: E402
-from spacedeform.binding import METHODS  # noqa: E402
+from spacedeform.coordinates import METHODS  # noqa: E402
 from spacedeform.cli import main  # noqa: E402
 from spacedeform.datasets import fog_sphere, level_set_sphere, swirl_velocity, volume_cage  # noqa: E402
 from spacedeform.io.vdb import VolumeFileError  # noqa: E402
-from spacedeform.volume import OutsideCageWarning, Volume  # noqa: E402
+from spacedeform.deformation.volume import OutsideCageWarning
+from spacedeform.geometry import Volume  # noqa: E402
 
 from conftest import shared_data  # noqa: E402
 
@@ -251,7 +252,7 @@ def test_only_voxels_near_content_are_evaluated(fog):
 
 
 def test_support_test_matches_brute_force(fog):
-    from spacedeform.volume import SUPPORT_MARGIN, Content, _occupied_leaves
+    from spacedeform.deformation.volume import SUPPORT_MARGIN, Content, _occupied_leaves
 
     content = Content(fog, "float", _occupied_leaves(fog), 0.0)
     a = dense(fog, -20, 40) != 0
@@ -264,8 +265,8 @@ def test_support_test_matches_brute_force(fog):
 
 
 def test_hierarchical_inside_test_matches_winding_numbers(fog):
-    from spacedeform.outside import inside_cage
-    from spacedeform.volume import affine_of, inside_rest_cage
+    from spacedeform.mesh.queries import inside_cage
+    from spacedeform.deformation.volume import affine_of, inside_rest_cage
 
     cage, _ = cage_for(fog)
     A, b = affine_of(fog)

@@ -1,6 +1,6 @@
 """OpenVDB files (``.vdb``) through Debian's ``pyopenvdb`` (OpenVDB 10).
 
-``read(path)`` returns a :class:`~spacedeform.volume.Volume` holding every grid of the file and
+``read(path)`` returns a :class:`~spacedeform.geometry.Volume` holding every grid of the file and
 the file's metadata; ``write(path, volume)`` writes one back atomically (a temporary file in the
 destination folder, renamed when complete). Float and vec3s grids only (what the Python module
 handles): the file's grid descriptors are read first, by a small parser of the header, so that a
@@ -13,7 +13,7 @@ import shutil
 import struct
 import tempfile
 
-from ..volume import Volume
+from ..geometry.volume import Volume, import_openvdb
 from .atomic import atomic_output
 from .errors import GeometryFileError
 
@@ -30,16 +30,6 @@ _OLDEST_VERSION = 218
 
 class VolumeFileError(GeometryFileError):
     """A .vdb file that is truncated, not a VDB file, or holds a grid spacedeform cannot handle."""
-
-
-def _import_openvdb():
-    try:
-        import pyopenvdb
-    except ImportError as error:  # pragma: no cover - depends on the machine
-        raise ImportError("reading .vdb files needs OpenVDB's Python module: on Debian "
-                          "'apt-get install python3-openvdb', in a venv made with "
-                          f"--system-site-packages and numpy<2 ({error})") from None
-    return pyopenvdb
 
 
 class _Reader:
@@ -107,7 +97,7 @@ def grid_descriptors(path):
 
 
 def read(path):
-    """A :class:`~spacedeform.volume.Volume` of every grid in the .vdb file at ``path``."""
+    """A :class:`~spacedeform.geometry.Volume` of every grid in the .vdb file at ``path``."""
     name = os.fspath(path)
     descriptors = grid_descriptors(name)
     for grid_name, tree_type in descriptors:
@@ -116,7 +106,7 @@ def read(path):
             value = base.split("_")[1] if base.count("_") >= 1 else base
             raise VolumeFileError(name, f"grid {grid_name!r} has type {tree_type} ({value} values); "
                                         f"spacedeform handles float and vec3s grids only")
-    vdb = _import_openvdb()
+    vdb = import_openvdb()
     try:
         grids, metadata = vdb.readAll(name)
     except (TypeError, KeyError, IndexError, OSError, RuntimeError, ValueError) as error:
@@ -126,7 +116,7 @@ def read(path):
 
 def write(path, volume):
     """Write ``volume`` (its grids and file metadata) to ``path`` atomically."""
-    vdb = _import_openvdb()
+    vdb = import_openvdb()
     target = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(target))
     with atomic_output(target) as handle:

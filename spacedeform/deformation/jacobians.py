@@ -2,25 +2,10 @@
 and a per-point distortion measure."""
 import numpy as np
 
-from .geometry import GeometryError, PointCloud, TriangleMesh
+from ..geometry import GeometryError, PointCloud, TriangleMesh
 
 #: Scalar attributes written by ``distortion=True``.
 DISTORTION_ATTRIBUTES = ("jacobian_det", "distortion")
-
-
-def jacobians_from_gradients(gradients, cage, posed_vertices, face_gradients=None, face_vectors=None):
-    """``J[p, a, b] = dx'_a / dx_b`` ``(n, 3, 3)`` from weight gradients (three (n, V) matrices),
-    plus Green's face terms when given. Uses ``posed - centre``: gradients of weights that sum to
-    one sum to zero."""
-    offsets = posed_vertices - cage.centre
-    columns = [_product(g, offsets) for g in gradients]
-    if face_gradients is not None:
-        columns = [c + _product(g, face_vectors) for c, g in zip(columns, face_gradients)]
-    return np.stack(columns, axis=2)
-
-
-def _product(matrix, vectors):
-    return np.asarray(matrix @ vectors.astype(matrix.dtype), dtype=np.float64)
 
 
 def transformed_normals(jacobians, normals):

@@ -4,7 +4,7 @@ float64 twin.
 
 The deformation is x' = sum_i phi_i(x) v'_i + sum_j psi_j(x) s_j n'_j (vertex weights phi, face
 weights psi, posed unit normals n'_j and the paper's stretch factors s_j, see
-:func:`stretched_face_normals`). Per triangle the interior formula of the paper (signed solid
+:func:`spacedeform.coordinates.stretch.stretched_face_normals`). Per triangle the interior formula of the paper (signed solid
 angle, the C_v log terms, Pt and J_v of its reference code) is evaluated in a rewritten form, see
 ``kernels/green.cl``: the solid angle by Van Oosterom & Strackee's atan2, the log terms as
 log1p(|d| (R + |d|) / P) with P = |a||b| + a.b computed without cancellation near an edge.
@@ -27,27 +27,20 @@ through that face, which agree there). A point within ``ON_CAGE`` of an edge or 
 the log terms diverge) gets the barycentric coordinates of its nearest point on the nearest face as
 phi and psi = 0: it moves with that face, piecewise linearly.
 
-Points are expressed about the cage's centre in units of its size (``mvc.normalized_cage_frame``):
+Points are expressed about the cage's centre in units of its size (``spacedeform.mesh.queries.normalized_cage_frame``):
 phi is invariant, psi scales with length and is multiplied back by ``cage.scale``.
 """
 import numpy as np
 from scipy import sparse
 
-from .coordinates import Coordinates, as_query_points
-from .engine import LANES, NUMPY, canonical_dtype, resolve_device
-from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
-from .mvc import normalized_cage_frame, triangle_edge_table
-from .progress import progress_bar
+from ..backend.engine import LANES, NUMPY, canonical_dtype, resolve_device
+from ..backend.kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
+from ..backend.progress import progress_bar
+from ..mesh.queries import normalized_cage_frame, triangle_distances, triangle_edge_table
+from ..tolerances import ON_CAGE
+from .base import Coordinates, as_query_points
+from .method import Method
 
-#: Within this distance (cage sizes) of an edge or corner the twin moves a point with its face.
-ON_CAGE = 1e-10
-#: Kernel tolerances by float type (cage sizes; rounding estimate; unit roundoff): points nearer
-#: than NEAR to a corner, an edge or a face, farther than FAR from every corner, or whose
-#: estimated absolute rounding error exceeds ERROR are re-evaluated in float64.
-KERNEL_TOLERANCES = {
-    "float32": dict(NEAR_TOLERANCE=1e-3, FAR_TOLERANCE=50.0, ERROR_TOLERANCE=1e-5, ROUNDING=6e-8),
-    "float64": dict(NEAR_TOLERANCE=1e-8, FAR_TOLERANCE=1e100, ERROR_TOLERANCE=1e-12, ROUNDING=1.2e-16),
-}
 #: Query points x triangles per NumPy block.
 TWIN_BLOCK = 1 << 17
 #: Coordinates per point (blocks x (V + F)) beyond which the storage is point-major, each point's
@@ -56,28 +49,6 @@ TWIN_BLOCK = 1 << 17
 #: slower, the transposes costing more than the row stores they replace).
 POINT_MAJOR_ROWS = 4096
 FOUR_PI = 4.0 * np.pi
-
-
-def stretched_face_normals(cage, posed_vertices):
-    """``s_j n'_j`` per face ``(F, 3)``: the posed unit normals times the paper's stretch factors.
-
-    s_j = sqrt(|u'|^2 |v|^2 - 2 (u'.v')(u.v) + |v'|^2 |u|^2) / (sqrt(8) area_j), with u, v the rest
-    edge vectors v1 - v0, v2 - v0 of face j and u', v' the posed ones (Lipman et al. 2008, eq. 5).
-    """
-    rest = cage.vertices[cage.triangles]
-    posed = np.asarray(posed_vertices, dtype=np.float64)[cage.triangles]
-    u, v = rest[:, 1] - rest[:, 0], rest[:, 2] - rest[:, 0]
-    u2, v2 = posed[:, 1] - posed[:, 0], posed[:, 2] - posed[:, 0]
-
-    def dot(a, b):
-        return np.einsum("ij,ij->i", a, b)
-
-    area = 0.5 * np.linalg.norm(np.cross(u, v), axis=1)
-    stretch = np.sqrt(np.maximum(dot(u2, u2) * dot(v, v) - 2 * dot(u2, v2) * dot(u, v) + dot(v2, v2) * dot(u, u),
-                                 0.0)) / (np.sqrt(8.0) * area)
-    normal = np.cross(u2, v2)
-    length = np.linalg.norm(normal, axis=1, keepdims=True)
-    return stretch[:, None] * normal / np.where(length > 0, length, 1.0)
 
 
 def _dot(a, b):
@@ -200,27 +171,16 @@ def _interior_numpy(points, k, gradients):
 
 
 def nearest_faces(points, k):
-    """Per point: the face of the exterior rule (module docstring), the barycentric coordinates of
-    the point's projection on its plane (unclamped), and of its nearest point on it (clamped)."""
-    n = len(points)
-    face = np.empty(n, dtype=np.int64)
-    F = len(k["triangles"])
-    block = max(1, TWIN_BLOCK // max(F, 1))
-    for start in range(0, n, block):
-        p = points[start:start + block]
-        e = k["corners"][None] - p[:, None, None, :]                # (p, F, 3, 3)
-        h = _dot(k["normal"][None], e[:, :, 0])                     # positive on the inner side
-        alpha = -_dot(k["m"][None], e[:, :, [1, 2, 0]]) / k["two_area"][None, :, None]
-        inside_prism = np.all(alpha >= 0, axis=2)
-        # distances to the three edge segments c_{v+1} -> c_{v+2}
-        a, d = -e[:, :, [1, 2, 0]], k["d"][None]                    # x - c_{v+1}, c_{v+1} - c_{v+2}
-        with np.errstate(invalid="ignore", divide="ignore"):
-            s = np.clip(-_dot(a, d) / (k["length"][None] ** 2), 0.0, 1.0)
-        seg = np.linalg.norm(a + s[..., None] * d, axis=3).min(axis=2)
-        dist = np.where(inside_prism, np.abs(h), seg)
-        dmin = dist.min(axis=1, keepdims=True)
-        tied = dist <= dmin * (1 + 1e-9) + 1e-300
-        face[start:start + block] = np.argmax(np.where(tied, -h, -np.inf), axis=1)
+    """Per point, the face of the exterior rule (module docstring): the nearest (distance to the
+    triangle), then among those equally near the one whose plane the point lies farthest in front
+    of, then the lowest index."""
+    face = np.empty(len(points), dtype=np.int64)
+    block = max(1, TWIN_BLOCK // max(len(k["triangles"]), 1))
+    for start in range(0, len(points), block):
+        distance, height = triangle_distances(points[start:start + block], k["corners"])
+        nearest = distance.min(axis=1, keepdims=True)
+        tied = distance <= nearest * (1 + 1e-9) + 1e-300
+        face[start:start + block] = np.argmax(np.where(tied, height, -np.inf), axis=1)
     return face
 
 
@@ -315,7 +275,7 @@ class _OpenCLGreen:
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
         self.gradients = bool(gradients)
-        options = dict(KERNEL_TOLERANCES[self.dtype], **(defines or {}))
+        options = dict(defines or {})
         if self.gradients:
             options["GRADIENTS"] = 1
         if self.dtype == "float32":
@@ -578,3 +538,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                        gradients=views[1:] if gradients else None,
                        face_gradients=face_views[1:] if gradients else None, inside=inside)
 
+
+METHOD = Method(name="green", title="Green coordinates", reference="Lipman, Levin, Cohen-Or, SIGGRAPH 2008",
+                coordinates=green_coordinates, domain="everywhere", gradients=True, face_weights=True,
+                storage="coordinate-or-point-major", reusable_storage=green_storage)

@@ -17,6 +17,8 @@ from importlib import resources
 
 import numpy as np
 
+from ..tolerances import KERNEL_TOLERANCES
+
 NUMPY = "numpy"
 ENVIRONMENT_VARIABLE = "SPACEDEFORM_DEVICE"
 DTYPES = {"float32": np.float32, "float64": np.float64}
@@ -146,7 +148,9 @@ class Engine:
         return name
 
     def program(self, kernel_file, dtype, **defines):
-        """The built program of ``kernels/<kernel_file>.cl`` for ``dtype`` (built once)."""
+        """The built program of ``kernels/<kernel_file>.cl`` for ``dtype`` (built once), with the
+        common build options: REAL, LANES and the re-evaluation thresholds of
+        :data:`spacedeform.tolerances.KERNEL_TOLERANCES` (one value each, for every kernel)."""
         dtype = self.check_dtype(dtype)
         key = (kernel_file, dtype, tuple(sorted(defines.items())))
         if key not in self._programs:
@@ -154,6 +158,7 @@ class Engine:
             source = kernel_source(kernel_file)
             options = [f"-DREAL={'float' if dtype == 'float32' else 'double'}",
                        f"-DLANES={LANES[dtype]}"]
+            options += [f"-D{name}={value}" for name, value in KERNEL_TOLERANCES[dtype].items()]
             options += [f"-D{name}={value}" for name, value in sorted(defines.items())]
             if dtype == "float64":
                 source = "#pragma OPENCL EXTENSION cl_khr_fp64 : enable\n" + source

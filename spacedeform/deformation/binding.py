@@ -1,13 +1,10 @@
-"""Bind geometry to a cage once, apply any number of poses; or deform in one pass.
+"""Bind geometry to a cage once, apply any number of poses.
 
 ``bind`` computes the coordinates (the costly step) and returns a :class:`Binding`, which saves
 to a versioned ``.npz`` file (NumPy arrays and a JSON header; never pickled) recording the
 method, its parameters, the rest cage (and its hash) and the geometry it was made for.
-``deform`` fuses bind and apply chunk by chunk for one-shot use: it never holds the full weight
-matrix, so its memory is bounded by the chunk size, not by the point count.
 """
 import hashlib
-import inspect
 import json
 import os
 import zipfile
@@ -15,24 +12,14 @@ import zipfile
 import numpy as np
 from scipy import sparse
 
-from . import __version__
-from .cage import Cage, CageError
-from .coordinates import Coordinates, apply_weights
-from .io import read
-from .io.atomic import atomic_output
-from .jacobians import DerivedAttributes, jacobians_from_gradients
-from .green import green_coordinates
-from .harmonic import harmonic_coordinates
-from .mvc import mean_value_coordinates, mean_value_weight_chunks
-from .outside import deformed_points
-from .pmvc import positive_mean_value_coordinates
+from ..coordinates.base import Coordinates
+from ..coordinates.outside import deformed_points
+from ..coordinates.registry import method_named
+from ..io.atomic import atomic_output
+from ..mesh.cage import Cage, as_cage, posed_positions
+from ..version import __version__
+from .jacobians import DerivedAttributes
 
-#: method name -> (function returning Coordinates, generator of weight chunks or None). Both take
-#: ``(points, cage, *, dtype, device, progress, **options)``.
-METHODS = {"mvc": (mean_value_coordinates, mean_value_weight_chunks),
-           "green": (green_coordinates, None),
-           "pmvc": (positive_mean_value_coordinates, None),
-           "harmonic": (harmonic_coordinates, None)}
 FORMAT = "spacedeform-binding"
 FORMAT_VERSION = 1
 
@@ -41,34 +28,7 @@ class BindingError(ValueError):
     """A binding file that is unreadable, or that does not match the cage or geometry given."""
 
 
-def _method(method):
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; available: {', '.join(sorted(METHODS))}")
-    return METHODS[method]
-
-
-def as_cage(cage):
-    """A :class:`Cage` from a Cage or a cage file path."""
-    if isinstance(cage, Cage):
-        return cage
-    if isinstance(cage, (str, os.PathLike)):
-        return Cage.load(cage)
-    raise TypeError(f"cage must be a Cage or a path to a cage file, not {type(cage).__name__}")
-
-
-def posed_positions(cage, posed):
-    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's faces."""
-    if isinstance(posed, (str, os.PathLike)):
-        mesh = read(posed, kind="mesh")
-        if mesh.triangles.shape != cage.triangles.shape or np.any(mesh.triangles != cage.triangles):
-            raise CageError(f"{os.fspath(posed)}: the posed cage's triangles differ from the rest cage's "
-                            f"({len(mesh.vertices)} vertices / {len(mesh.triangles)} triangles against "
-                            f"{len(cage.vertices)} / {len(cage.triangles)})")
-        posed = mesh.vertices
-    return cage.posed_vertices(posed)
-
-
-def _points_of(geometry):
+def points_of(geometry):
     points = getattr(geometry, "points", geometry)
     return np.asarray(points, dtype=np.float64)
 
@@ -94,7 +54,7 @@ class Binding:
         self.coordinates = coordinates
         self.geometry = geometry
         self.source = source
-        self.points_sha256 = points_sha256 or points_hash(_points_of(geometry))
+        self.points_sha256 = points_sha256 or points_hash(points_of(geometry))
 
     @property
     def cage(self):
@@ -112,7 +72,7 @@ class Binding:
 
     def attach(self, geometry):
         """Attach the geometry this binding was made for, refusing any other."""
-        points = _points_of(geometry)
+        points = points_of(geometry)
         if points.ndim != 2 or len(points) != len(self):
             raise BindingError(f"the binding is for {len(self)} points, the geometry has "
                                f"{len(points) if points.ndim == 2 else points.shape}")
@@ -139,7 +99,7 @@ class Binding:
         exact = self.coordinates.gradients is not None or derived.needs_jacobian
         if derived.needed and exact:
             derived.add(slice(None), self.coordinates.jacobians(posed))
-        return derived.moved(self.geometry, deformed_points(self.coordinates, posed, _points_of(self.geometry)),
+        return derived.moved(self.geometry, deformed_points(self.coordinates, posed, points_of(self.geometry)),
                              exact_normals=exact)
 
     def save(self, path):
@@ -244,7 +204,7 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     geometry : PointCloud, TriangleMesh, PolygonSoup or (n, 3) array_like
     cage : Cage or path
     method : str
-        A key of :data:`METHODS`: ``"mvc"`` (mean value coordinates), ...
+        A key of :data:`spacedeform.coordinates.METHODS`: ``"mvc"`` (mean value coordinates), ...
     dtype, device, progress
         As for :func:`spacedeform.mean_value_coordinates`.
     source : str, optional
@@ -252,52 +212,8 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     **options
         The method's own options (e.g. ``gradients=True``, ``resolution=``), passed through.
     """
-    coordinates_function, _ = _method(method)
+    spec = method_named(method)
     cage = as_cage(cage)
-    coordinates = coordinates_function(_points_of(geometry), cage, dtype=dtype, device=device,
-                                       progress=progress, **options)
+    coordinates = spec.coordinates(points_of(geometry), cage, dtype=dtype, device=device, progress=progress,
+                                   **spec.check_options(options))
     return Binding(coordinates, geometry, source=source)
-
-
-def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True,
-           vectors=(), distortion=False, **options):
-    """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass.
-
-    For methods with a chunk generator (``"mvc"``), bind and apply are fused chunk by chunk: each
-    chunk's weights are used and dropped, so peak memory is bounded by the chunk size whatever the
-    point count. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
-    attribute kept. Point-cloud normals, ``vectors`` (names of (n, 3) attributes transformed by
-    the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
-    Jacobian where the method has gradients; mesh normals are recomputed from the faces.
-
-    A :class:`~spacedeform.volume.Volume` is deformed by inverse mapping instead
-    (:func:`spacedeform.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
-    ``tolerance=`` and ``max_iterations=`` in ``options``).
-    """
-    from .volume import Volume, deform_volume
-
-    if isinstance(geometry, Volume):
-        return deform_volume(geometry, cage, posed_cage, method, dtype=dtype, device=device,
-                             progress=progress, **options)
-    coordinates_function, chunks = _method(method)
-    cage = as_cage(cage)
-    posed = posed_positions(cage, posed_cage)
-    points = _points_of(geometry)
-    derived = DerivedAttributes(geometry, vectors, distortion)
-    with_gradients = derived.needed and "gradients" in inspect.signature(coordinates_function).parameters
-    if derived.needs_jacobian and not with_gradients:
-        raise ValueError(f"method {method!r} has no gradients: vectors and distortion need them")
-    if with_gradients:
-        options = dict(options, gradients=True)
-    if chunks is None:
-        coordinates = coordinates_function(points, cage, dtype=dtype, device=device, progress=progress, **options)
-        if with_gradients:
-            derived.add(slice(None), coordinates.jacobians(posed))
-        return derived.moved(geometry, coordinates.deform(posed), exact_normals=with_gradients)
-    moved = np.empty_like(points)
-    for chunk in chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
-        rows = slice(chunk.start, chunk.stop)
-        moved[rows] = apply_weights(chunk.weights, cage, posed)
-        if with_gradients:
-            derived.add(rows, jacobians_from_gradients(chunk.gradients, cage, posed))
-    return derived.moved(geometry, moved, exact_normals=with_gradients)

@@ -1,23 +1,24 @@
 """Harmonic coordinates (Joshi, Meyer, DeRose, Green, Sanocki, "Harmonic coordinates for character
 articulation", SIGGRAPH 2007): a Laplace solve on a voxel grid, in OpenCL, with sparse weights.
 
-Steps (see :func:`harmonic_coordinates`): a grid over the cage (:mod:`spacedeform.grid`: cubic
+Steps (see :func:`harmonic_coordinates`): a grid over the cage (:mod:`~spacedeform.coordinates.harmonic.grid`: cubic
 cells, robust exterior / boundary / interior classification); the cage's hat functions imposed
-on the cage where grid edges cross it (:func:`spacedeform.grid.boundary_scheme`); one Laplace solve per cage vertex, LANES vertices at a time
-(:mod:`spacedeform.laplace`: multigrid-preconditioned conjugate gradients); trilinear
+on the cage where grid edges cross it (:func:`~spacedeform.coordinates.harmonic.grid.boundary_scheme`); one Laplace solve per cage vertex, LANES vertices at a time
+(:mod:`~spacedeform.coordinates.harmonic.laplace`: multigrid-preconditioned conjugate gradients); trilinear
 interpolation at the query points; small weights dropped and the rows corrected.
 """
 import numpy as np
 from scipy import sparse
 
-from .coordinates import Coordinates, as_query_points
-from .engine import NUMPY, canonical_dtype, resolve_device
-from .grid import (EXTERIOR, FIXED, THETA_MIN, UNKNOWN, Grid, boundary_scheme, classify_cells,
-                   interpolation_matrices, locate, points_inside)
+from ...backend.engine import NUMPY, canonical_dtype, resolve_device
+from ...backend.progress import progress_bar
+from ...mesh.queries import normalized_cage_frame
+from ..base import Coordinates, as_query_points
+from ..mvc import mean_value_coordinates, mean_value_weights_numpy
+from ..method import Method, Option
+from ..outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
+from .grid import UNKNOWN, Grid, boundary_scheme, classify_cells, interpolation_matrices, locate, points_inside
 from .laplace import LaplaceSolver
-from .mvc import mean_value_coordinates, mean_value_weights_numpy, normalized_cage_frame
-from .outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
-from .progress import progress_bar
 
 #: Every kept weight's gradient may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
 CORRECTION_FLOOR = 1e-3
@@ -276,11 +277,11 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
 
     **Grid.** Cubic cells, ``resolution`` of them along the cage's longest side, plus a margin;
     cells touched by the cage are *boundary* cells, the exterior is flood-filled from the grid's
-    border, the rest is interior (see :mod:`spacedeform.grid`: thin parts, faces on grid planes
+    border, the rest is interior (see :mod:`~spacedeform.coordinates.harmonic.grid`: thin parts, faces on grid planes
     and narrow gaps do not leak).
 
     **Boundary values: the cage's hat functions on the cage** (a symmetric Shortley-Weller
-    scheme, :func:`spacedeform.grid.boundary_scheme`). The unknowns are the grid nodes inside the
+    scheme, :func:`~spacedeform.coordinates.harmonic.grid.boundary_scheme`). The unknowns are the grid nodes inside the
     cage (winding number). For an unknown node i and each axis neighbour n: if the edge i -> n
     crosses the cage at a fraction theta in (0, 1] of the spacing (first crossing), n is replaced
     by the crossing point, whose value is known (the barycentric hat values of the crossed face:
@@ -303,7 +304,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
 
     **Solve.** One Laplace solve per cage vertex, all sharing one operator, LANES (16 in float32)
     vertices at a time: multigrid-preconditioned conjugate gradients (why: see
-    :mod:`spacedeform.laplace`), until every lane's relative residual ``||b - Ax|| / ||b||`` is
+    :mod:`~spacedeform.coordinates.harmonic.laplace`), until every lane's relative residual ``||b - Ax|| / ||b||`` is
     at most ``tolerance`` (residuals scaled by the inverse diagonal). Memory: six grid vectors of LANES values, whatever V.
 
     **Weights.** Trilinear interpolation of the grid functions at the points; weights below
@@ -455,3 +456,16 @@ def _replace_rows(matrix, rows, dense_rows):
     replacement = sparse.csr_matrix(dense_rows.astype(matrix.dtype))
     placed = _scatter_rows(replacement, rows, matrix.shape[0])
     return (selector @ matrix + placed).tocsr()
+
+
+METHOD = Method(
+    name="harmonic", title="harmonic coordinates",
+    reference="Joshi, Meyer, DeRose, Green, Sanocki, SIGGRAPH 2007",
+    coordinates=harmonic_coordinates, domain="inside", gradients=True, face_weights=False, storage="sparse",
+    options=(Option("resolution", "grid cells along the cage's longest side (default 64)", flag="--resolution",
+                    type=int),
+             Option("outside", "points outside the cage: error, fixed or mvc (default error)", flag="--outside",
+                    choices=OUTSIDE_POLICIES),
+             Option("tolerance", "relative residual of the Laplace solves (default 1e-6)"),
+             Option("threshold", "weights below it are dropped (default 1e-5)"),
+             Option("keep_grid", "keep the solved grid for look-ups at new points")))

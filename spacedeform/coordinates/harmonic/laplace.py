@@ -27,7 +27,7 @@ dominate the norms). The reported residual is the same ratio recomputed from the
 """
 import numpy as np
 
-from .engine import LANES, NUMPY
+from ...backend.engine import LANES, NUMPY
 
 UNKNOWN = 2
 #: Fewest cells a coarse level may have along an axis.

@@ -26,20 +26,14 @@ from collections import namedtuple
 import numpy as np
 from scipy import sparse
 
-from .coordinates import Coordinates, as_query_points
-from .engine import LANES, NUMPY, canonical_dtype, resolve_device
-from .kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
-from .progress import progress_bar
+from ..backend.engine import LANES, NUMPY, canonical_dtype, resolve_device
+from ..backend.kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
+from ..backend.progress import progress_bar
+from ..mesh.queries import normalized_cage_frame, projected_barycentric, triangle_edge_table
+from ..tolerances import INSIDE_STEP, ON_CAGE
+from .base import Coordinates, as_query_points
+from .method import Method
 
-#: Within this distance (cage sizes) of a vertex, or this angular gap of a face or edge
-#: (pi minus the half perimeter of the spherical triangle), the twin interpolates on the face.
-ON_CAGE = 1e-10
-#: Kernel tolerances by float type: near the cage and far from it (cage sizes), the largest
-#: estimated relative rounding error of the weights, and the unit roundoff.
-KERNEL_TOLERANCES = {
-    "float32": dict(NEAR_TOLERANCE=1e-3, FAR_TOLERANCE=50.0, ERROR_TOLERANCE=1e-5, ROUNDING=6e-8),
-    "float64": dict(NEAR_TOLERANCE=1e-8, FAR_TOLERANCE=1e100, ERROR_TOLERANCE=1e-12, ROUNDING=1.2e-16),
-}
 #: Query points x triangles evaluated per NumPy block.
 TWIN_BLOCK = 1 << 20
 #: The shared-corner kernels keep their corners and edges in local memory when those fit in
@@ -48,8 +42,6 @@ TWIN_BLOCK = 1 << 20
 #: 100,000 points: 0.70 s shared, 0.83 s per triangle (it was 1.3x slower shared before the
 #: gradient sums moved to local memory).
 SHARED_BYTES = 2 << 20
-#: Where the twin takes one-sided derivatives of points on the cage (cage sizes inside).
-INSIDE_STEP = 1e-6
 #: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
 _ASIN_RATIO_TAYLOR = np.array([
     0.16666666666666666, 0.075, 0.044642857142857144, 0.030381944444444444, 0.022372159090909092,
@@ -59,11 +51,6 @@ _ASIN_RATIO_TAYLOR = np.array([
 #: One chunk of coordinates: points ``start:stop``, their ``(m, V)`` weights and, when asked
 #: for, their gradients (three ``(m, V)`` matrices, d/dx, d/dy, d/dz), else None.
 Chunk = namedtuple("Chunk", "start stop weights gradients")
-
-
-def normalized_cage_frame(cage, points):
-    """Points and cage vertices about the cage's centre, in units of its size."""
-    return (points - cage.centre) / cage.scale, (cage.vertices - cage.centre) / cage.scale
 
 
 def mean_value_weights_numpy(points, vertices, triangles, *, gradients=False):
@@ -219,7 +206,7 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
         rows = np.flatnonzero(on_face)
         faces = triangles[closest_face[rows]]
         weights[rows] = 0.0
-        bary = _projected_barycentric(points[rows], vertices[faces])
+        bary = projected_barycentric(points[rows], vertices[faces])
         for k in range(3):
             np.add.at(weights, (rows, faces[:, k]), bary[:, k])
     if gradients and (on_vertex.any() or on_face.any()):
@@ -237,17 +224,6 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
             f"mean value coordinates are undefined at {bad.sum()} points (total weight zero): "
             f"first block-local indices {np.flatnonzero(bad)[:10].tolist()}")
     return weights, derivative
-
-
-def _projected_barycentric(points, corners):
-    """Barycentric coordinates (clamped to the triangle) of points projected on triangles."""
-    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-    normal = np.cross(b - a, c - a)
-    area2 = _dot(normal, normal)
-    bary = np.stack([_dot(np.cross(c - b, points - b), normal), _dot(np.cross(a - c, points - c), normal),
-                     _dot(np.cross(b - a, points - a), normal)], axis=1) / area2[:, None]
-    bary = np.clip(bary, 0.0, None)
-    return bary / bary.sum(axis=1, keepdims=True)
 
 
 def weight_storage(n_points, n_vertices, dtype, device=None, *, gradients=False):
@@ -359,15 +335,6 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
 
-def triangle_edge_table(triangles):
-    """Unique undirected edges ``(E, 2)`` and, per triangle, the edge opposite each corner ``(F, 3)``."""
-    triangles = np.asarray(triangles, dtype=np.int64)
-    opposite = np.stack([triangles[:, [1, 2]], triangles[:, [2, 0]], triangles[:, [0, 1]]], axis=1)
-    keys = np.sort(opposite.reshape(-1, 2), axis=1)
-    edges, inverse = np.unique(keys, axis=0, return_inverse=True)
-    return edges, inverse.reshape(-1, 3)
-
-
 class _OpenCLMeanValue:
     """The mean value kernel bound to one cage on one device."""
 
@@ -387,8 +354,7 @@ class _OpenCLMeanValue:
         self.rows = 4 if gradients else 1  # output planes of (V, ncols): weights [, d/dx, d/dy, d/dz]
         self.dtype = engine.check_dtype(dtype)
         self.real = np.dtype(self.dtype).type
-        defines = dict(KERNEL_TOLERANCES[self.dtype])
-        defines["GAP_TOLERANCE"] = defines["NEAR_TOLERANCE"]
+        defines = {}
         if self.dtype == "float64":
             defines["DOUBLE_ASIN"] = 1
         cpu = bool(engine.device.type & cl.device_type.CPU)
@@ -518,3 +484,8 @@ class _OpenCLMeanValue:
         if self.gradients:
             return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1) / self.scale])
         return result.T
+
+
+METHOD = Method(name="mvc", title="mean value coordinates", reference="Ju, Schaefer, Warren, SIGGRAPH 2005",
+                coordinates=mean_value_coordinates, domain="everywhere", gradients=True, face_weights=False,
+                storage="vertex-major", weight_chunks=mean_value_weight_chunks)

@@ -22,6 +22,9 @@ nodes, and the corners of every interior or boundary cell have values.
 import numpy as np
 from scipy import ndimage, sparse
 
+from ...mesh.queries import closest_cage_points, winding_numbers
+from ...tolerances import INSIDE_SLACK
+
 #: Cells of margin around the cage's bounding box.
 MARGIN = 2
 #: Each axis' cell count is a multiple of this (three coarse multigrid levels at least).
@@ -32,9 +35,7 @@ EXTERIOR, BOUNDARY, INTERIOR = 0, 1, 2
 FIXED, UNKNOWN = 1, 2
 #: Enlargement of each cell in the overlap test, in cells.
 OVERLAP_EPSILON = 1e-6
-#: A point this close to the cage (in cage sizes, ``Cage.scale``) counts as inside.
-ON_CAGE = 1e-7
-#: Point x triangle pairs per block in the exact inside test.
+#: Candidate cells per block of the overlap test.
 BLOCK = 1 << 20
 
 
@@ -169,96 +170,8 @@ def locate(grid, points):
     return cell, q - cell, on_grid
 
 
-def winding_numbers(points, cage):
-    """Generalized winding number of each point (1 inside, 0 outside; Jacobson et al. 2013)."""
-    out = np.empty(len(points))
-    block = max(1, BLOCK // max(cage.n_triangles, 1))
-    corners = [cage.vertices[cage.triangles[:, k]] for k in range(3)]
-    for start in range(0, len(points), block):
-        p = points[start:start + block, None, :]
-        a, b, c = (x[None] - p for x in corners)
-        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-        det = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
-        div = (la * lb * lc + np.einsum("ptk,ptk->pt", a, b) * lc + np.einsum("ptk,ptk->pt", b, c) * la
-               + np.einsum("ptk,ptk->pt", c, a) * lb)
-        out[start:start + block] = (2 * np.arctan2(det, div)).sum(axis=1) / (4 * np.pi)
-    return out
-
-
-def distances_to_cage(points, cage):
-    """Euclidean distance from each point to the cage surface."""
-    out = np.empty(len(points))
-    block = max(1, BLOCK // max(cage.n_triangles, 1))
-    a, b, c = (cage.vertices[cage.triangles[:, k]] for k in range(3))
-    normal = np.cross(b - a, c - a)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    edges = [(a, b), (b, c), (c, a)]
-    for start in range(0, len(points), block):
-        p = points[start:start + block, None, :]
-        best = np.full((len(p), len(a)), np.inf)
-        for u, w in edges:
-            e = w - u
-            t = np.clip(np.einsum("ptk,tk->pt", p - u, e) / np.einsum("tk,tk->t", e, e), 0, 1)
-            best = np.minimum(best, np.linalg.norm(p - u - t[..., None] * e, axis=2))
-        # projection inside the triangle: the plane distance
-        height = np.einsum("ptk,tk->pt", p - a, normal)
-        foot = p - height[..., None] * normal
-        inside = np.ones(best.shape, dtype=bool)
-        for u, w in edges:
-            inside &= np.einsum("ptk,tk->pt", np.cross(w - u, foot - u), normal) >= 0
-        best = np.where(inside, np.minimum(best, np.abs(height)), best)
-        out[start:start + block] = best.min(axis=1)
-    return out
-
-
-def closest_cage_points(points, cage):
-    """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``."""
-    n = len(points)
-    best = np.full(n, np.inf)
-    best_triangle = np.zeros(n, dtype=np.int64)
-    best_point = np.zeros((n, 3))
-    block = max(1, BLOCK // max(cage.n_triangles, 1))
-    a, b, c = (cage.vertices[cage.triangles[:, k]] for k in range(3))
-    normal = np.cross(b - a, c - a)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    for start in range(0, n, block):
-        p = points[start:start + block, None, :]
-        candidates, lengths = [], []
-        for u, w in ((a, b), (b, c), (c, a)):
-            e = w - u
-            t = np.clip(np.einsum("ptk,tk->pt", p - u, e) / np.einsum("tk,tk->t", e, e), 0, 1)
-            q = u + t[..., None] * e
-            candidates.append(q)
-            lengths.append(np.linalg.norm(p - q, axis=2))
-        height = np.einsum("ptk,tk->pt", p - a, normal)
-        foot = p - height[..., None] * normal
-        inside = np.ones(height.shape, dtype=bool)
-        for u, w in ((a, b), (b, c), (c, a)):
-            inside &= np.einsum("ptk,tk->pt", np.cross(w - u, foot - u), normal) >= 0
-        candidates.append(foot)
-        lengths.append(np.where(inside, np.abs(height), np.inf))
-        lengths = np.stack(lengths)                                  # (4, P, T)
-        which = np.argmin(lengths, axis=0)                           # (P, T)
-        distance = np.take_along_axis(lengths, which[None], axis=0)[0]
-        tri = np.argmin(distance, axis=1)
-        rows = np.arange(len(p))
-        stacked = np.stack(candidates)                               # (4, P, T, 3)
-        best[start:start + len(p)] = distance[rows, tri]
-        best_triangle[start:start + len(p)] = tri
-        best_point[start:start + len(p)] = stacked[which[rows, tri], rows, tri]
-    corners = cage.vertices[cage.triangles[best_triangle]]           # (n, 3, 3)
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    r = best_point - corners[:, 0]
-    d11, d12, d22 = (np.einsum("ij,ij->i", x, y) for x, y in ((e1, e1), (e1, e2), (e2, e2)))
-    r1, r2 = np.einsum("ij,ij->i", r, e1), np.einsum("ij,ij->i", r, e2)
-    det = d11 * d22 - d12 * d12
-    beta, gamma = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
-    bary = np.clip(np.stack([1 - beta - gamma, beta, gamma], axis=1), 0, None)
-    return best_triangle, bary / bary.sum(axis=1, keepdims=True), best
-
-
 def points_inside(grid, cell_labels, points, cage):
-    """Which points lie inside the cage (or within ON_CAGE cage sizes of its surface).
+    """Which points lie inside the cage (or within INSIDE_SLACK cage sizes of its surface).
 
     Points in interior cells are inside and points off the grid or in exterior cells outside,
     from the classification alone; points in boundary cells get an exact test (generalized
@@ -273,7 +186,7 @@ def points_inside(grid, cell_labels, points, cage):
         exact = winding_numbers(p, cage) > 0.5
         undecided = np.flatnonzero(~exact)
         if undecided.size:
-            exact[undecided] = distances_to_cage(p[undecided], cage) <= ON_CAGE * cage.scale
+            exact[undecided] = closest_cage_points(p[undecided], cage)[2] <= INSIDE_SLACK * cage.scale
         inside[near] = exact
     return inside
 

@@ -24,7 +24,7 @@ The input grid is then sampled at ``x``. Per grid, the stages are:
    refined by Newton steps: with exact Jacobians from the first step where ``J`` is used later
    (``preserve_mass`` fog, vec3s grids: so det J and J v are exact at each voxel's converged
    ``x``), else with the interpolated inverse Jacobian (exact after ``CHORD_STEPS``). MVC is
-   evaluated through :func:`~spacedeform.mvc.mean_value_weight_chunks` (one kernel set-up,
+   evaluated through :func:`~spacedeform.coordinates.mvc.mean_value_weight_chunks` (one kernel set-up,
    weights and gradients used chunk by chunk). A voxel is converged when its residual
    ``|f(x) - y|``, measured in output voxels, is below ``tolerance`` (default 0.01 voxel). Voxels
    that do not converge within ``max_iterations``, and voxels whose ``x`` lies outside the rest
@@ -43,13 +43,17 @@ The input grid is then sampled at ``x``. Per grid, the stages are:
 
 Names, grid classes, vector types, transforms, per-grid and file metadata survive.
 """
-import inspect
 import time
 import warnings
 
 import numpy as np
 
-__all__ = ["Volume", "GridReport", "deform_volume", "VolumeError", "OutsideCageWarning"]
+from ...coordinates.registry import method_named
+from ...geometry.volume import Volume, VolumeError, grid_kind, import_openvdb
+from ...mesh.cage import Cage, CageError, as_cage, posed_positions
+from ...mesh.queries import inside_cage
+
+__all__ = ["GridReport", "deform_volume", "OutsideCageWarning"]
 
 #: Output leaf size (voxels per axis) and lattice spacing of the inverse map.
 LEAF = 8
@@ -65,72 +69,8 @@ GRADIENT_CHUNK = 1 << 14
 CHORD_STEPS = 3
 
 
-class VolumeError(ValueError):
-    """A volume or grid that cannot be deformed (unsupported grid type or transform, ...)."""
-
-
 class OutsideCageWarning(UserWarning):
     """Active voxels of the input lie outside the rest cage."""
-
-
-def _vdb():
-    from .io.vdb import _import_openvdb
-    return _import_openvdb()
-
-
-def grid_kind(grid):
-    """``"float"`` or ``"vec3s"`` for the grid types spacedeform handles, else a VolumeError."""
-    vdb = _vdb()
-    if isinstance(grid, vdb.FloatGrid):
-        return "float"
-    if isinstance(grid, vdb.Vec3SGrid):
-        return "vec3s"
-    raise VolumeError(f"grid {getattr(grid, 'name', '?')!r} has type {type(grid).__name__}; spacedeform "
-                      f"handles FloatGrid and Vec3SGrid only")
-
-
-class Volume:
-    """The grids of a .vdb file and the file's metadata.
-
-    Attributes
-    ----------
-    grids : list of pyopenvdb.FloatGrid or pyopenvdb.Vec3SGrid
-    metadata : dict
-        File-level metadata (e.g. ``creator``).
-    source : str or None
-        The file it was read from.
-    report : list of GridReport or None
-        Set on the result of :func:`deform_volume`: what happened to each grid.
-    """
-
-    def __init__(self, grids, metadata=None, *, source=None):
-        self.grids = list(grids)
-        for grid in self.grids:
-            grid_kind(grid)
-        self.metadata = dict(metadata or {})
-        self.source = source
-        self.report = None
-
-    @property
-    def names(self):
-        return [grid.name for grid in self.grids]
-
-    def __getitem__(self, name):
-        for grid in self.grids:
-            if grid.name == name:
-                return grid
-        raise KeyError(f"no grid named {name!r}; the volume has {self.names}")
-
-    def __len__(self):
-        return len(self.grids)
-
-    def __iter__(self):
-        return iter(self.grids)
-
-    def __repr__(self):
-        parts = [f"{g.name!r}: {type(g).__name__} {g.gridClass}, {g.activeVoxelCount()} active"
-                 for g in self.grids]
-        return f"Volume({'; '.join(parts)})"
 
 
 class GridReport:
@@ -194,37 +134,31 @@ class CageMap:
     """The deformation ``f`` of a cage method, evaluated chunk by chunk, with its Jacobians."""
 
     def __init__(self, cage, posed, method, *, dtype, device, options):
-        from .binding import _method
-
-        self.function, _ = _method(method)
-        self.method = method
+        self.method = method_named(method)
+        self.function = self.method.coordinates
         self.cage, self.posed = cage, posed
         self.dtype, self.device = dtype, device
-        parameters = inspect.signature(self.function).parameters
-        self.has_gradients = "gradients" in parameters
-        self.options = dict(options)
-        if "outside" in parameters and "outside" not in self.options:
+        self.has_gradients = self.method.gradients
+        self.options = dict(self.method.check_options(options))
+        if self.method.domain == "inside" and "outside" not in self.options:
             # inside-only methods: points outside the cage get background anyway; MVC keeps the
             # map defined there, so that the forward image and Newton's iterates can cross it
             self.options["outside"] = "mvc"
         self.options.pop("gradients", None)
         self.evaluations = 0
-        from .mvc import mean_value_coordinates
-
-        self._chunked = self.function is mean_value_coordinates and not self.options
+        self._chunked = self.method.weight_chunks is not None and not self.options
         self._offsets = np.asarray(posed, dtype=np.float64) - cage.centre
-        self._storage = {}   # Green: storage reused by every chunk, per gradients flag
+        self._storage = {}   # reusable storage (Green's): one for every chunk, per gradients flag
 
     def _coordinates(self, points, gradients):
         extra = {"gradients": True} if gradients else {}
-        if self.method == "green":
+        if self.method.reusable_storage is not None:
             # one storage for all the chunks: fresh memory for each would cost more than the
-            # kernel's writes (1.5e6 points, 162 vertices: 1.22 s against 0.88 s kernel time)
+            # kernel's writes (Green, 1.5e6 points, 162 vertices: 1.22 s against 0.88 s kernel time)
             if gradients not in self._storage:
-                from .green import green_storage
-
-                self._storage[gradients] = green_storage(GRADIENT_CHUNK if gradients else CHUNK, self.cage,
-                                                         dtype=self.dtype, device=self.device, gradients=gradients)
+                self._storage[gradients] = self.method.reusable_storage(
+                    GRADIENT_CHUNK if gradients else CHUNK, self.cage, dtype=self.dtype, device=self.device,
+                    gradients=gradients)
             extra["out"] = self._storage[gradients]
         return self.function(points, self.cage, dtype=self.dtype, device=self.device, progress=False,
                              **self.options, **extra)
@@ -254,11 +188,9 @@ class CageMap:
         return (moved, result) if jacobians else moved
 
     def _mvc_chunks(self, points, moved, jacobians):
-        """MVC through :func:`~spacedeform.mvc.mean_value_weight_chunks`: one kernel set-up for all
-        the points, weights (and gradients) used chunk by chunk and never held all at once."""
-        from .mvc import mean_value_weight_chunks
-
-        for chunk in mean_value_weight_chunks(points, self.cage, dtype=self.dtype, device=self.device,
+        """Through the method's weight chunks (MVC's): one kernel set-up for all the points,
+        weights (and gradients) used chunk by chunk and never held all at once."""
+        for chunk in self.method.weight_chunks(points, self.cage, dtype=self.dtype, device=self.device,
                                               progress=False, gradients=jacobians is not None):
             offsets = self._offsets.astype(chunk.weights.dtype)
             rows = slice(chunk.start, chunk.stop)
@@ -281,8 +213,6 @@ class CageMap:
     def posed_guess(self, targets):
         """First guess of f^-1: coordinates of the targets w.r.t. the posed cage, applied to the rest cage
         (the targets themselves where the posed cage is not a valid cage)."""
-        from .cage import Cage, CageError
-
         try:
             posed_cage = Cage(self.posed, self.cage.triangles)
         except CageError:
@@ -469,8 +399,6 @@ def inside_rest_cage(index_points, cage, to_world, to_index):
     tested point by point. Hierarchical: points are grouped by boxes of 32, then 8, then 4 voxels;
     a box that no cage triangle can cut (:func:`_boxes_cut`) takes the winding number at its
     centre, the points of boxes cut at the finest level are tested one by one."""
-    from .outside import inside_cage
-
     n = len(index_points)
     result = np.zeros(n, dtype=bool)
     if n == 0:
@@ -627,9 +555,6 @@ def _newton(fmap, targets, x, to_voxels, tolerance, iterations, jacobian_inverse
 
 def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False):
     """The grid deformed by ``fmap`` (a :class:`CageMap`), and its :class:`GridReport`."""
-    from .outside import inside_cage
-
-    vdb = _vdb()
     kind = grid_kind(grid)
     report = GridReport(grid.name, kind, grid.gridClass)
     report.tolerance = tolerance
@@ -801,8 +726,6 @@ def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=
 
 def _count_outside(grid, kind, leaves, background, to_world, cage):
     """Active (non-background) voxels of these leaves that lie outside the rest cage."""
-    from .outside import inside_cage
-
     shape = (LEAF,) * 3 + ((3,) if kind == "vec3s" else ())
     block = np.empty(shape, dtype=np.float32)
     offsets = np.stack(np.meshgrid(*(np.arange(LEAF),) * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -821,7 +744,7 @@ def _count_outside(grid, kind, leaves, background, to_world, cage):
 
 def _rebuild_level_set(warped, grid, background):
     """A narrow-band level set with the input's half width from warped signed values (mesh round trip)."""
-    vdb = _vdb()
+    vdb = import_openvdb()
     warped.signedFloodFill()
     points, triangles, quads = warped.convertToPolygons(isovalue=0.0, adaptivity=0.0)
     voxel = float(np.mean(grid.transform.voxelSize()))
@@ -860,7 +783,7 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
     cage : Cage or path
     posed_cage : Cage, (V, 3) array_like or path
     method : str
-        A key of :data:`spacedeform.binding.METHODS`.
+        A key of :data:`spacedeform.coordinates.METHODS`.
     grids : sequence of str, optional
         Names of the grids to deform (default: all); the others are copied unchanged.
     preserve_mass : bool
@@ -877,8 +800,6 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
     Volume
         With ``report``: a :class:`GridReport` per grid.
     """
-    from .binding import as_cage, posed_positions
-
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be a Volume, not {type(volume).__name__}")
     if not (np.isfinite(tolerance) and tolerance > 0):

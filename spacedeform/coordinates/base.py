@@ -1,7 +1,8 @@
 """Cage coordinates of a set of points, and the deformation they define."""
 import numpy as np
 
-from .geometry import GeometryError, check_finite
+from ..geometry import GeometryError, check_finite
+from .stretch import stretched_face_normals
 
 
 def as_query_points(points, name="points"):
@@ -110,8 +111,6 @@ class Coordinates:
             raise GradientsMissing(
                 f"these {self.method} coordinates were computed without gradients; compute them with "
                 f"gradients=True (spacedeform.bind(..., gradients=True), or 'spacedeform bind --gradients')")
-        from .jacobians import jacobians_from_gradients
-
         posed = self.cage.posed_vertices(posed)
         face_vectors = self._face_vectors(posed) if self.face_gradients is not None else None
         jacobians = jacobians_from_gradients(self.gradients, self.cage, posed, self.face_gradients, face_vectors)
@@ -120,8 +119,6 @@ class Coordinates:
         return jacobians
 
     def _face_vectors(self, posed):
-        from .green import stretched_face_normals
-
         return stretched_face_normals(self.cage, posed)
 
 
@@ -134,6 +131,17 @@ def _product(matrix, vectors):
     """``matrix @ vectors`` in the matrix's precision, returned as float64."""
     result = matrix @ vectors.astype(matrix.dtype)
     return np.asarray(result, dtype=np.float64)
+
+
+def jacobians_from_gradients(gradients, cage, posed_vertices, face_gradients=None, face_vectors=None):
+    """``J[p, a, b] = dx'_a / dx_b`` ``(n, 3, 3)`` from weight gradients (three (n, V) matrices),
+    plus Green's face terms when given. Uses ``posed - centre``: gradients of weights that sum to
+    one sum to zero."""
+    offsets = posed_vertices - cage.centre
+    columns = [_product(g, offsets) for g in gradients]
+    if face_gradients is not None:
+        columns = [c + _product(g, face_vectors) for c, g in zip(columns, face_gradients)]
+    return np.stack(columns, axis=2)
 
 
 def apply_weights(weights, cage, posed_vertices):

@@ -33,17 +33,19 @@ integration by runs and prefix sums, winding numbers summed in the set-up) and
 ``kernels/pmvc.cl``.
 
 Only points inside the cage have coordinates; the ``outside=`` policies are those of
-:mod:`spacedeform.outside`. Points are expressed about the cage's centre and in units of its
-size before they reach the kernel (:func:`spacedeform.mvc.normalized_cage_frame`).
+"outside" policies of :mod:`spacedeform.coordinates.outside`. Points are expressed about the cage's centre and in units of its
+size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_cage_frame`).
 """
 import numpy as np
 
-from .coordinates import as_query_points
-from .engine import NUMPY, resolve_device
-from .mvc import normalized_cage_frame
-from .outside import (FORMS, AnchoredCoordinates, apply_outside_policy, check_outside_policy,
-                      inside_cage, winding_numbers)
-from .progress import progress_bar
+from ..backend.engine import NUMPY, resolve_device
+from ..backend.progress import progress_bar
+from ..mesh.queries import inside_cage, normalized_cage_frame
+from .base import as_query_points
+from .method import Method, Option
+from .outside import FORMS, OUTSIDE_POLICIES, AnchoredCoordinates, apply_outside_policy, check_outside_policy
+
+__all__ = ["positive_mean_value_coordinates", "positive_mean_value_weights_numpy"]
 
 RESOLUTIONS = (8, 128)
 QUADRATURES = ("midpoint", "moment")
@@ -390,7 +392,7 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     progress : bool
         Show a progress bar (only on a terminal).
     outside : {"error", "fixed", "mvc"}
-        Points outside the cage: see :mod:`spacedeform.outside`.
+        Points outside the cage: see "outside" policies of :mod:`spacedeform.coordinates.outside`.
     form : {"position", "displacement"}
         How :meth:`Coordinates.deform` uses the weights (see the module's documentation).
     quadrature : {"midpoint", "moment"}
@@ -448,4 +450,15 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     return AnchoredCoordinates(weights, cage, "pmvc", parameters, rest_points=points, inside=inside)
 
 
-__all__ = ["positive_mean_value_coordinates", "positive_mean_value_weights_numpy", "winding_numbers"]
+METHOD = Method(
+    name="pmvc", title="positive mean value coordinates", reference="Lipman, Kopf, Cohen-Or, Levin, SGP 2007",
+    coordinates=positive_mean_value_coordinates, domain="inside", gradients=False, face_weights=False,
+    storage="point-major",
+    options=(Option("resolution", "cube-map pixels per face side, 8 to 128 (default 32)", flag="--resolution",
+                    type=int),
+             Option("outside", "points outside the cage: error, fixed or mvc (default error)", flag="--outside",
+                    choices=OUTSIDE_POLICIES),
+             Option("form", "position: p' = sum w c'; displacement: p' = p + sum w (c' - c) (default position)",
+                    flag="--form", choices=FORMS),
+             Option("quadrature", "per-pixel rule: midpoint or moment (default midpoint)", flag="--quadrature",
+                    choices=QUADRATURES)))

@@ -7,22 +7,39 @@ import argparse
 import sys
 import time
 
-from . import __version__
+import numpy
+
+from ..coordinates.registry import METHODS, method_named
+from ..deformation.binding import Binding, BindingError, bind
+from ..deformation.one_pass import deform
+from ..geometry.volume import Volume
+from ..io import read, write
+from ..mesh.cage import as_cage, validate_cage_file
+from ..backend.engine import device_report
+from ..version import __version__
+from .demo import run_demo
 
 _FAILURES = (ValueError, TypeError, OSError, RuntimeError)
 
 
-def _add_engine_options(parser):
-    from .binding import METHODS
+def _flagged_options():
+    """``{flag: [(method, option), ...]}`` for every method option that has a command-line flag."""
+    flags = {}
+    for method in METHODS.values():
+        for option in method.options:
+            if option.flag:
+                flags.setdefault(option.flag, []).append((method, option))
+    return flags
 
+
+def _add_engine_options(parser):
     parser.add_argument("--method", default="mvc", choices=sorted(METHODS),
-                        help="coordinate method (default: mvc)")
-    parser.add_argument("--resolution", type=int, default=None,
-                        help="harmonic: grid cells along the cage's longest side; "
-                             "pmvc: cube-map pixels per face side (default: the method's)")
-    parser.add_argument("--outside", default=None, choices=("error", "fixed", "mvc"),
-                        help="methods defined inside the cage only: what to do with points outside "
-                             "(default: error)")
+                        help="coordinate method: " + "; ".join(f"{name}: {METHODS[name].title}"
+                                                               for name in sorted(METHODS)) + " (default: mvc)")
+    for flag, declared in sorted(_flagged_options().items()):
+        option = declared[0][1]
+        parser.add_argument(flag, dest=option.name, default=None, type=option.type, choices=option.choices,
+                            help="; ".join(f"{method.name}: {o.help}" for method, o in declared))
     parser.add_argument("--device", default=None,
                         help="numpy, cpu, gpu, P:D or a name substring (default: $SPACEDEFORM_DEVICE, "
                              "else the first GPU, else the first OpenCL device)")
@@ -35,9 +52,23 @@ def _add_quiet(parser):
 
 
 def _method_options(args):
-    """The method options given on the command line (those left out take the method's defaults)."""
-    names = ("resolution", "outside", "gradients")
-    return {name: getattr(args, name) for name in names if getattr(args, name, None) not in (None, False)}
+    """The options of ``args.method`` given on the command line (those left out take the method's
+    defaults); a flag that the method does not have is an error naming the methods that do."""
+    method = method_named(args.method)
+    given = {}
+    for flag, declared in _flagged_options().items():
+        name = declared[0][1].name
+        if getattr(args, name, None) is None:
+            continue
+        if name not in method.option_names:
+            owners = ", ".join(m.name for m, _ in declared)
+            raise ValueError(f"{flag} does not apply to method {method.name} (it is an option of {owners})")
+        given[name] = getattr(args, name)
+    if getattr(args, "gradients", False):
+        if not method.gradients:
+            raise ValueError(f"method {method.name} has no gradients (--gradients)")
+        given["gradients"] = True
+    return given
 
 
 def _add_jacobian_options(parser):
@@ -54,14 +85,9 @@ def _say(args, message):
 
 
 def _deform(args):
-    from .binding import as_cage, deform
-    from .io import read, write
-
     start = time.perf_counter()
     geometry = read(args.input)
     cage = as_cage(args.cage)
-    from .volume import Volume
-
     if isinstance(geometry, Volume):
         result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
                         device=args.device, progress=not args.quiet, grids=args.grids,
@@ -83,9 +109,6 @@ def _deform(args):
 
 
 def _bind(args):
-    from .binding import bind
-    from .io import read
-
     start = time.perf_counter()
     geometry = read(args.input)
     binding = bind(geometry, args.cage, method=args.method, dtype=args.precision, device=args.device,
@@ -96,9 +119,6 @@ def _bind(args):
 
 
 def _apply(args):
-    from .binding import Binding, BindingError
-    from .io import read, write
-
     binding = Binding.load(args.binding)
     source = args.input or binding.source
     if not source:
@@ -109,16 +129,12 @@ def _apply(args):
 
 
 def _validate_cage(args):
-    from .cage import validate_cage_file
-
     ok, text = validate_cage_file(args.file)
     print(text)
     return 0 if ok else 1
 
 
 def _info(args):
-    from .engine import device_report
-    import numpy
 
     print(f"spacedeform {__version__}, numpy {numpy.__version__}, python {sys.version.split()[0]}")
     for line in device_report():
@@ -126,8 +142,6 @@ def _info(args):
 
 
 def _demo(args):
-    from .demo import run_demo
-
     run_demo(args.outdir, n_points=args.points, device=args.device, dtype=args.precision,
              progress=not args.quiet)
 

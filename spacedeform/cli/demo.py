@@ -11,7 +11,11 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-from .io.atomic import atomic_output
+from ..deformation.one_pass import deform
+from ..geometry import TriangleMesh, Volume
+from ..io import write
+from ..io.atomic import atomic_output
+from ..mesh.cage import Cage
 
 __all__ = ["run_demo", "before_after_picture", "volume_demo"]
 
@@ -166,11 +170,7 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
         ``total``), ``paths`` (name -> pathlib.Path of each file written), ``n_points``,
         ``cage_vertices``, ``cage_triangles`` and ``outdir``.
     """
-    from spacedeform.binding import deform
-    from spacedeform.cage import Cage
     from spacedeform.datasets import posed_cage, scan_cage, synthetic_scan
-    from spacedeform.geometry import TriangleMesh
-    from spacedeform.io import write
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -248,11 +248,7 @@ def volume_demo(outdir, *, device=None, dtype="float32", progress=True, voxel_si
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from spacedeform.binding import deform
-    from spacedeform.cage import Cage
     from spacedeform.datasets import fog_sphere, volume_cage
-    from spacedeform.io import write
-    from spacedeform.volume import Volume
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Points outside the cage, for the methods defined only inside it (harmonic, positive mean value).
 
-One implementation of the inside test and of the ``outside=`` policies, shared by those methods:
+One implementation of the ``outside=`` policies, shared by those methods:
 
 ``"error"`` (the default)
     Raise a ``ValueError`` that counts the outside points and locates the first of them.
@@ -15,19 +15,16 @@ One implementation of the inside test and of the ``outside=`` policies, shared b
     surface (both interpolate the cage there), but not smooth, and the outside weights may be
     negative. Costs one MVC evaluation of the outside points.
 
-Inside means a generalized winding number above one half (the sum of the signed solid angles of
-the cage triangles over 4 pi: 1 inside, 0 outside, 1/2 on the surface), so the test is robust for
-points near the surface and needs no ray parity.
+Inside means a generalized winding number above one half
+(:func:`spacedeform.mesh.queries.inside_cage`), so the test is robust for points near the surface
+and needs no ray parity.
 """
 import numpy as np
 
-from .coordinates import Coordinates, apply_weights
+from .base import Coordinates, apply_weights
+from .mvc import mean_value_coordinates
 
 OUTSIDE_POLICIES = ("error", "fixed", "mvc")
-#: NumPy winding-number evaluations per block (points x triangles).
-_BLOCK = 1 << 21
-#: Winding numbers this close to 1/2 from a float32 kernel are recomputed in float64.
-AMBIGUOUS = 1e-3
 
 
 def check_outside_policy(outside):
@@ -35,42 +32,6 @@ def check_outside_policy(outside):
     if outside not in OUTSIDE_POLICIES:
         raise ValueError(f"outside must be one of {', '.join(map(repr, OUTSIDE_POLICIES))}, not {outside!r}")
     return outside
-
-
-def winding_numbers(points, cage):
-    """Generalized winding numbers ``(n,)`` float64 of ``points`` with respect to ``cage``."""
-    points = np.asarray(points, dtype=np.float64)
-    local = (points - cage.centre) / cage.scale
-    vertices = (cage.vertices - cage.centre) / cage.scale
-    corners = [vertices[cage.triangles[:, k]] for k in range(3)]
-    out = np.empty(len(points))
-    block = max(1, _BLOCK // max(1, len(cage.triangles)))
-    for start in range(0, len(points), block):
-        p = local[start:start + block, None, :]
-        a, b, c = (corner[None] - p for corner in corners)
-        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-        det = np.einsum("ptd,ptd->pt", a, np.cross(b, c))
-        dot = lambda x, y: np.einsum("ptd,ptd->pt", x, y)  # noqa: E731
-        denominator = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
-        out[start:start + block] = 2.0 * np.arctan2(det, denominator).sum(axis=1) / (4.0 * np.pi)
-    return out
-
-
-def inside_cage(points, cage, *, winding=None):
-    """``(n,)`` bool: which points lie inside ``cage`` (winding number above 1/2).
-
-    ``winding``: winding numbers already computed (e.g. by a float32 kernel); those within
-    :data:`AMBIGUOUS` of 1/2 are recomputed here in float64.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if winding is None:
-        winding = winding_numbers(points, cage)
-    else:
-        winding = np.array(winding, dtype=np.float64)
-        unsure = np.flatnonzero(np.abs(winding - 0.5) < AMBIGUOUS)
-        if unsure.size:
-            winding[unsure] = winding_numbers(points[unsure], cage)
-    return winding > 0.5
 
 
 def outside_message(points, inside, method):
@@ -99,8 +60,6 @@ def apply_outside_policy(weights, points, cage, inside, outside, method, *, dtyp
     if outside == "fixed":
         weights[rows] = 0
     else:
-        from .mvc import mean_value_coordinates
-
         mvc = mean_value_coordinates(points[rows], cage, dtype=dtype, device=device, progress=progress)
         weights[rows] = np.asarray(mvc.weights, dtype=weights.dtype)
     return weights

@@ -1,0 +1,58 @@
+"""Deform geometry from a rest cage to a posed cage in one pass.
+
+For methods with weight chunks, bind and apply are fused chunk by chunk: the full weight matrix
+is never held, so memory is bounded by the chunk size, not by the point count. Volumes are
+deformed by inverse mapping (:mod:`spacedeform.deformation.volume`).
+"""
+import numpy as np
+
+from ..coordinates.base import apply_weights, jacobians_from_gradients
+from ..coordinates.registry import method_named
+from ..geometry.volume import Volume
+from ..mesh.cage import as_cage, posed_positions
+from .binding import points_of
+from .jacobians import DerivedAttributes
+from .volume import deform_volume
+
+
+def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=None, progress=True,
+           vectors=(), distortion=False, **options):
+    """``geometry`` deformed from ``cage`` to ``posed_cage`` in one pass.
+
+    For methods with weight chunks (``Method.weight_chunks``: ``"mvc"``), bind and apply are fused chunk by chunk: each
+    chunk's weights are used and dropped, so peak memory is bounded by the chunk size whatever the
+    point count. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
+    attribute kept. Point-cloud normals, ``vectors`` (names of (n, 3) attributes transformed by
+    the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
+    Jacobian where the method has gradients; mesh normals are recomputed from the faces.
+
+    A :class:`~spacedeform.geometry.Volume` is deformed by inverse mapping instead
+    (:func:`spacedeform.deformation.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
+    ``tolerance=`` and ``max_iterations=`` in ``options``).
+    """
+    if isinstance(geometry, Volume):
+        return deform_volume(geometry, cage, posed_cage, method, dtype=dtype, device=device,
+                             progress=progress, **options)
+    spec = method_named(method)
+    spec.check_options(options)
+    cage = as_cage(cage)
+    posed = posed_positions(cage, posed_cage)
+    points = points_of(geometry)
+    derived = DerivedAttributes(geometry, vectors, distortion)
+    with_gradients = derived.needed and spec.gradients
+    if derived.needs_jacobian and not with_gradients:
+        raise ValueError(f"method {method!r} has no gradients: vectors and distortion need them")
+    if with_gradients:
+        options = dict(options, gradients=True)
+    if spec.weight_chunks is None:
+        coordinates = spec.coordinates(points, cage, dtype=dtype, device=device, progress=progress, **options)
+        if with_gradients:
+            derived.add(slice(None), coordinates.jacobians(posed))
+        return derived.moved(geometry, coordinates.deform(posed), exact_normals=with_gradients)
+    moved = np.empty_like(points)
+    for chunk in spec.weight_chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
+        rows = slice(chunk.start, chunk.stop)
+        moved[rows] = apply_weights(chunk.weights, cage, posed)
+        if with_gradients:
+            derived.add(rows, jacobians_from_gradients(chunk.gradients, cage, posed))
+    return derived.moved(geometry, moved, exact_normals=with_gradients)

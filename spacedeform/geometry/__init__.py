@@ -1,0 +1,8 @@
+"""What a cage deforms: point clouds, triangle meshes, polygon soups (``kinds``), OpenVDB volumes
+(``volume``), and their normals (``normals``)."""
+from .kinds import GeometryError, PointCloud, PolygonSoup, TriangleMesh, check_finite, fan_triangulate
+from .normals import face_normals, transported_normals, vertex_normals
+from .volume import Volume, VolumeError
+
+__all__ = ["GeometryError", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "VolumeError", "check_finite",
+           "face_normals", "fan_triangulate", "transported_normals", "vertex_normals"]

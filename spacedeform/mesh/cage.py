@@ -1,0 +1,294 @@
+"""Closed triangle cages: the validated class, its orientation, hash, poses and loading.
+
+A :class:`Cage` is the control polyhedron of every coordinate method in spacedeform. It is validated on
+construction: it must be a closed, manifold, consistently and outwardly oriented triangle surface with
+finite coordinates and no degenerate or duplicate triangles. Every problem found is collected and a single
+:class:`CageError` names them all (most basic first), with counts and the offending indices.
+"""
+import hashlib
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..io import read
+from .validation import (analyse, centre_scale, face_cross_products, listing, plural,
+                         problems_message, report_text, signed_volume)
+
+__all__ = ["Cage", "CageError", "as_cage", "posed_positions", "validate_cage_file"]
+
+
+class CageError(ValueError):
+    """A cage is not a valid closed triangle cage.
+
+    ``problems`` holds one line per problem found, most basic first; the message lists them all.
+    """
+
+    def __init__(self, message, problems=None):
+        super().__init__(message)
+        self.problems = list(problems) if problems is not None else [message]
+
+
+def _read_mesh(path):
+    mesh = read(path, kind="mesh")
+    notes = []
+    n = int(getattr(mesh, "triangulated", 0) or 0)
+    if n:
+        notes.append(_triangulation_note(n, getattr(mesh, "faces", None), len(mesh.triangles)))
+    return mesh, notes
+
+
+def _triangulation_note(n, faces, n_triangles):
+    """'triangulated 6 quads into 12 triangles' (or '... 6 faces with more than 3 corners ...')."""
+    try:
+        sizes = np.array([len(f) for f in faces]) if faces is not None else None
+    except TypeError:
+        sizes = None
+    if sizes is not None and sizes.size and int((sizes > 3).sum()) == n:
+        big = sizes[sizes > 3]
+        what = plural(n, "quad") if (big == 4).all() else f"{plural(n, 'face')} with more than 3 corners"
+        return (f"triangulated {what} into {int((big - 2).sum())} triangles (fans); the cage has "
+                f"{n_triangles} triangles")
+    return f"triangulated {plural(n, 'face')} with more than 3 corners (fans); the cage has {n_triangles} triangles"
+
+
+def _flip(triangles):
+    t = np.array(triangles)
+    return t[:, [0, 2, 1]]
+
+
+class Cage:
+    """A closed, manifold, outward-oriented triangle cage, validated on construction.
+
+    Parameters
+    ----------
+    vertices : (V, 3) array_like of float
+        Cage vertex positions; copied to a read-only float64 array.
+    triangles : (F, 3) array_like of int
+        Vertex indices of each triangle, counter-clockwise seen from outside; copied to read-only int64.
+
+    Raises
+    ------
+    CageError
+        Listing every problem found (shape/dtype, index range, vertex count, non-finite coordinates,
+        degenerate and duplicate triangles, boundary edges, non-manifold edges and vertices, inconsistent
+        and inward orientation), each with its count and the offending indices.
+
+    Attributes
+    ----------
+    vertices : (V, 3) ndarray of float64, read-only
+    triangles : (F, 3) ndarray of int64, read-only
+    unreferenced_vertices : (k,) ndarray of int64
+        Vertices used by no triangle: allowed, and reported in ``notes``.
+    notes : list of str
+        What was done or noticed while building the cage (triangulation, flips, unreferenced vertices).
+    """
+
+    def __init__(self, vertices, triangles):
+        self._build(vertices, triangles, [], "")
+
+    def _build(self, vertices, triangles, notes, context):
+        a = analyse(vertices, triangles)
+        if a.problems:
+            raise CageError(problems_message(a.problems, context), a.problems)
+        v, t = a.vertices, a.triangles
+        v.flags.writeable = False
+        t.flags.writeable = False
+        self._vertices, self._triangles = v, t
+        self._analysis = a
+        unref = a.unreferenced.copy()
+        unref.flags.writeable = False
+        self._unreferenced = unref
+        self.notes = list(notes)
+        if unref.size:
+            self.notes.append(f"{plural(unref.size, 'unreferenced vertex', 'unreferenced vertices')}: "
+                              f"[{listing(unref)}]")
+        self._centre, self._scale = centre_scale(a.bbox)
+        self._centre.flags.writeable = False
+
+    @classmethod
+    def _make(cls, vertices, triangles, notes, context="", orient=False):
+        if orient:
+            a = analyse(vertices, triangles)
+            if a.signed_volume is not None and a.signed_volume < 0 and (
+                    not a.problems or all(p.startswith("inward orientation") for p in a.problems)):
+                triangles = _flip(a.triangles)
+                notes = list(notes) + [
+                    f"flipped all {len(triangles)} triangles (the signed volume was negative)"]
+        cage = cls.__new__(cls)
+        cage._build(vertices, triangles, notes, context)
+        return cage
+
+    @classmethod
+    def oriented(cls, vertices, triangles):
+        """Build a cage, flipping every triangle when the signed volume is negative.
+
+        Only a wholly inward cage is fixed; inconsistent orientation (some faces flipped) is still an error.
+        """
+        return cls._make(vertices, triangles, [], orient=True)
+
+    @classmethod
+    def load(cls, path, *, orient=False):
+        """Read a cage from an OBJ, PLY or OFF file (polygons are fan-triangulated, with a warning).
+
+        Parameters
+        ----------
+        path : str or path-like
+        orient : bool, keyword-only
+            Flip every triangle when the cage points inwards (as :meth:`oriented`).
+        """
+        mesh, notes = _read_mesh(path)
+        for note in notes:
+            warnings.warn(f"{path}: {note}", stacklevel=2)
+        return cls._make(mesh.vertices, mesh.triangles, notes, context=str(path), orient=orient)
+
+    # --- data ----------------------------------------------------------------------------------------
+    @property
+    def vertices(self):
+        """(V, 3) read-only ndarray of float64."""
+        return self._vertices
+
+    @property
+    def triangles(self):
+        """(F, 3) read-only ndarray of int64."""
+        return self._triangles
+
+    @property
+    def unreferenced_vertices(self):
+        """Indices of vertices that no triangle uses."""
+        return self._unreferenced
+
+    @property
+    def n_vertices(self):
+        return len(self._vertices)
+
+    @property
+    def n_triangles(self):
+        return len(self._triangles)
+
+    @property
+    def centre(self):
+        """(3,) ndarray: centre of the bounding box of the referenced vertices."""
+        return self._centre
+
+    @property
+    def scale(self):
+        """Half the bounding-box diagonal; the engine works on ``(p - centre) / scale``."""
+        return self._scale
+
+    def face_normals(self):
+        """(F, 3) ndarray of float64: unit outward normal of each triangle."""
+        _, cr = face_cross_products(self._vertices, self._triangles, self._centre)
+        return cr / np.linalg.norm(cr, axis=1, keepdims=True)
+
+    def face_areas(self):
+        """(F,) ndarray of float64: area of each triangle."""
+        _, cr = face_cross_products(self._vertices, self._triangles, self._centre)
+        return 0.5 * np.linalg.norm(cr, axis=1)
+
+    def signed_volume(self):
+        """Signed enclosed volume (positive: the faces point outwards)."""
+        return signed_volume(self._vertices, self._triangles, self._centre)
+
+    def hash(self):
+        """Hex SHA-256 of vertices (float64 little-endian, -0.0 as 0.0) then triangles (int64 little-endian)."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self._vertices + 0.0, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self._triangles, dtype="<i8").tobytes())
+        return h.hexdigest()
+
+    def posed_vertices(self, posed):
+        """Vertex positions of a pose of this cage.
+
+        Parameters
+        ----------
+        posed : Cage or (V, 3) array_like of float
+            A cage with the same triangles, or the posed vertex positions.
+
+        Returns
+        -------
+        (V, 3) ndarray of float64, a new array.
+
+        Raises
+        ------
+        CageError
+            When the vertex count or the triangles differ, or a coordinate is not finite.
+        """
+        nv = len(self._vertices)
+        if isinstance(posed, Cage):
+            if len(posed.vertices) != nv:
+                raise CageError(f"posed cage has {len(posed.vertices)} vertices, the rest cage has {nv}")
+            if posed.triangles.shape != self._triangles.shape:
+                raise CageError(
+                    f"posed cage has {len(posed.triangles)} triangles, the rest cage has {len(self._triangles)}")
+            diff = np.flatnonzero((posed.triangles != self._triangles).any(axis=1))
+            if diff.size:
+                raise CageError(
+                    f"posed cage has different triangles from the rest cage: "
+                    f"{plural(diff.size, 'triangle')} differ: {listing(diff)}")
+            p = np.array(posed.vertices, dtype=np.float64)
+        else:
+            try:
+                p = np.array(posed, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise CageError(f"posed vertices must be a ({nv}, 3) array of real numbers: {exc}") from None
+            if p.ndim == 2 and p.shape[1] == 3 and p.shape[0] != nv:
+                raise CageError(f"posed cage has {p.shape[0]} vertices, the rest cage has {nv}")
+            if p.shape != (nv, 3):
+                raise CageError(f"posed vertices must have shape ({nv}, 3), got {p.shape}")
+        bad = np.flatnonzero(~np.isfinite(p).all(axis=1))
+        if bad.size:
+            raise CageError(
+                f"posed cage has {plural(bad.size, 'vertex', 'vertices')} with non-finite coordinates: "
+                f"{listing(bad)}")
+        return p
+
+    def report(self):
+        """Multi-line, human-readable summary: counts, topology, signed volume, bounding box, notes."""
+        return report_text(self._analysis, self.notes)
+
+    def __repr__(self):
+        return f"Cage({len(self._vertices)} vertices, {len(self._triangles)} triangles)"
+
+
+def validate_cage_file(path):
+    """Check a cage file; never raises.
+
+    Returns
+    -------
+    ok : bool
+        True when the file holds a valid cage (as :class:`Cage` would accept it).
+    text : str
+        A report listing every problem found (not just the first), plus counts and topology.
+    """
+    try:
+        mesh, notes = _read_mesh(path)
+    except Exception as exc:  # unreadable, missing, unknown format: all reported, not raised
+        return False, f"{path}: cannot read the file: {exc}"
+    a = analyse(mesh.vertices, mesh.triangles)
+    if a.unreferenced.size:
+        notes.append(f"{plural(a.unreferenced.size, 'unreferenced vertex', 'unreferenced vertices')} "
+                     f"(allowed): [{listing(a.unreferenced)}]")
+    return not a.problems, report_text(a, notes, title=str(Path(path)))
+
+
+def as_cage(cage):
+    """A :class:`Cage` from a Cage or a cage file path."""
+    if isinstance(cage, Cage):
+        return cage
+    if isinstance(cage, (str, os.PathLike)):
+        return Cage.load(cage)
+    raise TypeError(f"cage must be a Cage or a path to a cage file, not {type(cage).__name__}")
+
+
+def posed_positions(cage, posed):
+    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's faces."""
+    if isinstance(posed, (str, os.PathLike)):
+        mesh = read(posed, kind="mesh")
+        if mesh.triangles.shape != cage.triangles.shape or np.any(mesh.triangles != cage.triangles):
+            raise CageError(f"{os.fspath(posed)}: the posed cage's triangles differ from the rest cage's "
+                            f"({len(mesh.vertices)} vertices / {len(mesh.triangles)} triangles against "
+                            f"{len(cage.vertices)} / {len(cage.triangles)})")
+        posed = mesh.vertices
+    return cage.posed_vertices(posed)

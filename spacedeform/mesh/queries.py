@@ -1,0 +1,153 @@
+"""Geometric queries on a cage: its normalized frame, edge table, generalized winding numbers (the
+inside test), and distances and closest points from points to its triangles.
+
+Every method and stage asks these questions through this module, so that each has one answer.
+"""
+import numpy as np
+
+from ..tolerances import AMBIGUOUS_WINDING
+
+#: Point x triangle pairs per NumPy block.
+BLOCK = 1 << 20
+
+
+def normalized_cage_frame(cage, points):
+    """Points and cage vertices about the cage's centre, in units of its size."""
+    return (points - cage.centre) / cage.scale, (cage.vertices - cage.centre) / cage.scale
+
+
+def triangle_edge_table(triangles):
+    """Unique undirected edges ``(E, 2)`` and, per triangle, the edge opposite each corner ``(F, 3)``."""
+    triangles = np.asarray(triangles, dtype=np.int64)
+    opposite = np.stack([triangles[:, [1, 2]], triangles[:, [2, 0]], triangles[:, [0, 1]]], axis=1)
+    keys = np.sort(opposite.reshape(-1, 2), axis=1)
+    edges, inverse = np.unique(keys, axis=0, return_inverse=True)
+    return edges, inverse.reshape(-1, 3)
+
+
+def _blocks(n, triangles):
+    """Slices of at most BLOCK point x triangle pairs."""
+    step = max(1, BLOCK // max(1, triangles))
+    return (slice(start, min(start + step, n)) for start in range(0, n, step))
+
+
+def winding_numbers(points, cage):
+    """Generalized winding numbers ``(n,)`` float64 of ``points`` with respect to ``cage``: the sum
+    of the signed solid angles of its triangles over 4 pi (1 inside, 0 outside, 1/2 on the
+    surface; Van Oosterom & Strackee's formula, Jacobson et al. 2013), in the cage's normalized frame."""
+    local, vertices = normalized_cage_frame(cage, np.asarray(points, dtype=np.float64))
+    corners = [vertices[cage.triangles[:, k]] for k in range(3)]
+    out = np.empty(len(local))
+    for rows in _blocks(len(local), len(cage.triangles)):
+        p = local[rows, None, :]
+        a, b, c = (corner[None] - p for corner in corners)
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        det = _dot(a, np.cross(b, c))
+        denominator = la * lb * lc + _dot(a, b) * lc + _dot(a, c) * lb + _dot(b, c) * la
+        out[rows] = 2.0 * np.arctan2(det, denominator).sum(axis=1) / (4.0 * np.pi)
+    return out
+
+
+def inside_cage(points, cage, *, winding=None):
+    """``(n,)`` bool: which points lie inside ``cage`` (winding number above 1/2).
+
+    ``winding``: winding numbers already computed (e.g. by a float32 kernel); those within
+    :data:`~spacedeform.tolerances.AMBIGUOUS_WINDING` of 1/2 are recomputed here in float64.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if winding is None:
+        winding = winding_numbers(points, cage)
+    else:
+        winding = np.array(winding, dtype=np.float64)
+        unsure = np.flatnonzero(np.abs(winding - 0.5) < AMBIGUOUS_WINDING)
+        if unsure.size:
+            winding[unsure] = winding_numbers(points[unsure], cage)
+    return winding > 0.5
+
+
+def _dot(x, y):
+    return np.einsum("...k,...k->...", x, y)
+
+
+def _closest_candidates(p, a, b, c, normal):
+    """For points ``p`` ``(P, 1, 3)`` and triangles (corners ``a, b, c`` and unit ``normal``,
+    ``(T, 3)`` each): the closest points on the three edges and the foot on the plane
+    ``(4, P, T, 3)``, their distances ``(4, P, T)`` (the foot's infinite where it falls outside
+    the triangle), and the signed height above the plane ``(P, T)``."""
+    candidates, lengths = [], []
+    for u, w in ((a, b), (b, c), (c, a)):
+        e = w - u
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.clip(_dot(p - u, e) / _dot(e, e), 0, 1)
+        q = u + t[..., None] * e
+        candidates.append(q)
+        lengths.append(np.linalg.norm(p - q, axis=2))
+    height = _dot(p - a, normal)
+    foot = p - height[..., None] * normal
+    inside = np.ones(height.shape, dtype=bool)
+    for u, w in ((a, b), (b, c), (c, a)):
+        inside &= _dot(np.cross(w - u, foot - u), normal) >= 0
+    candidates.append(foot)
+    lengths.append(np.where(inside, np.abs(height), np.inf))
+    return np.stack(candidates), np.stack(lengths), height
+
+
+def _unit_normals(corners):
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    return normal / np.linalg.norm(normal, axis=1, keepdims=True)
+
+
+def triangle_distances(points, corners):
+    """Distance ``(n, T)`` from each point to each triangle (corners ``(T, 3, 3)``), and the signed
+    height ``(n, T)`` of each point above each triangle's plane (along its unit normal)."""
+    points = np.asarray(points, dtype=np.float64)
+    normal = _unit_normals(corners)
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    distance = np.empty((len(points), len(corners)))
+    height = np.empty((len(points), len(corners)))
+    for rows in _blocks(len(points), len(corners)):
+        _, lengths, height[rows] = _closest_candidates(points[rows, None, :], a, b, c, normal)
+        distance[rows] = lengths.min(axis=0)
+    return distance, height
+
+
+def closest_cage_points(points, cage):
+    """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``."""
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    best = np.full(n, np.inf)
+    best_triangle = np.zeros(n, dtype=np.int64)
+    best_point = np.zeros((n, 3))
+    corners = cage.vertices[cage.triangles]
+    normal = _unit_normals(corners)
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    for rows in _blocks(n, len(corners)):
+        candidates, lengths, _ = _closest_candidates(points[rows, None, :], a, b, c, normal)
+        which = np.argmin(lengths, axis=0)                           # (P, T)
+        distance = np.take_along_axis(lengths, which[None], axis=0)[0]
+        triangle = np.argmin(distance, axis=1)
+        local = np.arange(len(triangle))
+        best[rows] = distance[local, triangle]
+        best_triangle[rows] = triangle
+        best_point[rows] = candidates[which[local, triangle], local, triangle]
+    found = corners[best_triangle]                                   # (n, 3, 3)
+    e1, e2 = found[:, 1] - found[:, 0], found[:, 2] - found[:, 0]
+    r = best_point - found[:, 0]
+    d11, d12, d22 = _dot(e1, e1), _dot(e1, e2), _dot(e2, e2)
+    r1, r2 = _dot(r, e1), _dot(r, e2)
+    det = d11 * d22 - d12 * d12
+    beta, gamma = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+    bary = np.clip(np.stack([1 - beta - gamma, beta, gamma], axis=1), 0, None)
+    return best_triangle, bary / bary.sum(axis=1, keepdims=True), best
+
+
+def projected_barycentric(points, corners):
+    """Barycentric coordinates ``(m, 3)`` (clamped to the triangle) of points ``(m, 3)`` projected
+    on their triangles ``(m, 3, 3)``, one triangle per point."""
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    normal = np.cross(b - a, c - a)
+    area2 = _dot(normal, normal)
+    bary = np.stack([_dot(np.cross(c - b, points - b), normal), _dot(np.cross(a - c, points - c), normal),
+                     _dot(np.cross(b - a, points - a), normal)], axis=1) / area2[:, None]
+    bary = np.clip(bary, 0.0, None)
+    return bary / bary.sum(axis=1, keepdims=True)

@@ -1,0 +1,2 @@
+"""The package's version (also in setup.cfg)."""
+__version__ = "0.1.0"
