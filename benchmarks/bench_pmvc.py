@@ -103,10 +103,10 @@ def main():
         variants = {}
         if args.work_group:
             from spacedeform.mesh.queries import normalized_cage_frame
-            from spacedeform.coordinates.pmvc import _OpenCLPositiveMeanValue
+            from spacedeform.coordinates.pmvc import PositiveMeanValueKernel
 
             local_points, local_vertices = normalized_cage_frame(cage, points)
-            kernels = {v: _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res,
+            kernels = {v: PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", res,
                                                    "midpoint", variant=v) for v in ("items", "work-group")}
             for kernel in kernels.values():
                 kernel.evaluate(local_points[:8])

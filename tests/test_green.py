@@ -131,13 +131,13 @@ def test_kernels_match_the_twin(dtype, atol, shared, layout, monkeypatch):
     rng = np.random.default_rng(6)
     cage = concave_cage()
     points = random_points(cage, rng)
-    original = green._OpenCLGreen.__init__
+    original = green.GreenKernel.__init__
 
     def forced(self, *args, **kwargs):
         kwargs["shared"] = shared
         original(self, *args, **kwargs)
 
-    monkeypatch.setattr(green._OpenCLGreen, "__init__", forced)
+    monkeypatch.setattr(green.GreenKernel, "__init__", forced)
     reference = twin(points, cage, gradients=True)
     coordinates = green_coordinates(points, cage, dtype=dtype, device="cpu", progress=False, gradients=True)
     np.testing.assert_array_equal(coordinates.inside, reference.inside)
@@ -358,7 +358,7 @@ def test_kernels_write_the_same_storage(gradients, layout):
                 "rows, device buffer": ({"shared": False}, False)}
     results = {}
     for name, (options, host_memory) in variants.items():
-        kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
+        kernel = green.GreenKernel(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale, **options)
         assert kernel.shared == name.startswith(("shared", "portable"))
         assert kernel.point_major == (layout == "point-major")
@@ -393,7 +393,7 @@ def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
     cage = ico_cage(3)
     points = np.random.default_rng(41).normal(size=(37, 3))
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
-    kernel = green._OpenCLGreen(resolve_device(None), normalized_cage_frame(cage, points)[1], cage.triangles,
+    kernel = green.GreenKernel(resolve_device(None), normalized_cage_frame(cage, points)[1], cage.triangles,
                                 "float32", gradients=True, scale=cage.scale)
     import pyopencl as cl
 
@@ -424,7 +424,7 @@ def test_kernel_output_alignment_does_not_matter(layout):
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)  # inside (inradius above 1)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     for gradients in (False, True):
-        kernel = green._OpenCLGreen(resolve_device(None), local_vertices, cage.triangles, "float32",
+        kernel = green.GreenKernel(resolve_device(None), local_vertices, cage.triangles, "float32",
                                     gradients=gradients, scale=cage.scale)
         shape = green.storage_shape(kernel.rows, len(points), kernel.lanes)
         aligned = kernel_host.aligned_empty(shape, kernel.real)

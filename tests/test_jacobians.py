@@ -146,11 +146,11 @@ def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     (CPUs) or into a device buffer read back (GPUs), their sums in local memory (CPUs) or in the
     output (GPUs)."""
     from spacedeform.backend.engine import resolve_device
-    from spacedeform.coordinates.mvc import _OpenCLMeanValue, weight_storage
+    from spacedeform.coordinates.mvc import MeanValueKernel, weight_storage
 
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True,
+    kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True,
                               shared=shared, local_sums=local_sums)
     assert kernel.shared == shared
     kernel.output.host_memory = host_memory
@@ -166,13 +166,13 @@ def test_point_vectors_per_work_item_do_not_change_the_gradients(cage):
     local memory) and stores their rows side by side: with a short last work-item, every count
     gives the bits of one vector per work-item."""
     from spacedeform.backend.engine import resolve_device
-    from spacedeform.coordinates.mvc import _OpenCLMeanValue, weight_storage
+    from spacedeform.coordinates.mvc import MeanValueKernel, weight_storage
 
     points = inside_points(cage, 16 * 7 + 5, np.random.default_rng(29))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     results = []
     for vectors in (1, 2, 3):
-        kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, "float32", gradients=True,
+        kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, "float32", gradients=True,
                                   scale=cage.scale, point_vectors=vectors)
         assert kernel.shared and kernel.point_vectors == vectors
         storage = weight_storage(len(points), len(cage.vertices), "float32", gradients=True)

@@ -6,7 +6,7 @@ from conftest import shared_data
 from spacedeform import Cage, mean_value_coordinates
 from spacedeform.datasets import icosphere, posed_cage, scan_cage, uniform_ball
 from spacedeform.backend.engine import resolve_device
-from spacedeform.coordinates.mvc import _OpenCLMeanValue, mean_value_weights_numpy, weight_storage
+from spacedeform.coordinates.mvc import MeanValueKernel, mean_value_weights_numpy, weight_storage
 from spacedeform.mesh.queries import normalized_cage_frame
 
 REAL_CAGES = {
@@ -102,7 +102,7 @@ def test_both_kernels_match_the_twin(shared, host_memory, dtype):
     rng = np.random.default_rng(3)
     points = np.vstack([inside_points(cage, 250, rng), rng.normal(size=(50, 3)) * 4])
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    kernel = _OpenCLMeanValue(resolve_device(None), local_vertices, cage.triangles, dtype, shared=shared)
+    kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, dtype, shared=shared)
     assert kernel.shared == shared
     kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 40, len(cage.vertices), dtype)

@@ -10,7 +10,7 @@ from spacedeform.datasets import icosphere, scan_cage
 from spacedeform.backend.engine import resolve_device
 from spacedeform.mesh.queries import normalized_cage_frame
 from spacedeform.mesh.queries import inside_cage, winding_numbers
-from spacedeform.coordinates.pmvc import (_OpenCLPositiveMeanValue, pixel_moments, pixel_solid_angles,
+from spacedeform.coordinates.pmvc import (PositiveMeanValueKernel, pixel_moments, pixel_solid_angles,
                               positive_mean_value_weights_numpy)
 
 BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
@@ -87,7 +87,7 @@ def test_kernel_against_ray_casting_twin(variant):
         local_points, local_vertices = normalized_cage_frame(cage, points)
         twin, twin_index = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles,
                                                              resolution=res, return_index=True)
-        kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", res, "midpoint",
+        kernel = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", res, "midpoint",
                                           variant=variant)
         assert kernel.variant == variant
         weights, winding, index = kernel.evaluate(local_points, keep_index=True)
@@ -101,12 +101,12 @@ def test_kernel_against_ray_casting_twin(variant):
 
 def test_default_variant_by_device_type():
     engine, cage = opencl(), concave()
-    kernel = _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint")
+    kernel = PositiveMeanValueKernel(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint")
     assert kernel.variant == "items"  # a CPU device
-    assert _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint",
+    assert PositiveMeanValueKernel(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint",
                                     group=4).variant == "work-group"
     with pytest.raises(ValueError, match="variant must be one of"):
-        _OpenCLPositiveMeanValue(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint", variant="tiles")
+        PositiveMeanValueKernel(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint", variant="tiles")
 
 
 @pytest.mark.parametrize("variant", ["work-group", "work-group-1", "global-scratch", "float64",
@@ -119,7 +119,7 @@ def test_kernel_variants_agree(variant):
     engine, cage = opencl(), concave()
     points = inside_points(cage, 8, seed=7)
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    base = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", 16, "midpoint")
+    base = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", 16, "midpoint")
     assert base.variant == "items" and base.facing != 0
     reference, _, reference_index = base.evaluate(local_points, keep_index=True)
     options = {"work-group": dict(variant="work-group", group=8),
@@ -130,7 +130,7 @@ def test_kernel_variants_agree(variant):
                "no-culling": dict(cull=False)}.get(variant, {})
     dtype = "float64" if variant.endswith("float64") else "float32"
     quadrature = "moment" if variant.endswith("moment") else "midpoint"
-    kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, dtype, 16, quadrature, **options)
+    kernel = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, dtype, 16, quadrature, **options)
     weights, _, index = kernel.evaluate(local_points, keep_index=True)
     if quadrature == "moment":
         twin = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles, resolution=16,
@@ -149,7 +149,7 @@ def test_portable_run_masks_match(resolution):
     engine, cage = opencl(), concave()
     points = inside_points(cage, 40, seed=11)
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    results = [_OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, "float32", resolution, "midpoint",
+    results = [PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", resolution, "midpoint",
                                         defines=defines).evaluate(local_points, keep_index=True)
                for defines in ({}, {"PORTABLE_MASKS": 1})]
     np.testing.assert_array_equal(results[0][0], results[1][0])

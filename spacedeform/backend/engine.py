@@ -113,6 +113,18 @@ def resolve_device(device=None):
     return _engine_for(_select_opencl_device(spec))
 
 
+def resolve_precision(device, dtype):
+    """``(engine, dtype)``: the engine of ``device`` (as :func:`resolve_device`) and the float type
+    it computes in: ``"float64"`` on the NumPy twin, else ``dtype`` checked against the device."""
+    engine = resolve_device(device)
+    return engine, ("float64" if engine == NUMPY else engine.check_dtype(dtype))
+
+
+def storage_lanes(engine, dtype):
+    """Points per vector of the storage a kernel writes: 1 for the NumPy twin, else ``LANES``."""
+    return 1 if engine == NUMPY else LANES[canonical_dtype(dtype)]
+
+
 @lru_cache(maxsize=None)
 def _engine_for(device):
     return Engine(device)

@@ -1,5 +1,7 @@
-"""Host-side helpers shared by the OpenCL coordinate kernels: points as lane-padded
-structure-of-arrays, and outputs written straight into host memory on CPU devices.
+"""What the OpenCL coordinate kernels share on the host: :class:`KernelHost` (the base of each
+method's kernel host: device, float type, read-only buffers, local-memory fit, float64
+re-evaluation of flagged points), points as lane-padded structure-of-arrays, and outputs written
+straight into host memory on CPU devices.
 
 A kernel stores its results row-major by coordinate, ``out[row, column]`` with one column per
 point, or point-major, ``out[point, row]`` (Green coordinates). On a CPU device the kernel writes
@@ -9,6 +11,8 @@ into a device buffer that is copied back into the requested points.
 import threading
 
 import numpy as np
+
+from .engine import LANES
 
 
 def lane_padded(count, lanes):
@@ -96,3 +100,52 @@ def touch_in_background(array):
                               daemon=True)
     thread.start()
     return thread
+
+
+class KernelHost:
+    """The part every OpenCL method's kernel host shares: one kernel bound to one cage on one device.
+
+    Sets ``engine``, ``dtype`` (checked against the device), ``real`` (its NumPy scalar type),
+    ``lanes`` (points per vector) and ``cpu`` (a CPU device). Subclasses build their buffers with
+    :meth:`constant`, choose kernels with :meth:`fits_local`, and get flagged points re-evaluated
+    in float64 by :meth:`reevaluate` once they implement three hooks: ``in_float64()`` (the same
+    kernel in float64), ``float64_values(local_points)`` (run it on the points) and
+    ``twin(local_points)`` (the NumPy float64 twin, in the same layout).
+    """
+
+    def __init__(self, engine, dtype):
+        import pyopencl as cl
+
+        self.engine = engine
+        self.dtype = engine.check_dtype(dtype)
+        self.real = np.dtype(self.dtype).type
+        self.lanes = LANES[self.dtype]
+        self.cpu = bool(engine.device.type & cl.device_type.CPU)
+        self._float64 = None
+
+    def constant(self, array, dtype=None, width=None):
+        """A read-only device copy of ``array`` (in ``dtype`` when given), its last axis padded
+        with zeros to ``width`` when given (``real4``/``int4`` records)."""
+        import pyopencl as cl
+
+        array = np.asarray(array, dtype=dtype)
+        if width is not None:
+            padded = np.zeros(array.shape[:-1] + (width,), dtype=dtype)
+            padded[..., :array.shape[-1]] = array
+            array = padded
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        return cl.Buffer(self.engine.context, flags, hostbuf=np.ascontiguousarray(array, dtype=dtype))
+
+    def fits_local(self, nbytes, limit=None):
+        """Whether ``nbytes`` of local arrays fit the device's local memory (and ``limit``)."""
+        available = self.engine.device.local_mem_size
+        return nbytes <= (available if limit is None else min(available, limit))
+
+    def reevaluate(self, local_points):
+        """float64 values of points this kernel flagged: by the same kernel in float64 (built once)
+        where this one is float32 and the device has float64, else by the NumPy twin."""
+        if self.dtype == "float32" and self.engine.has_float64:
+            if self._float64 is None:
+                self._float64 = self.in_float64()
+            return self._float64.float64_values(local_points)
+        return self.twin(local_points)

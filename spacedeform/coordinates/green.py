@@ -33,8 +33,8 @@ phi is invariant, psi scales with length and is multiplied back by ``cage.scale`
 import numpy as np
 from scipy import sparse
 
-from ..backend.engine import LANES, NUMPY, canonical_dtype, resolve_device
-from ..backend.kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
+from ..backend.engine import LANES, NUMPY, resolve_precision, storage_lanes
+from ..backend.kernel_host import KernelHost, KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
 from ..backend.progress import progress_bar
 from ..mesh.queries import normalized_cage_frame, triangle_distances, triangle_edge_table
 from ..tolerances import ON_CAGE
@@ -259,8 +259,8 @@ def coordinates_of(storage, major, rows, points):
     return storage[points, rows] if major else storage[rows, points].T
 
 
-class _OpenCLGreen:
-    """The Green kernel bound to one cage on one device."""
+class GreenKernel(KernelHost):
+    """The Green kernel (``kernels/green.cl``) bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, gradients=False, shared=None, scale=1.0,
                  defines=None):
@@ -270,10 +270,8 @@ class _OpenCLGreen:
         ``PORTABLE_SHUFFLES``)."""
         import pyopencl as cl
 
-        self.engine = engine
+        super().__init__(engine, dtype)
         self.scale = float(scale)      # psi is stored times scale, phi's gradients divided by it
-        self.dtype = engine.check_dtype(dtype)
-        self.real = np.dtype(self.dtype).type
         self.gradients = bool(gradients)
         options = dict(defines or {})
         if self.gradients:
@@ -281,7 +279,7 @@ class _OpenCLGreen:
         if self.dtype == "float32":
             options["FLOAT_ATAN2"] = 1
             options["FLOAT_LOG1P"] = 1
-        if engine.device.type & cl.device_type.CPU:
+        if self.cpu:
             options["NONTEMPORAL"] = 1      # streaming row stores in the shared kernel
         self.local_vertices = np.asarray(local_vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
@@ -289,7 +287,6 @@ class _OpenCLGreen:
         blocks = 4 if self.gradients else 1
         self.rows = blocks * (self.n_vertices + self.n_triangles)
         self.psi_row = blocks * self.n_vertices
-        self.lanes = LANES[self.dtype]
         self.point_major = point_major(self.rows)
         if self.point_major:
             options["POINT_MAJOR"] = 1
@@ -306,45 +303,33 @@ class _OpenCLGreen:
         constants[:, 8:17] = k["m"].reshape(-1, 9) * inv2a
         g = k["gram"] * inv2a[:, :, None]
         constants[:, 17:23] = np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 2, 2], g[:, 0, 1], g[:, 0, 2], g[:, 1, 2]], axis=1)
-        mf = cl.mem_flags
-
-        def buffer(array, dtype, width=None):
-            array = np.asarray(array)
-            if width is not None:
-                padded = np.zeros(array.shape[:-1] + (width,), dtype=dtype)
-                padded[..., :array.shape[-1]] = array
-                array = padded
-            return cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                             hostbuf=np.ascontiguousarray(array, dtype=dtype))
-
-        self.vertices_buffer = buffer(self.local_vertices, self.real, 4)
-        self.triangles_buffer = buffer(self.triangles, np.int32, 4)
-        self.constants_buffer = buffer(constants, self.real)
+        self.vertices_buffer = self.constant(self.local_vertices, self.real, 4)
+        self.triangles_buffer = self.constant(self.triangles, np.int32, 4)
+        self.constants_buffer = self.constant(constants, self.real)
         edges, triangle_edges = triangle_edge_table(self.triangles)
         self.n_edges = len(edges)
         vector_bytes = itemsize * self.lanes
         edge_values = 6 if self.gradients else 2
-        device = engine.device
         local_rows = lane_padded(self.rows, self.lanes) if self.point_major else blocks * self.n_vertices
         self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges,
                             local_rows * vector_bytes)     # the shared kernel's corners, edges, rows
-        fits = sum(self.local_bytes) <= device.local_mem_size
-        self.shared = (fits and bool(device.type & cl.device_type.CPU)) if shared is None else (shared and fits)
+        fits = self.fits_local(sum(self.local_bytes))
+        self.shared = (fits and self.cpu) if shared is None else (shared and fits)
         self.program = engine.program("green", self.dtype, **options)
         if self.shared:
             self.kernel = cl.Kernel(self.program, "green_coordinates_shared")
             starts = self.triangles[:, [1, 2, 0]]          # edge v runs from corner v+1 to v+2
             signed = np.where(starts == edges[triangle_edges, 0], triangle_edges, ~triangle_edges)
-            self.edges_buffer = buffer(edges, np.int32)
+            self.edges_buffer = self.constant(edges, np.int32)
             v = self.local_vertices
-            self.edge_lengths_buffer = buffer(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1), self.real)
-            self.triangle_edges_buffer = buffer(signed, np.int32, 4)
+            self.edge_lengths_buffer = self.constant(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1),
+                                                     self.real)
+            self.triangle_edges_buffer = self.constant(signed, np.int32, 4)
         else:
             self.kernel = cl.Kernel(self.program, "green_coordinates")
             self.transpose = cl.Kernel(self.program, "rows_to_points")
-            self.edge_lengths_buffer = buffer(k["length"], self.real, 4)
+            self.edge_lengths_buffer = self.constant(k["length"], self.real, 4)
         self.output = KernelOutput(engine, point_major=self.point_major)
-        self._precise = None
 
     def evaluate(self, local_points, out, start):
         """Interior coordinates of normalized points ``start:start + m`` into ``out`` (of
@@ -398,7 +383,7 @@ class _OpenCLGreen:
         on_edge = np.zeros(count, dtype=bool)
         winding = winding[:count].astype(np.float64)
         if flagged.size:
-            values, on_edge[flagged] = self._reevaluate(local_points[flagged])
+            values, on_edge[flagged] = self.reevaluate(local_points[flagged])
             if self.point_major:
                 out[start + flagged, :self.rows] = values
             else:
@@ -406,25 +391,53 @@ class _OpenCLGreen:
             winding[flagged] = values[:, :self.n_vertices].sum(axis=1)
         return on_edge, winding
 
-    def _reevaluate(self, local_points):
-        """float64 interior values ``(m, rows)`` of flagged points: the float64 kernel where this one
-        is float32 and the device has float64, else the NumPy twin (interior part only; points on
-        an edge or corner are finished on the host)."""
-        if self.dtype == "float32" and self.engine.has_float64:
-            if self._precise is None:
-                self._precise = _OpenCLGreen(self.engine, self.local_vertices, self.triangles, "float64",
-                                             gradients=self.gradients, scale=self.scale)
-            storage = np.empty(storage_shape(self.rows, len(local_points), LANES["float64"]))
-            on_edge, _ = self._precise.evaluate(local_points, storage, 0)
-            return coordinates_of(storage, self.point_major, slice(0, self.rows), slice(0, len(local_points))), on_edge
-        k = triangle_constants(self.local_vertices, self.triangles)
-        phi, psi, gphi, gpsi, _, near = _interior_numpy(local_points, k, self.gradients)
-        blocks = [phi] + ([g / self.scale for g in gphi] if self.gradients else []) + \
-                 [psi * self.scale] + (list(gpsi) if self.gradients else [])
-        on_edge = near < ON_CAGE ** 2
-        stacked = np.hstack(blocks)
-        stacked[on_edge] = 0.0             # finished on the host (moved with the nearest face)
+    # float64 re-evaluation (KernelHost.reevaluate): interior values (m, rows) and the (m,) points
+    # on an edge or a corner, finished on the host
+
+    def in_float64(self):
+        return GreenKernel(self.engine, self.local_vertices, self.triangles, "float64", gradients=self.gradients,
+                           scale=self.scale)
+
+    def float64_values(self, local_points):
+        storage = np.empty(storage_shape(self.rows, len(local_points), LANES["float64"]))
+        on_edge, _ = self.evaluate(local_points, storage, 0)
+        return coordinates_of(storage, self.point_major, slice(0, self.rows), slice(0, len(local_points))), on_edge
+
+    def twin(self, local_points):
+        stacked, on_edge, _ = green_rows(local_points, triangle_constants(self.local_vertices, self.triangles),
+                                         self.gradients, self.scale)
         return stacked, on_edge
+
+
+def green_rows(local_points, k, gradients, scale):
+    """The twin's interior values in the kernel's layout ``(m, rows)`` (psi times ``scale``, phi's
+    gradients divided by it; zero rows for the points within ON_CAGE of an edge or a corner, which
+    are finished on the host), those points ``(m,)`` bool, and the winding numbers ``(m,)``."""
+    phi, psi, gphi, gpsi, winding, near = _interior_numpy(local_points, k, gradients)
+    blocks = [phi] + ([g / scale for g in gphi] if gradients else []) + [psi * scale] + (list(gpsi) if gradients else [])
+    on_edge = near < ON_CAGE ** 2
+    stacked = np.hstack(blocks)
+    stacked[on_edge] = 0.0
+    return stacked, on_edge, winding
+
+
+class GreenTwin:
+    """``device="numpy"``: the float64 twin behind :class:`GreenKernel`'s interface."""
+
+    lanes = 1
+
+    def __init__(self, local_vertices, triangles, *, gradients, scale):
+        self.k = triangle_constants(local_vertices, triangles)
+        self.gradients, self.scale = gradients, scale
+        self.point_major = point_major((4 if gradients else 1) * (len(local_vertices) + len(triangles)))
+        self.chunk_points = max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
+
+    def evaluate(self, local_points, out, start):
+        """As :meth:`GreenKernel.evaluate`, the winding numbers exact."""
+        stacked, on_edge, winding = green_rows(local_points, self.k, self.gradients, self.scale)
+        coordinates_of(out, self.point_major, slice(0, stacked.shape[1]),
+                       slice(start, start + len(local_points)))[...] = stacked
+        return on_edge, winding
 
 
 def green_storage(n_points, cage, *, dtype="float32", device=None, gradients=False):
@@ -433,16 +446,14 @@ def green_storage(n_points, cage, *, dtype="float32", device=None, gradients=Fal
     and theirs: blocks 4 with gradients, else 1), coordinate-major ``(rows, m)`` or, beyond
     :data:`POINT_MAJOR_ROWS` coordinates, point-major ``(m, r)`` (:func:`storage_shape`), padded to
     the device's vector lanes; float64 for ``device="numpy"``."""
-    return aligned_empty(*_storage_layout(n_points, cage, dtype, resolve_device(device), gradients))
+    return aligned_empty(*_storage_layout(n_points, cage, dtype, device, gradients))
 
 
-def _storage_layout(n_points, cage, dtype, engine, gradients):
+def _storage_layout(n_points, cage, dtype, device, gradients):
     """``(shape, dtype)`` of :func:`green_storage`."""
     rows = (4 if gradients else 1) * (len(cage.vertices) + len(cage.triangles))
-    if engine == NUMPY:
-        return storage_shape(rows, n_points), np.dtype(np.float64)
-    dtype = engine.check_dtype(canonical_dtype(dtype))
-    return storage_shape(rows, n_points, LANES[dtype]), np.dtype(dtype)
+    engine, dtype = resolve_precision(device, dtype)
+    return storage_shape(rows, n_points, storage_lanes(engine, dtype)), np.dtype(dtype)
 
 
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False, out=None):
@@ -475,8 +486,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         (:func:`green_storage`), in ``dtype`` (float64 for ``device="numpy"``).
     """
     points = as_query_points(points)
-    engine = resolve_device(device)
-    used_dtype = "float64" if engine == NUMPY else engine.check_dtype(canonical_dtype(dtype))
+    engine, used_dtype = resolve_precision(device, dtype)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     triangles = cage.triangles
     V, F, n = len(local_vertices), len(triangles), len(points)
@@ -497,37 +507,24 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
                              f"from green_storage(); got {getattr(out, 'dtype', type(out).__name__)} "
                              f"{getattr(out, 'shape', '')}")
         storage = out
+    # either host stores psi and phi's gradients already scaled, and gives the winding numbers
     if engine == NUMPY:
-        chunk = max(1, 8 * TWIN_BLOCK // max(F, 1))
-        with progress_bar(n, "green coordinates", progress) as bar:
-            winding = np.empty(n)
-            near = np.empty(n)
-            for start in range(0, n, chunk):
-                stop = min(start + chunk, n)
-                phi, psi, gphi, gpsi, winding[start:stop], near[start:stop] = _interior_numpy(
-                    local_points[start:stop], k, gradients)
-                parts = [phi] + (list(gphi) if gradients else []) + [psi] + (list(gpsi) if gradients else [])
-                coordinates_of(storage, major, slice(None), slice(start, stop))[...] = np.hstack(parts)
-                bar.update(stop - start)
-        on_edge = near < ON_CAGE ** 2
-        coordinates_of(storage, major, slice(blocks * V, blocks * V + F), slice(0, n))[...] *= scale
-        coordinates_of(storage, major, slice(V, blocks * V), slice(0, n))[...] /= scale
+        host = GreenTwin(local_vertices, triangles, gradients=gradients, scale=scale)
     else:
-        # the kernel stores psi and phi's gradients already scaled, and the winding numbers
-        kernel = _OpenCLGreen(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
-        chunk = min(kernel.chunk_points, lane_padded(n, kernel.lanes))
-        on_edge = np.zeros(n, dtype=bool)
-        winding = np.empty(n)
-        with progress_bar(n, "green coordinates", progress) as bar:
-            for start in range(0, n, chunk):
-                stop = min(start + chunk, n)
-                # fresh point-major storage: the next chunk's pages are first touched while this one computes
-                toucher = (touch_in_background(storage[stop:stop + chunk]) if major and out is None and stop < n
-                           else None)
-                on_edge[start:stop], winding[start:stop] = kernel.evaluate(local_points[start:stop], storage, start)
-                if toucher is not None:
-                    toucher.join()
-                bar.update(stop - start)
+        host = GreenKernel(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
+    chunk = min(host.chunk_points, lane_padded(n, host.lanes))
+    on_edge = np.zeros(n, dtype=bool)
+    winding = np.empty(n)
+    with progress_bar(n, "green coordinates", progress) as bar:
+        for start in range(0, n, chunk):
+            stop = min(start + chunk, n)
+            # fresh point-major storage: the next chunk's pages are first touched while this one computes
+            toucher = (touch_in_background(storage[stop:stop + chunk]) if major and out is None and stop < n
+                       else None)
+            on_edge[start:stop], winding[start:stop] = host.evaluate(local_points[start:stop], storage, start)
+            if toucher is not None:
+                toucher.join()
+            bar.update(stop - start)
     inside = winding > 0.5
     views = [coordinates_of(storage, major, slice(b * V, (b + 1) * V), slice(0, n)) for b in range(blocks)]
     face_views = [coordinates_of(storage, major, slice(blocks * V + b * F, blocks * V + (b + 1) * F), slice(0, n))

@@ -26,8 +26,8 @@ from collections import namedtuple
 import numpy as np
 from scipy import sparse
 
-from ..backend.engine import LANES, NUMPY, canonical_dtype, resolve_device
-from ..backend.kernel_host import KernelOutput, aligned_empty, lane_padded, points_soa
+from ..backend.engine import NUMPY, canonical_dtype, resolve_device, resolve_precision, storage_lanes
+from ..backend.kernel_host import KernelHost, KernelOutput, aligned_empty, lane_padded, points_soa
 from ..backend.progress import progress_bar
 from ..mesh.queries import normalized_cage_frame, projected_barycentric, triangle_edge_table
 from ..tolerances import INSIDE_STEP, ON_CAGE
@@ -229,12 +229,8 @@ def _twin_block(points, vertices, triangles, corner_matrices, gradients):
 def weight_storage(n_points, n_vertices, dtype, device=None, *, gradients=False):
     """Vertex-major storage for the weights of ``n_points``: ``(V, m)``, or ``(4, V, m)`` with the
     three gradient planes after the weights; ``m`` is padded to the device's vector lanes."""
-    engine = resolve_device(device)
-    if engine == NUMPY:
-        dtype, columns = np.float64, n_points
-    else:
-        lanes = LANES[engine.check_dtype(dtype)]
-        columns = -(-n_points // lanes) * lanes
+    engine, dtype = resolve_precision(device, dtype)
+    columns = lane_padded(n_points, storage_lanes(engine, dtype))
     return aligned_empty(((4,) if gradients else ()) + (n_vertices, columns), dtype)
 
 
@@ -262,13 +258,11 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
     dtype = canonical_dtype(dtype)
     engine = resolve_device(device)
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    triangles = cage.triangles
     if engine == NUMPY:
-        kernel, chunk = None, max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
+        host = MeanValueTwin(local_vertices, cage.triangles, gradients=gradients, scale=cage.scale)
     else:
-        kernel = _OpenCLMeanValue(engine, local_vertices, triangles, dtype, gradients=gradients,
-                                  scale=cage.scale)
-        chunk = min(kernel.chunk_points, -(-len(points) // kernel.lanes) * kernel.lanes)
+        host = MeanValueKernel(engine, local_vertices, cage.triangles, dtype, gradients=gradients, scale=cage.scale)
+    chunk = min(host.chunk_points, lane_padded(len(points), host.lanes))
     # Without gradients each chunk is computed into storage of its own size: a kernel writing
     # rows as long as the whole point set thrashes the TLB (measured 1.7x slower at 1e6 points),
     # so several chunks are computed apart and copied into ``out``. With gradients (4x the rows,
@@ -282,16 +276,7 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
             stop = min(start + chunk, len(points))
             count = stop - start
             column = start if direct else 0
-            if kernel is None:
-                result = mean_value_weights_numpy(local_points[start:stop], local_vertices, triangles,
-                                                  gradients=gradients)
-                if gradients:
-                    work[0, :, column:column + count] = result[0].T
-                    work[1:, :, column:column + count] = result[1].transpose(0, 2, 1) / cage.scale
-                else:
-                    work[:, column:column + count] = result.T
-            else:
-                kernel.evaluate(local_points[start:stop], work, column)
+            host.evaluate(local_points[start:stop], work, column)
             weights, derivatives = _chunk_views(work, column, count)
             if out is not None and not direct:
                 out[..., start:stop] = work[..., :count]
@@ -324,8 +309,7 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
         ``weights`` is ``(n, V)`` (a transposed view of vertex-major storage); rows sum to one.
     """
     points = as_query_points(points)
-    engine = resolve_device(device)
-    used_dtype = "float64" if engine == NUMPY else engine.check_dtype(dtype)
+    engine, used_dtype = resolve_precision(device, dtype)
     storage = weight_storage(len(points), len(cage.vertices), used_dtype, engine, gradients=gradients)
     for _ in mean_value_weight_chunks(points, cage, dtype=used_dtype, device=engine, progress=progress,
                                       out=storage, gradients=gradients):
@@ -335,8 +319,8 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
 
-class _OpenCLMeanValue:
-    """The mean value kernel bound to one cage on one device."""
+class MeanValueKernel(KernelHost):
+    """The mean value kernel (``kernels/mvc.cl``) bound to one cage on one device."""
 
     def __init__(self, engine, local_vertices, triangles, dtype, *, shared=None, gradients=False, local_sums=None,
                  scale=1.0, point_vectors=2):
@@ -348,27 +332,23 @@ class _OpenCLMeanValue:
         their sums would not fit; at most 16)."""
         import pyopencl as cl
 
-        self.engine = engine
+        super().__init__(engine, dtype)
         self.gradients = gradients
         self.scale = float(scale)
         self.rows = 4 if gradients else 1  # output planes of (V, ncols): weights [, d/dx, d/dy, d/dz]
-        self.dtype = engine.check_dtype(dtype)
-        self.real = np.dtype(self.dtype).type
         defines = {}
         if self.dtype == "float64":
             defines["DOUBLE_ASIN"] = 1
-        cpu = bool(engine.device.type & cl.device_type.CPU)
-        self.local_sums = cpu if local_sums is None else bool(local_sums)
+        self.local_sums = self.cpu if local_sums is None else bool(local_sums)
         if self.local_sums:  # gradient kernels: sums in local memory, rows written once
             defines["LOCAL_ACCUMULATE"] = 1
-        if cpu:  # streaming stores of the rows written once
+        if self.cpu:  # streaming stores of the rows written once
             defines["NONTEMPORAL"] = 1
         self.local_vertices = local_vertices
         self.triangles = triangles
         itemsize = np.dtype(self.real).itemsize
         self.n_vertices = len(local_vertices)
         self.chunk_points = engine.chunk_points((self.rows * self.n_vertices + 3) * itemsize + 4, self.dtype)
-        self.lanes = LANES[self.dtype]
         edges, triangle_edges = triangle_edge_table(triangles)
         self.n_edges = len(edges)
         v = np.asarray(local_vertices, dtype=np.float64)
@@ -377,33 +357,23 @@ class _OpenCLMeanValue:
         normals = np.hstack([normals, np.linalg.norm(normals, axis=1, keepdims=True)])
         triangle_edge_vectors = np.stack([corners[1] - corners[2], corners[2] - corners[0],
                                           corners[0] - corners[1]], axis=1)
-        mf = cl.mem_flags
-
-        def constant(array, dtype):
-            """A read-only device copy of ``array`` padded with zeros to 4 in its last axis."""
-            array = np.asarray(array)
-            padded = np.zeros(array.shape[:-1] + (4,), dtype=dtype)
-            padded[..., :array.shape[-1]] = array
-            return cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=padded)
-
-        self.vertices_buffer = constant(v, self.real)
-        self.triangles_buffer = constant(triangles, np.int32)
-        self.normals_buffer = constant(normals, self.real)
+        self.vertices_buffer = self.constant(v, self.real, 4)
+        self.triangles_buffer = self.constant(triangles, np.int32, 4)
+        self.normals_buffer = self.constant(normals, self.real, 4)
         vector_bytes = itemsize * self.lanes
         edge_values = 10 if gradients else 5  # EDGE_GRADIENT_VALUES, EDGE_VALUES in mvc.cl
         self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
         # the gradient sums (LOCAL_ACCUMULATE): 4 vectors per vertex, or a placeholder
         self.accumulator_bytes = 4 * vector_bytes * self.n_vertices if gradients and self.local_sums else vector_bytes
-        device = engine.device
-        fits = (sum(self.local_bytes) <= min(device.local_mem_size, SHARED_BYTES) and
-                sum(self.local_bytes) + self.accumulator_bytes <= device.local_mem_size)
-        self.shared = (fits and cpu) if shared is None else (shared and fits)
+        fits = (self.fits_local(sum(self.local_bytes), SHARED_BYTES) and
+                self.fits_local(sum(self.local_bytes) + self.accumulator_bytes))
+        self.shared = (fits and self.cpu) if shared is None else (shared and fits)
         # the shared gradient kernel with local sums: vectors of points per work-item, their rows
         # stored side by side (kernels/mvc.cl), up to point_vectors whose sums fit
         self.point_vectors = 1
         if self.shared and gradients and self.local_sums:
-            while (self.point_vectors < min(16, int(point_vectors)) and sum(self.local_bytes) +
-                   (self.point_vectors + 1) * self.accumulator_bytes <= device.local_mem_size):
+            while (self.point_vectors < min(16, int(point_vectors)) and
+                   self.fits_local(sum(self.local_bytes) + (self.point_vectors + 1) * self.accumulator_bytes)):
                 self.point_vectors += 1
             self.accumulator_bytes *= self.point_vectors
         defines["POINT_VECTORS"] = self.point_vectors
@@ -411,15 +381,13 @@ class _OpenCLMeanValue:
         name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
         if self.shared:
             self.kernel = cl.Kernel(self.program, name + "_shared")
-            self.edges_buffer = cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                                          hostbuf=np.ascontiguousarray(edges, dtype=np.int32))
-            self.edge_vectors_buffer = constant(v[edges[:, 0]] - v[edges[:, 1]], self.real)
-            self.triangle_edges_buffer = constant(triangle_edges, np.int32)
+            self.edges_buffer = self.constant(edges, np.int32)
+            self.edge_vectors_buffer = self.constant(v[edges[:, 0]] - v[edges[:, 1]], self.real, 4)
+            self.triangle_edges_buffer = self.constant(triangle_edges, np.int32, 4)
         else:
             self.kernel = cl.Kernel(self.program, name)
-            self.triangle_edge_vectors_buffer = constant(triangle_edge_vectors, self.real)
+            self.triangle_edge_vectors_buffer = self.constant(triangle_edge_vectors, self.real, 4)
         self.output = KernelOutput(engine)
-        self._precise = None
 
     def evaluate(self, local_points, out, column):
         """Weights of normalized points into columns ``column:column + m`` of ``out``: ``(V, ncols)``,
@@ -464,26 +432,48 @@ class _OpenCLMeanValue:
         self.output.finish(weights_buffer, rows, column, count, padded, len(rows))
         flagged = np.flatnonzero(flags[:count])
         if flagged.size:
-            out[..., column + flagged] = self._reevaluate(local_points[flagged])
+            out[..., column + flagged] = self.reevaluate(local_points[flagged])
         return flagged.size
 
-    def _reevaluate(self, local_points):
-        """float64 weights ``(V, m)`` (``(4, V, m)`` with gradients) of points this kernel flagged:
-        by the float64 kernel when this kernel is float32 and the device has float64, else by
-        the NumPy twin."""
-        count = len(local_points)
-        if self.dtype == "float32" and self.engine.has_float64:
-            if self._precise is None:
-                self._precise = _OpenCLMeanValue(self.engine, self.local_vertices, self.triangles, "float64",
-                                                 gradients=self.gradients, scale=self.scale)
-            storage = weight_storage(count, self.n_vertices, "float64", self.engine, gradients=self.gradients)
-            self._precise.evaluate(local_points, storage, 0)
-            return storage[..., :count]
-        result = mean_value_weights_numpy(local_points, self.local_vertices, self.triangles,
-                                          gradients=self.gradients)
-        if self.gradients:
-            return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1) / self.scale])
-        return result.T
+    # float64 re-evaluation (KernelHost.reevaluate): weights (V, m), or (4, V, m) with gradients
+
+    def in_float64(self):
+        return MeanValueKernel(self.engine, self.local_vertices, self.triangles, "float64",
+                               gradients=self.gradients, scale=self.scale)
+
+    def float64_values(self, local_points):
+        storage = weight_storage(len(local_points), self.n_vertices, "float64", self.engine, gradients=self.gradients)
+        self.evaluate(local_points, storage, 0)
+        return storage[..., :len(local_points)]
+
+    def twin(self, local_points):
+        return mean_value_rows(local_points, self.local_vertices, self.triangles, self.gradients, self.scale)
+
+
+def mean_value_rows(local_points, local_vertices, triangles, gradients, scale):
+    """The twin's weights in the kernels' layout: ``(V, m)``, or ``(4, V, m)`` with the gradients
+    after them, divided by ``scale`` (the cage size: gradients in the caller's units)."""
+    result = mean_value_weights_numpy(local_points, local_vertices, triangles, gradients=gradients)
+    if gradients:
+        return np.concatenate([result[0].T[None], result[1].transpose(0, 2, 1) / scale])
+    return result.T
+
+
+class MeanValueTwin:
+    """``device="numpy"``: the float64 twin behind :class:`MeanValueKernel`'s interface."""
+
+    lanes = 1
+
+    def __init__(self, local_vertices, triangles, *, gradients, scale):
+        self.local_vertices, self.triangles = local_vertices, triangles
+        self.gradients, self.scale = gradients, scale
+        self.chunk_points = max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
+
+    def evaluate(self, local_points, out, column):
+        """Weights of normalized points into columns ``column:column + m`` of ``out``."""
+        out[..., column:column + len(local_points)] = mean_value_rows(
+            local_points, self.local_vertices, self.triangles, self.gradients, self.scale)
+        return 0
 
 
 METHOD = Method(name="mvc", title="mean value coordinates", reference="Ju, Schaefer, Warren, SIGGRAPH 2005",

@@ -26,7 +26,7 @@ translations whatever the weights' rounding (float32: about 1e-7 cage sizes in p
 so a bound shape is reproduced bit-exactly until the cage moves. Both are recorded in the
 parameters, so binding files keep them.
 
-Kernel decompositions (``_OpenCLPositiveMeanValue(variant=...)``, chosen by device type):
+Kernel decompositions (``PositiveMeanValueKernel(variant=...)``, chosen by device type):
 ``"items"`` on CPUs (one work-item per point, explicit 16-pixel vectors, back faces culled,
 integration by runs and prefix sums, winding numbers summed in the set-up) and
 ``"work-group"`` on GPUs (one work-group per point, local-memory cube map, atomics); see
@@ -39,6 +39,7 @@ size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_ca
 import numpy as np
 
 from ..backend.engine import NUMPY, resolve_device
+from ..backend.kernel_host import KernelHost
 from ..backend.progress import progress_bar
 from ..mesh.queries import inside_cage, normalized_cage_frame
 from .base import as_query_points
@@ -218,8 +219,8 @@ def triangle_soa(vertices, triangles, lanes):
 VARIANTS = ("items", "work-group")
 
 
-class _OpenCLPositiveMeanValue:
-    """The PMVC kernel bound to one cage, resolution and quadrature on one device.
+class PositiveMeanValueKernel(KernelHost):
+    """The PMVC kernel (``kernels/pmvc.cl``) bound to one cage, resolution and quadrature on one device.
 
     ``variant``: ``"items"`` (one work-item per point with its cube map in a global scratch
     slab, no barriers or atomics; the default on CPUs) or ``"work-group"`` (one work-group per
@@ -231,11 +232,9 @@ class _OpenCLPositiveMeanValue:
                  group=None, local_map=None, cull=True, defines=None):
         import pyopencl as cl
 
-        self.engine = engine
-        self.dtype = engine.check_dtype(dtype)
-        self.real = np.dtype(self.dtype).type
+        super().__init__(engine, dtype)
         device = engine.device
-        cpu = bool(device.type & cl.device_type.CPU)
+        cpu = self.cpu
         if variant is None:
             variant = "items" if cpu and group is None and local_map is None else "work-group"
         if variant not in VARIANTS:
@@ -246,23 +245,17 @@ class _OpenCLPositiveMeanValue:
         itemsize = np.dtype(self.real).itemsize
         mf = cl.mem_flags
         context = engine.context
-
-        def buffer(array):
-            return cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
-
         v4 = np.zeros((self.n_vertices, 4), dtype=self.real)
         v4[:, :3] = local_vertices
         t4 = np.zeros((self.n_triangles, 4), dtype=np.int32)
         t4[:, :3] = triangles
         # chunk: weights (V reals), a point and a winding number per point, within the max allocation
-        self.chunk_points = max(1, min(int(device.max_mem_alloc_size), 256 * 2**20) //
-                                ((self.n_vertices + 5) * itemsize))
+        self.chunk_points = engine.chunk_points((self.n_vertices + 5) * itemsize, self.dtype)
         if variant == "items":
             # front faces seen from inside: det > 0 for an outward-oriented cage (positive volume)
             volume = np.einsum("td,td->", v4[t4[:, 0], :3].astype(np.float64),
                                np.cross(v4[t4[:, 1], :3].astype(np.float64), v4[t4[:, 2], :3].astype(np.float64)))
             self.facing = float(np.sign(volume)) if cull else 0.0
-            self.lanes = 16 if self.dtype == "float32" else 8
             self.stride = -(-resolution // self.lanes) * self.lanes
             self.map_pixels = 6 * resolution * self.stride
             self.items = max(1, device.max_compute_units) * 16
@@ -276,7 +269,7 @@ class _OpenCLPositiveMeanValue:
             prefix[..., :3] = pixel_prefix_table(resolution, quadrature)
             soa = triangle_soa(local_vertices, triangles, self.lanes)
             self.padded_triangles = soa.shape[1]
-            self.buffers = [buffer(t4), buffer(prefix), buffer(soa.astype(self.real))]
+            self.buffers = [self.constant(t4), self.constant(prefix), self.constant(soa, self.real)]
             slab = self.map_pixels + self.lanes       # kernels/pmvc.cl: the index slab has LANES more in front
             self.scratch = [cl.Buffer(context, mf.READ_WRITE, self.items * slab * itemsize),
                             cl.Buffer(context, mf.READ_WRITE, self.items * (slab + self.lanes) * 4)]
@@ -290,7 +283,7 @@ class _OpenCLPositiveMeanValue:
         self.stride = -(-resolution // 8) * 8
         self.map_pixels = 6 * resolution * self.stride
         self.scratch_bytes = (8 * self.map_pixels, 4 * itemsize * self.n_triangles)
-        fits = sum(self.scratch_bytes) + itemsize * self.group + 1024 <= device.local_mem_size
+        fits = self.fits_local(sum(self.scratch_bytes) + itemsize * self.group + 1024)
         self.local_map = fits if local_map is None else (local_map and fits)
         self.groups = max(1, device.max_compute_units) * (16 if cpu else 8)
         atomics = self.group > 1
@@ -303,7 +296,7 @@ class _OpenCLPositiveMeanValue:
         table = np.zeros((resolution, self.stride, 4), dtype=self.real)
         table[:, :resolution, :3] = pixel_table(resolution, quadrature)
         entries, start = _incidence(np.asarray(triangles, dtype=np.int64), self.n_vertices)
-        self.buffers = [buffer(v4), buffer(t4), buffer(table), buffer(entries), buffer(start)]
+        self.buffers = [self.constant(array) for array in (v4, t4, table, entries, start)]
         if self.local_map:
             self.scratch = [cl.LocalMemory(self.scratch_bytes[0]), cl.LocalMemory(self.scratch_bytes[1])]
         else:
@@ -325,7 +318,7 @@ class _OpenCLPositiveMeanValue:
         if weights.shape != (count, self.n_vertices) or weights.dtype != self.real or not weights.flags.c_contiguous:
             raise ValueError(f"out must be C-contiguous {np.dtype(self.real)} of shape {(count, self.n_vertices)}")
         winding = np.empty(count, dtype=self.real)
-        host_memory = bool(self.engine.device.type & cl.device_type.CPU) and weights.size > 0
+        host_memory = self.cpu and weights.size > 0
         if host_memory:
             weights_buffer = cl.Buffer(context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=weights)
         else:
@@ -427,7 +420,7 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
             bar.update(n - rows.size)
     else:
         used_dtype = engine.check_dtype(dtype)
-        kernel = _OpenCLPositiveMeanValue(engine, local_vertices, cage.triangles, used_dtype, resolution,
+        kernel = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, used_dtype, resolution,
                                           quadrature)
         weights = np.empty((n, len(cage.vertices)), dtype=kernel.real)
         winding = np.empty(n)
