@@ -56,8 +56,9 @@ def _direct(resolution, n_cage, queue):
     import spacedeform as sd
     from scipy.sparse.linalg import splu
     from spacedeform.datasets import icosphere
-    from spacedeform.coordinates.harmonic.grid import UNKNOWN, Grid, boundary_scheme, classify_cells
-    from spacedeform.coordinates.harmonic.laplace import laplace_system
+    from spacedeform.coordinates.harmonic.boundary import boundary_scheme
+    from spacedeform.coordinates.harmonic.grid import Grid, classify_cells
+    from spacedeform.coordinates.harmonic.laplace import UNKNOWN, laplace_system
 
     cage = sd.Cage(*icosphere(CAGES[n_cage], 1.3))
     grid = Grid.around(cage, resolution)

@@ -9,9 +9,10 @@ import spacedeform as sd
 from conftest import shared_data
 from spacedeform.datasets import icosphere, uniform_ball
 from spacedeform.backend.engine import resolve_device
-from spacedeform.coordinates.harmonic.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, THETA_MIN, UNKNOWN, Grid, boundary_scheme,
-                              classify_cells, interpolation_matrices, locate)
-from spacedeform.coordinates.harmonic.laplace import LaplaceSolver, laplace_system
+from spacedeform.coordinates.harmonic.boundary import THETA_MIN, boundary_scheme
+from spacedeform.coordinates.harmonic.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, Grid, classify_cells,
+                                                   interpolation_matrices, locate)
+from spacedeform.coordinates.harmonic.laplace import UNKNOWN, LaplaceSolver, laplace_system
 
 REAL_CAGES = {
     "horse": "cages-mvc-horse/Horse_2_Cage.obj",

@@ -3,9 +3,10 @@ articulation", SIGGRAPH 2007): a Laplace solve on a voxel grid, in OpenCL, with 
 
 Steps (see :func:`harmonic_coordinates`): a grid over the cage (:mod:`~spacedeform.coordinates.harmonic.grid`: cubic
 cells, robust exterior / boundary / interior classification); the cage's hat functions imposed
-on the cage where grid edges cross it (:func:`~spacedeform.coordinates.harmonic.grid.boundary_scheme`); one Laplace solve per cage vertex, LANES vertices at a time
-(:mod:`~spacedeform.coordinates.harmonic.laplace`: multigrid-preconditioned conjugate gradients); trilinear
-interpolation at the query points; small weights dropped and the rows corrected.
+on the cage where grid edges cross it (:func:`~spacedeform.coordinates.harmonic.boundary.boundary_scheme`); one
+Laplace solve per cage vertex, LANES vertices at a time (:mod:`~spacedeform.coordinates.harmonic.laplace`:
+multigrid-preconditioned conjugate gradients); trilinear interpolation at the query points; small weights
+dropped and the rows corrected.
 """
 import numpy as np
 from scipy import sparse
@@ -17,8 +18,9 @@ from ..base import Coordinates, as_query_points
 from ..mvc import mean_value_coordinates, mean_value_weights_numpy
 from ..method import Method, Option
 from ..outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
-from .grid import UNKNOWN, Grid, boundary_scheme, classify_cells, interpolation_matrices, locate, points_inside
-from .laplace import LaplaceSolver
+from .boundary import boundary_scheme
+from .grid import Grid, classify_cells, interpolation_matrices, locate, points_inside
+from .laplace import UNKNOWN, LaplaceSolver
 
 #: Every kept weight's gradient may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
 CORRECTION_FLOOR = 1e-3
@@ -281,8 +283,8 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     and narrow gaps do not leak).
 
     **Boundary values: the cage's hat functions on the cage** (a symmetric Shortley-Weller
-    scheme, :func:`~spacedeform.coordinates.harmonic.grid.boundary_scheme`). The unknowns are the grid nodes inside the
-    cage (winding number). For an unknown node i and each axis neighbour n: if the edge i -> n
+    scheme, :func:`~spacedeform.coordinates.harmonic.boundary.boundary_scheme`). The unknowns are the grid
+    nodes inside the cage (winding number). For an unknown node i and each axis neighbour n: if the edge i -> n
     crosses the cage at a fraction theta in (0, 1] of the spacing (first crossing), n is replaced
     by the crossing point, whose value is known (the barycentric hat values of the crossed face:
     three non-zeros) with coupling weight 1/theta; otherwise the coupling to n has weight 1. The
@@ -304,8 +306,9 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
 
     **Solve.** One Laplace solve per cage vertex, all sharing one operator, LANES (16 in float32)
     vertices at a time: multigrid-preconditioned conjugate gradients (why: see
-    :mod:`~spacedeform.coordinates.harmonic.laplace`), until every lane's relative residual ``||b - Ax|| / ||b||`` is
-    at most ``tolerance`` (residuals scaled by the inverse diagonal). Memory: six grid vectors of LANES values, whatever V.
+    :mod:`~spacedeform.coordinates.harmonic.laplace`), until every lane's relative residual
+    ``||b - Ax|| / ||b||`` is at most ``tolerance`` (residuals scaled by the inverse diagonal). Memory:
+    six grid vectors of LANES values, whatever V.
 
     **Weights.** Trilinear interpolation of the grid functions at the points; weights below
     ``threshold`` are dropped (as Blender's Mesh Deform does, 1e-5) and each row corrected by an

@@ -2,8 +2,8 @@
 in OpenCL (``kernels/harmonic.cl``) and in its NumPy twin, for many right-hand sides at once.
 
 Why this method. The system is the symmetric Shortley-Weller discretisation of the Laplacian on the
-unknown (inside) nodes of a box grid (see :func:`spacedeform.grid.boundary_scheme`): a 7-point
-stencil whose edges cut by the cage are shortened to the crossing (weight 1/theta on the diagonal,
+unknown (inside) nodes of a box grid (see :func:`~spacedeform.coordinates.harmonic.boundary.boundary_scheme`):
+a 7-point stencil whose edges cut by the cage are shortened to the crossing (weight 1/theta on the diagonal,
 the crossing's known value in the right-hand side). Symmetric positive definite, an M-matrix, one
 operator for all V cage vertices. A direct factorisation (what Blender's Mesh Deform does with
 SparseLU) costs O(N^2) memory and time in 3D and cannot run on the device; plain Jacobi or
@@ -29,6 +29,7 @@ import numpy as np
 
 from ...backend.engine import LANES, NUMPY
 
+#: Label of the nodes solved for in the masks (kernels/harmonic.cl has the same value).
 UNKNOWN = 2
 #: Fewest cells a coarse level may have along an axis.
 COARSEST_CELLS = 4
