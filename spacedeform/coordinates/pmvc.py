@@ -38,7 +38,7 @@ size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_ca
 """
 import numpy as np
 
-from ..backend.engine import NUMPY, resolve_device
+from ..backend.engine import NUMPY, resolve_precision
 from ..backend.kernel_host import KernelHost
 from ..backend.progress import progress_bar
 from ..mesh.queries import inside_cage, normalized_cage_frame
@@ -402,11 +402,10 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     points = as_query_points(points)
     _check_options(resolution, quadrature, form, outside)
     resolution = int(resolution)
-    engine = resolve_device(device)
+    engine, used_dtype = resolve_precision(device, dtype)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     n = len(points)
     if engine == NUMPY:
-        used_dtype = "float64"
         inside = inside_cage(points, cage)
         weights = np.zeros((n, len(cage.vertices)))
         rows = np.flatnonzero(inside)
@@ -419,7 +418,6 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
                 bar.update(chunk.size)
             bar.update(n - rows.size)
     else:
-        used_dtype = engine.check_dtype(dtype)
         kernel = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, used_dtype, resolution,
                                           quadrature)
         weights = np.empty((n, len(cage.vertices)), dtype=kernel.real)

@@ -11,7 +11,7 @@ dropped and the rows corrected.
 import numpy as np
 from scipy import sparse
 
-from ...backend.engine import NUMPY, canonical_dtype, resolve_device
+from ...backend.engine import resolve_precision
 from ...backend.progress import progress_bar
 from ...mesh.queries import normalized_cage_frame
 from ..base import Coordinates, as_query_points
@@ -366,8 +366,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         raise ValueError(f"tolerance must be a number in (0, 1), not {tolerance!r}")
     if not (isinstance(threshold, (float, int)) and 0 <= threshold < 1):
         raise ValueError(f"threshold must be a number in [0, 1), not {threshold!r}")
-    engine = resolve_device(device)
-    used_dtype = "float64" if engine == NUMPY else engine.check_dtype(canonical_dtype(dtype))
+    engine, used_dtype = resolve_precision(device, dtype)
     grid = Grid.around(cage, resolution)
     cells = classify_cells(grid, cage)
     inside = points_inside(grid, cells, points, cage)
@@ -379,7 +378,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     solver = LaplaceSolver(nodes == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
                            tolerance=tolerance, max_iterations=max_iterations)
     lanes = solver.lanes
-    real = np.float64 if engine == NUMPY else np.dtype(used_dtype).type
+    real = np.dtype(used_dtype).type
     rows = np.flatnonzero(inside)
     T, dT = interpolation_matrices(grid, points[rows], gradients=gradients)
     V = cage.n_vertices
