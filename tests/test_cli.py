@@ -3,22 +3,11 @@ import numpy as np
 import pytest
 
 import spacedeform as sd
-from conftest import shared_data
+from conftest import box_cage, shared_data
 from spacedeform.cli import build_parser, main
 from spacedeform.datasets import posed_cage, scan_cage, synthetic_scan
 
 COMMANDS = ["deform", "bind", "apply", "validate-cage", "info", "demo"]
-
-
-def box_cage(lo, hi):
-    """A closed, outward box cage of 8 vertices and 12 triangles."""
-    x0, y0, z0 = lo
-    x1, y1, z1 = hi
-    vertices = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-                         [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]])
-    triangles = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                          [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-    return sd.Cage(vertices, triangles)
 
 
 @pytest.fixture()

@@ -178,9 +178,12 @@ def test_posed_cage(scan):
 # -- registry ------------------------------------------------------------------------------------
 
 def test_registry_matches_sha256sums():
-    from conftest import shared_data
+    from conftest import shared_data_dir
 
-    sums = shared_data("SHA256SUMS")
+    root = shared_data_dir()
+    if root is None:
+        pytest.skip("no shared test data folder")
+    sums = root / "SHA256SUMS"
     listed = {}
     for line in sums.read_text().splitlines():
         if line.strip():
@@ -248,6 +251,7 @@ def test_demo_picture_and_ply_with_stand_in(tmp_path):
     assert np.array_equal(np.asarray(back.attributes["red"]), scan.attributes["red"])
 
 
+@pytest.mark.slow
 def test_run_demo(tmp_path):
     try:
         importlib.import_module("spacedeform.deformation.one_pass").deform

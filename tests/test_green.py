@@ -3,10 +3,9 @@ the exterior extension's continuity, points on the cage, real cages, gradients, 
 import numpy as np
 import pytest
 
-from conftest import shared_data
+from conftest import concave_cage, ico_cage, shared_data
 from spacedeform import Cage, bind, deform, green_coordinates
 from spacedeform.deformation.binding import Binding
-from spacedeform.datasets import icosphere, scan_cage
 from spacedeform.io import read
 
 # float32 kernel against the float64 twin after the float64 re-evaluation of flagged points.
@@ -17,14 +16,6 @@ FLOAT32_POSITION_ATOL = 2e-5
 FLOAT64_ATOL = 1e-11
 DEVICES = [("numpy", "float64", FLOAT64_ATOL), (None, "float64", FLOAT64_ATOL),
            (None, "float32", FLOAT32_POSITION_ATOL)]
-
-
-def ico_cage(subdivisions=1, radius=1.3):
-    return Cage(*icosphere(subdivisions, radius))
-
-
-def concave_cage():
-    return Cage(*scan_cage())
 
 
 def random_points(cage, rng, n_box=300, n_far=60):
@@ -74,10 +65,10 @@ def test_interior_phi_sums_to_one_and_outside_interior_part_to_zero():
     rng = np.random.default_rng(4)
     cage = concave_cage()
     points = random_points(cage, rng)
-    from spacedeform.coordinates.green import _interior_numpy, triangle_constants
+    from spacedeform.coordinates.green import interior_numpy, triangle_constants
     from spacedeform.mesh.queries import normalized_cage_frame
     local, vertices = normalized_cage_frame(cage, points)
-    phi, psi, _, _, winding, _ = _interior_numpy(local, triangle_constants(vertices, cage.triangles), False)
+    phi, psi, _, _, winding, _ = interior_numpy(local, triangle_constants(vertices, cage.triangles), False)
     inside = twin(points, cage).inside
     np.testing.assert_allclose(phi.sum(axis=1), np.where(inside, 1.0, 0.0), atol=1e-11)
     np.testing.assert_allclose(winding, np.where(inside, 1.0, 0.0), atol=1e-11)
@@ -337,14 +328,13 @@ def layout(request, monkeypatch):
 
 
 @pytest.mark.parametrize("gradients", [False, True])
-def test_kernels_write_the_same_storage(gradients, layout):
+def test_kernels_write_the_same_storage(gradients, layout, cpu_engine):
     """The shared kernel writes coordinate-major rows or transposes them in registers into
     point-major storage; the other kernel's rows go through rows_to_points for the latter. Into
     host memory or through a device buffer, at an offset, with a short last vector, with clang's
     shuffles or OpenCL's shuffle2, they agree (the shared variants bit for bit) and write no
     other point."""
     from spacedeform.coordinates import green
-    from spacedeform.backend.engine import resolve_device
     from spacedeform.backend.kernel_host import lane_padded
     from spacedeform.mesh.queries import normalized_cage_frame
 
@@ -358,8 +348,8 @@ def test_kernels_write_the_same_storage(gradients, layout):
                 "rows, device buffer": ({"shared": False}, False)}
     results = {}
     for name, (options, host_memory) in variants.items():
-        kernel = green.GreenKernel(resolve_device(None), local_vertices, cage.triangles, "float32",
-                                    gradients=gradients, scale=cage.scale, **options)
+        kernel = green.GreenKernel(cpu_engine, local_vertices, cage.triangles, "float32",
+                                   gradients=gradients, scale=cage.scale, **options)
         assert kernel.shared == name.startswith(("shared", "portable"))
         assert kernel.point_major == (layout == "point-major")
         kernel.output.host_memory = host_memory
@@ -381,19 +371,18 @@ def test_kernels_write_the_same_storage(gradients, layout):
         np.testing.assert_allclose(results[name][0], winding, rtol=0, atol=1e-6)
 
 
-def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
+def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin(engine):
     """At the benchmark's largest cage with gradients (7,688 coordinates per point) the storage is
     point-major, the shared kernel is chosen on a CPU exactly when its local arrays fit (they do
     with 1 MiB or more of local memory, not with this Haswell-class PoCL's 512 KiB), and the
     coordinates match the twin."""
     from spacedeform.coordinates import green
-    from spacedeform.backend.engine import resolve_device
     from spacedeform.mesh.queries import normalized_cage_frame
 
     cage = ico_cage(3)
     points = np.random.default_rng(41).normal(size=(37, 3))
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)
-    kernel = green.GreenKernel(resolve_device(None), normalized_cage_frame(cage, points)[1], cage.triangles,
+    kernel = green.GreenKernel(engine, normalized_cage_frame(cage, points)[1], cage.triangles,
                                 "float32", gradients=True, scale=cage.scale)
     import pyopencl as cl
 
@@ -410,13 +399,11 @@ def test_642_vertex_cage_with_gradients_is_point_major_and_matches_the_twin():
         np.testing.assert_allclose(mine, theirs, atol=10 * FLOAT32_PHI_ATOL * np.abs(theirs).max())
 
 
-def test_kernel_output_alignment_does_not_matter(layout):
+def test_kernel_output_alignment_does_not_matter(layout, engine):
     """The shared kernel streams whole-line stores into 64-byte aligned storage and falls back to
     plain stores elsewhere (NumPy's large arrays start 16 bytes into a page): same values."""
     from spacedeform.coordinates import green
-    from spacedeform.backend.engine import resolve_device
     from spacedeform.backend import kernel_host
-    from spacedeform.backend.kernel_host import lane_padded
     from spacedeform.mesh.queries import normalized_cage_frame
 
     cage = ico_cage(2)
@@ -424,8 +411,8 @@ def test_kernel_output_alignment_does_not_matter(layout):
     points *= 0.9 / np.linalg.norm(points, axis=1, keepdims=True)  # inside (inradius above 1)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     for gradients in (False, True):
-        kernel = green.GreenKernel(resolve_device(None), local_vertices, cage.triangles, "float32",
-                                    gradients=gradients, scale=cage.scale)
+        kernel = green.GreenKernel(engine, local_vertices, cage.triangles, "float32",
+                                   gradients=gradients, scale=cage.scale)
         shape = green.storage_shape(kernel.rows, len(points), kernel.lanes)
         aligned = kernel_host.aligned_empty(shape, kernel.real)
         raw = np.empty(aligned.size + 16, dtype=kernel.real)

@@ -6,8 +6,8 @@ from scipy import sparse
 from scipy.sparse.linalg import spsolve
 
 import spacedeform as sd
-from conftest import shared_data
-from spacedeform.datasets import icosphere, uniform_ball
+from conftest import box_cage, ico_cage, inside_points, random_affine, shared_data
+from spacedeform.datasets import uniform_ball
 from spacedeform.backend.engine import resolve_device
 from spacedeform.coordinates.harmonic.boundary import THETA_MIN, boundary_scheme
 from spacedeform.coordinates.harmonic.grid import (BOUNDARY, EXTERIOR, FIXED, INTERIOR, Grid, classify_cells,
@@ -27,19 +27,6 @@ SIGN_TOLERANCE = 1e-6
 
 def node_labels(grid, cage, cells):
     return boundary_scheme(grid, cage, cells).labels
-
-
-def ico_cage(subdivisions=1, radius=1.3):
-    return sd.Cage(*icosphere(subdivisions, radius))
-
-
-def box_cage(lo, hi):
-    """An axis-aligned box (outward triangles)."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    v = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])])
-    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
-    t = [tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))]
-    return sd.Cage.oriented(v, t)
 
 
 def u_cage(gap):
@@ -74,18 +61,6 @@ def u_cage(gap):
     remap = np.full(len(v), -1)
     remap[used] = np.arange(len(used))
     return sd.Cage.oriented(v[used], remap[np.array(triangles)])
-
-
-def inside_points(cage, n, rng, shrink=1.0):
-    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    candidates = centre + shrink * (rng.uniform(lo, hi, size=(30 * n, 3)) - centre)
-    from spacedeform.mesh.queries import inside_cage
-    return candidates[inside_cage(candidates, cage)][:n]
-
-
-def random_affine(rng):
-    return rng.normal(size=(3, 3)) + 2 * np.eye(3), rng.normal(size=3)
 
 
 def load_real(name):
@@ -147,7 +122,7 @@ def check_corrected(coords, points, cage, rng):
 
 # --- invariants --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("resolution", [32, 64])
+@pytest.mark.parametrize("resolution", [32, pytest.param(64, marks=pytest.mark.slow)])
 def test_icosphere_invariants_and_affine_reproduction(resolution):
     rng = np.random.default_rng(0)
     cage = ico_cage(1)
@@ -170,11 +145,12 @@ def test_icosphere_invariants_and_affine_reproduction(resolution):
     assert np.all(coords.inside)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(REAL_CAGES))
 def test_real_cages_signs_and_affine_reproduction(name):
     rng = np.random.default_rng(1)
     cage = load_real(name)
-    points = inside_points(cage, 400, rng)
+    points = inside_points(cage, 400, rng, candidates=30 * 400)
     raw = sd.harmonic_coordinates(points, cage, resolution=32, threshold=0, keep_grid=True, **QUIET)
     assert np.abs(np.asarray(raw.weights.sum(axis=1)).ravel() - 1).max() < 1e-5
     assert raw.weights.min() > -SIGN_TOLERANCE
@@ -189,7 +165,7 @@ def test_real_cages_signs_and_affine_reproduction(name):
 def test_real_cage_64():
     rng = np.random.default_rng(2)
     cage = load_real("bar")
-    points = inside_points(cage, 500, rng)
+    points = inside_points(cage, 500, rng, candidates=30 * 500)
     raw = sd.harmonic_coordinates(points, cage, resolution=64, threshold=0, keep_grid=True, **QUIET)
     assert raw.weights.min() > -SIGN_TOLERANCE
     check_grid(raw, cage, rng)
@@ -311,7 +287,7 @@ def test_face_on_grid_plane():
     coords = sd.harmonic_coordinates(points, cage, resolution=16, outside="fixed", **QUIET)
     np.testing.assert_array_equal(coords.inside, [True, True, True, False])
     rng = np.random.default_rng(3)
-    inner = inside_points(cage, 300, rng)
+    inner = inside_points(cage, 300, rng, candidates=30 * 300)
     check_affine(sd.harmonic_coordinates(inner, cage, resolution=16, **QUIET), inner, cage, rng)
 
 
@@ -358,7 +334,7 @@ def test_narrow_gap_does_not_leak():
     assert not coords.inside[0]
     # arm points: coordinates reproduce affine motions
     rng = np.random.default_rng(4)
-    inner = inside_points(cage, 300, rng)
+    inner = inside_points(cage, 300, rng, candidates=30 * 300)
     check_affine(sd.harmonic_coordinates(inner, cage, resolution=32, **QUIET), inner, cage, rng)
 
 

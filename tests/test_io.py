@@ -352,8 +352,8 @@ def test_stl_binary_round_trip_and_ascii(tmp_path):
     assert (tmp_path / "a.stl").stat().st_size == 84 + 50 * 20
     back = sio.read(tmp_path / "a.stl")
     assert np.array_equal(back.corners, corners)
-    from spacedeform.io.stl import _RECORD
-    stored = np.frombuffer((tmp_path / "a.stl").read_bytes(), _RECORD, 20, 84)["normal"]
+    from spacedeform.io.stl import RECORD
+    stored = np.frombuffer((tmp_path / "a.stl").read_bytes(), RECORD, 20, 84)["normal"]
     assert np.allclose(stored, soup.face_normals, atol=1e-6)
     lines = ["solid demo"]
     for tri in corners[:3]:

@@ -3,16 +3,16 @@ import numpy as np
 import pytest
 
 import spacedeform as sd
+from conftest import concave_cage, inside_points
 from spacedeform.coordinates import GradientsMissing
-from spacedeform.datasets import icosphere, posed_cage, scan_cage
-from spacedeform.coordinates.mvc import mean_value_weights_numpy
+from spacedeform.coordinates.mvc import MeanValueKernel, mean_value_weights_numpy, weight_storage
+from spacedeform.datasets import icosphere, posed_cage
 from spacedeform.mesh.queries import normalized_cage_frame
-from test_mvc import inside_points
 
 
 @pytest.fixture(scope="module")
 def cage():
-    return sd.Cage(*scan_cage())
+    return concave_cage()
 
 
 def finite_difference_jacobians(points, cage, posed, step=1e-6):
@@ -141,17 +141,14 @@ def test_cli_distortion_attribute(tmp_path, cage):
 @pytest.mark.parametrize("shared,host_memory,local_sums", [(True, True, True), (True, False, True),
                                                            (False, True, True), (False, False, True),
                                                            (True, True, False), (False, False, False)])
-def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
+def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums, cpu_engine):
     """The gradient kernels, shared-corner (CPUs) and plain (any device), writing into host memory
     (CPUs) or into a device buffer read back (GPUs), their sums in local memory (CPUs) or in the
-    output (GPUs)."""
-    from spacedeform.backend.engine import resolve_device
-    from spacedeform.coordinates.mvc import MeanValueKernel, weight_storage
-
+    output (GPUs), all on the CPU device (where the shared one fits)."""
     points = inside_points(cage, 50, np.random.default_rng(19))
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, "float64", gradients=True,
-                              shared=shared, local_sums=local_sums)
+    kernel = MeanValueKernel(cpu_engine, local_vertices, cage.triangles, "float64", gradients=True,
+                             shared=shared, local_sums=local_sums)
     assert kernel.shared == shared
     kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 16, len(cage.vertices), "float64", gradients=True)
@@ -161,19 +158,16 @@ def test_gradient_kernel_storage_paths(cage, shared, host_memory, local_sums):
     np.testing.assert_allclose(storage[1:, :, 16:16 + len(points)].transpose(0, 2, 1), gradients, atol=1e-9)
 
 
-def test_point_vectors_per_work_item_do_not_change_the_gradients(cage):
+def test_point_vectors_per_work_item_do_not_change_the_gradients(cage, cpu_engine):
     """The shared gradient kernel evaluates several vectors of points per work-item (their sums in
     local memory) and stores their rows side by side: with a short last work-item, every count
-    gives the bits of one vector per work-item."""
-    from spacedeform.backend.engine import resolve_device
-    from spacedeform.coordinates.mvc import MeanValueKernel, weight_storage
-
+    gives the bits of one vector per work-item (on the CPU device, where the shared kernel runs)."""
     points = inside_points(cage, 16 * 7 + 5, np.random.default_rng(29))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     results = []
     for vectors in (1, 2, 3):
-        kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, "float32", gradients=True,
-                                  scale=cage.scale, point_vectors=vectors)
+        kernel = MeanValueKernel(cpu_engine, local_vertices, cage.triangles, "float32", gradients=True,
+                                 scale=cage.scale, point_vectors=vectors)
         assert kernel.shared and kernel.point_vectors == vectors
         storage = weight_storage(len(points), len(cage.vertices), "float32", gradients=True)
         kernel.evaluate(local_points, storage, 0)

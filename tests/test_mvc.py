@@ -2,10 +2,9 @@
 import numpy as np
 import pytest
 
-from conftest import shared_data
+from conftest import concave_cage, ico_cage, inside_points, random_affine, shared_data
 from spacedeform import Cage, mean_value_coordinates
-from spacedeform.datasets import icosphere, posed_cage, scan_cage, uniform_ball
-from spacedeform.backend.engine import resolve_device
+from spacedeform.datasets import icosphere, posed_cage, uniform_ball
 from spacedeform.coordinates.mvc import MeanValueKernel, mean_value_weights_numpy, weight_storage
 from spacedeform.mesh.queries import normalized_cage_frame
 
@@ -19,36 +18,6 @@ REAL_CAGES = {
 # kernel flags (its rounding estimate above 1e-5 of the total weight). Measured max differences:
 # 1e-6 in convex cages, up to 2.2e-5 in the concave real cages and next to their faces.
 FLOAT32_ATOL = 5e-5
-
-
-def ico_cage(subdivisions=2, radius=1.3):
-    return Cage(*icosphere(subdivisions, radius))
-
-
-def concave_cage():
-    vertices, triangles = scan_cage()
-    return Cage(vertices, triangles)
-
-
-def random_affine(rng):
-    return rng.normal(size=(3, 3)) + 2 * np.eye(3), rng.normal(size=3)
-
-
-def inside_points(cage, n, rng):
-    """Points inside ``cage`` (by the twin's own partition of unity being irrelevant: by parity)."""
-    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
-    candidates = rng.uniform(lo, hi, size=(20 * n, 3))
-    return candidates[winding_numbers(candidates, cage) > 0.5][:n]
-
-
-def winding_numbers(points, cage):
-    """Generalized winding numbers (sum of signed solid angles / 4 pi), for test set-up only."""
-    a, b, c = (cage.vertices[cage.triangles[:, k]][None] - points[:, None] for k in range(3))
-    la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-    det = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
-    div = (la * lb * lc + np.einsum("ptk,ptk->pt", a, b) * lc + np.einsum("ptk,ptk->pt", b, c) * la
-           + np.einsum("ptk,ptk->pt", c, a) * lb)
-    return (2 * np.arctan2(det, div)).sum(axis=1) / (4 * np.pi)
 
 
 def twin(points, cage):
@@ -68,7 +37,7 @@ def check_invariants(coordinates, points, cage, rng, atol):
 
 @pytest.mark.parametrize("device,dtype,atol", [("numpy", "float64", 1e-10), (None, "float64", 1e-10),
                                                (None, "float32", FLOAT32_ATOL)])
-@pytest.mark.parametrize("cage_name", ["ico42", "ico642", "concave"])
+@pytest.mark.parametrize("cage_name", ["ico42", pytest.param("ico642", marks=pytest.mark.slow), "concave"])
 def test_invariants_on_random_points(device, dtype, atol, cage_name):
     rng = np.random.default_rng(1)
     cage = {"ico42": lambda: ico_cage(1), "ico642": lambda: ico_cage(3), "concave": concave_cage}[cage_name]()
@@ -95,14 +64,14 @@ def test_invariants_on_real_cages(name):
 
 @pytest.mark.parametrize("shared,host_memory", [(True, True), (False, True), (False, False)])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_both_kernels_match_the_twin(shared, host_memory, dtype):
+def test_both_kernels_match_the_twin(shared, host_memory, dtype, cpu_engine):
     """The shared-corner kernel (CPUs), the plain one (any device), and the device-buffer path
-    with its rectangular read-back (GPUs), all on this machine's device."""
+    with its rectangular read-back (GPUs), all on the CPU device (where the shared one fits)."""
     cage = concave_cage()
     rng = np.random.default_rng(3)
     points = np.vstack([inside_points(cage, 250, rng), rng.normal(size=(50, 3)) * 4])
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    kernel = MeanValueKernel(resolve_device(None), local_vertices, cage.triangles, dtype, shared=shared)
+    kernel = MeanValueKernel(cpu_engine, local_vertices, cage.triangles, dtype, shared=shared)
     assert kernel.shared == shared
     kernel.output.host_memory = host_memory
     storage = weight_storage(len(points) + 40, len(cage.vertices), dtype)

@@ -3,15 +3,12 @@ the outside policies and the deformation forms."""
 import numpy as np
 import pytest
 
-from conftest import shared_data
+from conftest import concave_cage, ico_cage, inside_points, shared_data
 from spacedeform import (Binding, Cage, bind, harmonic_coordinates, mean_value_coordinates,
                          positive_mean_value_coordinates)
-from spacedeform.datasets import icosphere, scan_cage
-from spacedeform.backend.engine import resolve_device
-from spacedeform.mesh.queries import normalized_cage_frame
-from spacedeform.mesh.queries import inside_cage, winding_numbers
 from spacedeform.coordinates.pmvc import (PositiveMeanValueKernel, pixel_moments, pixel_solid_angles,
-                              positive_mean_value_weights_numpy)
+                                          positive_mean_value_weights_numpy)
+from spacedeform.mesh.queries import inside_cage, normalized_cage_frame, winding_numbers
 
 BUNNY = "cages-tri-misc/bunny-cage-robust.obj"
 CONCAVE_CAGES = {"bunny": BUNNY, "horse": "cages-mvc-horse/Horse_2_Cage.obj",
@@ -19,28 +16,6 @@ CONCAVE_CAGES = {"bunny": BUNNY, "horse": "cages-mvc-horse/Horse_2_Cage.obj",
 #: float32 kernel against the float64 twin where both see the same triangle in every pixel
 #: (measured: 6e-8 on the icosphere, 3e-7 in the concave procedural cage).
 KERNEL_ATOL = 1e-5
-
-
-def ico():
-    return Cage(*icosphere(1, 1.0))
-
-
-def concave():
-    return Cage(*scan_cage())
-
-
-def inside_points(cage, n, seed=0):
-    rng = np.random.default_rng(seed)
-    lo, hi = cage.vertices.min(axis=0), cage.vertices.max(axis=0)
-    candidates = rng.uniform(lo, hi, size=(max(50, 8 * n), 3))
-    return candidates[inside_cage(candidates, cage)][:n]
-
-
-def opencl():
-    try:
-        return resolve_device("cpu")
-    except Exception as error:  # pragma: no cover - machines without PoCL
-        pytest.skip(f"no OpenCL CPU device: {error}")
 
 
 def test_pixel_tables_are_exact():
@@ -52,21 +27,22 @@ def test_pixel_tables_are_exact():
     assert np.isclose(pixel_moments(1)[0, 0, 2], pixel_moments(8)[..., 2].sum())
 
 
-def test_non_negative_and_partition_of_unity():
-    engine = opencl()
-    for cage in (ico(), concave()):
-        points = inside_points(cage, 40)
+def test_non_negative_and_partition_of_unity(cpu_engine):
+    engine = cpu_engine
+    for cage in (ico_cage(1, 1.0), concave_cage()):
+        points = inside_points(cage, 40, np.random.default_rng(0), candidates=max(50, 8 * 40))
         coordinates = positive_mean_value_coordinates(points, cage, resolution=16, device=engine, progress=False)
         assert coordinates.inside.all()
         assert coordinates.weights.min() >= 0
         assert np.allclose(coordinates.weights.sum(axis=1), 1, atol=1e-5)
 
 
-def test_convex_cage_converges_to_mvc():
+@pytest.mark.slow
+def test_convex_cage_converges_to_mvc(cpu_engine):
     """Observed (midpoint rule, icosphere cage, 30 interior points), max |PMVC - MVC|:
     8: 8e-4, 16: 2.2e-4, 32: 5.7e-5, 64: 1.5e-5, i.e. second order (x 1/3.7 to 1/4 per doubling)."""
-    engine, cage = opencl(), ico()
-    points = inside_points(cage, 30, seed=3)
+    engine, cage = cpu_engine, ico_cage(1, 1.0)
+    points = inside_points(cage, 30, np.random.default_rng(3), candidates=max(50, 8 * 30))
     mvc = mean_value_coordinates(points, cage, dtype="float64", device="numpy", progress=False).weights
     errors = []
     for res in (8, 16, 32, 64):
@@ -78,12 +54,12 @@ def test_convex_cage_converges_to_mvc():
 
 
 @pytest.mark.parametrize("variant", ["items", "work-group"])
-def test_kernel_against_ray_casting_twin(variant):
+def test_kernel_against_ray_casting_twin(variant, cpu_engine):
     """Both decompositions (one work-item per point, the CPU default; one work-group per point,
     the GPU default, here with one work-item) against the twin."""
-    engine = opencl()
-    for cage, res in ((ico(), 8), (concave(), 8), (concave(), 13), (concave(), 32)):
-        points = inside_points(cage, 6, seed=5)
+    engine = cpu_engine
+    for cage, res in ((ico_cage(1, 1.0), 8), (concave_cage(), 8), (concave_cage(), 13), (concave_cage(), 32)):
+        points = inside_points(cage, 6, np.random.default_rng(5), candidates=max(50, 8 * 6))
         local_points, local_vertices = normalized_cage_frame(cage, points)
         twin, twin_index = positive_mean_value_weights_numpy(local_points, local_vertices, cage.triangles,
                                                              resolution=res, return_index=True)
@@ -99,8 +75,8 @@ def test_kernel_against_ray_casting_twin(variant):
         assert np.allclose(winding, 1, atol=1e-4)
 
 
-def test_default_variant_by_device_type():
-    engine, cage = opencl(), concave()
+def test_default_variant_by_device_type(cpu_engine):
+    engine, cage = cpu_engine, concave_cage()
     kernel = PositiveMeanValueKernel(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint")
     assert kernel.variant == "items"  # a CPU device
     assert PositiveMeanValueKernel(engine, cage.vertices, cage.triangles, "float32", 8, "midpoint",
@@ -111,13 +87,13 @@ def test_default_variant_by_device_type():
 
 @pytest.mark.parametrize("variant", ["work-group", "work-group-1", "global-scratch", "float64",
                                      "work-group-float64", "no-culling", "moment", "work-group-moment"])
-def test_kernel_variants_agree(variant):
+def test_kernel_variants_agree(variant, cpu_engine):
     """Against the default CPU kernel (one work-item per point, back faces culled): the GPU
     decomposition (work-items over triangles, then pixels, with atomics), the same with one
     work-item per group, its global scratch fallback, float64 (both), no back-face culling and
     the exact pixel moments (both), all on the CPU device."""
-    engine, cage = opencl(), concave()
-    points = inside_points(cage, 8, seed=7)
+    engine, cage = cpu_engine, concave_cage()
+    points = inside_points(cage, 8, np.random.default_rng(7), candidates=max(50, 8 * 8))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     base = PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", 16, "midpoint")
     assert base.variant == "items" and base.facing != 0
@@ -142,12 +118,12 @@ def test_kernel_variants_agree(variant):
         assert np.abs(weights - reference).max() < 1e-4
 
 
-@pytest.mark.parametrize("resolution", [8, 32, 40])
-def test_portable_run_masks_match(resolution):
+@pytest.mark.parametrize("resolution", [8, 32, pytest.param(40, marks=pytest.mark.slow)])
+def test_portable_run_masks_match(resolution, cpu_engine):
     """The CPU kernel's run boundaries from an AVX-512 compare mask (where the compiler has it)
     and from the portable lane select and OR give the same visible triangles and weights."""
-    engine, cage = opencl(), concave()
-    points = inside_points(cage, 40, seed=11)
+    engine, cage = cpu_engine, concave_cage()
+    points = inside_points(cage, 40, np.random.default_rng(11), candidates=max(50, 8 * 40))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     results = [PositiveMeanValueKernel(engine, local_vertices, cage.triangles, "float32", resolution, "midpoint",
                                         defines=defines).evaluate(local_points, keep_index=True)
@@ -157,7 +133,7 @@ def test_portable_run_masks_match(resolution):
 
 
 @pytest.mark.parametrize("name", sorted(CONCAVE_CAGES))
-def test_concave_real_cage(name):
+def test_concave_real_cage(name, cpu_engine):
     """MVC goes negative inside the real concave cages, PMVC does not. The linear-precision error
     |sum lambda_i c_i - p| (cage sizes) stays at float32 rounding (measured max 4e-7): the visible
     surface is star-shaped about p, so the integral of (x - p) / |x - p| = omega over the sphere
@@ -165,9 +141,9 @@ def test_concave_real_cage(name):
     one: float64 PMVC is exact to rounding, as harmonic coordinates (Shortley-Weller grid) are on
     the same points. The displacement form reproduces the rest cage and translations exactly (no
     rounding)."""
-    engine = opencl()
+    engine = cpu_engine
     cage = Cage.load(shared_data(CONCAVE_CAGES[name]), orient=True)
-    points = inside_points(cage, 150, seed=11)
+    points = inside_points(cage, 150, np.random.default_rng(11), candidates=max(50, 8 * 150))
     mvc = mean_value_coordinates(points, cage, progress=False).weights
     assert mvc.min() < -1e-3
     pmvc = positive_mean_value_coordinates(points, cage, resolution=16, device=engine, progress=False,
@@ -207,8 +183,8 @@ def _inward_normal(cage, faces):
     return direction / np.linalg.norm(direction)
 
 
-def test_points_near_face_edge_vertex():
-    engine, cage = opencl(), concave()
+def test_points_near_face_edge_vertex(cpu_engine):
+    engine, cage = cpu_engine, concave_cage()
     v, t = cage.vertices, cage.triangles
     for f in range(len(t)):  # the first face whose three cases all lie inside
         face = t[f]
@@ -232,9 +208,9 @@ def test_points_near_face_edge_vertex():
             assert share > (0.9 if gap == 1e-4 else 0.5), (kind, gap, share)
 
 
-def test_outside_policies():
-    engine, cage = opencl(), concave()
-    inside = inside_points(cage, 5)
+def test_outside_policies(cpu_engine):
+    engine, cage = cpu_engine, concave_cage()
+    inside = inside_points(cage, 5, np.random.default_rng(0), candidates=max(50, 8 * 5))
     far = cage.centre + 3 * cage.scale
     points = np.vstack([inside, far[None]])
     with pytest.raises(ValueError, match=r"1 of 6 points lie outside the cage.*indices \[5\]"):
@@ -255,7 +231,7 @@ def test_outside_policies():
 
 
 def test_bad_options():
-    cage = ico()
+    cage = ico_cage(1, 1.0)
     for resolution in (7, 129, 16.0, True):
         with pytest.raises(ValueError, match="resolution must be an integer from 8 to 128"):
             positive_mean_value_coordinates(np.zeros((1, 3)), cage, resolution=resolution)
@@ -265,18 +241,18 @@ def test_bad_options():
         positive_mean_value_coordinates(np.zeros((1, 3)), cage, quadrature="gauss")
 
 
-def test_numpy_device_matches_kernel():
-    engine, cage = opencl(), ico()
-    points = inside_points(cage, 3, seed=2)
+def test_numpy_device_matches_kernel(cpu_engine):
+    engine, cage = cpu_engine, ico_cage(1, 1.0)
+    points = inside_points(cage, 3, np.random.default_rng(2), candidates=max(50, 8 * 3))
     twin = positive_mean_value_coordinates(points, cage, resolution=8, device="numpy", progress=False)
     kernel = positive_mean_value_coordinates(points, cage, resolution=8, device=engine, progress=False)
     assert twin.parameters["dtype"] == "float64"
     assert np.abs(twin.weights - kernel.weights).max() < KERNEL_ATOL
 
 
-def test_binding_round_trip_keeps_the_form(tmp_path):
-    engine, cage = opencl(), concave()
-    points = inside_points(cage, 20, seed=4)
+def test_binding_round_trip_keeps_the_form(tmp_path, cpu_engine):
+    engine, cage = cpu_engine, concave_cage()
+    points = inside_points(cage, 20, np.random.default_rng(4), candidates=max(50, 8 * 20))
     binding = bind(points, cage, method="pmvc", device=engine, progress=False, resolution=8,
                    form="displacement")
     assert binding.coordinates.parameters["form"] == "displacement"
@@ -291,7 +267,7 @@ def test_binding_round_trip_keeps_the_form(tmp_path):
 
 
 def test_winding_numbers():
-    cage = concave()
-    points = inside_points(cage, 10)
+    cage = concave_cage()
+    points = inside_points(cage, 10, np.random.default_rng(0), candidates=max(50, 8 * 10))
     assert np.allclose(winding_numbers(points, cage), 1)
     assert np.allclose(winding_numbers(cage.centre + 5 * cage.scale + points * 0, cage), 0, atol=1e-9)

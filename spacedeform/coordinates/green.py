@@ -142,13 +142,16 @@ def green_weights_numpy(points, vertices, triangles, *, gradients=False):
     """
     points = np.asarray(points, dtype=np.float64)
     k = triangle_constants(vertices, triangles)
-    phi, psi, gphi, gpsi, winding, near = _interior_numpy(points, k, gradients)
+    phi, psi, gphi, gpsi, winding, near = interior_numpy(points, k, gradients)
     inside = winding > 0.5
     finish_coordinates(points, k, phi, psi, gphi, gpsi, inside, near < ON_CAGE ** 2)
     return phi, psi, gphi, gpsi, inside
 
 
-def _interior_numpy(points, k, gradients):
+def interior_numpy(points, k, gradients):
+    """The paper's interior formula alone, in float64 (``k`` from :func:`triangle_constants`):
+    phi ``(n, V)``, psi ``(n, F)``, with ``gradients`` their ``(3, n, .)`` gradients (else None),
+    the winding numbers ``(n,)`` and each point's nearness to an edge or a corner (squared)."""
     n, V, F = len(points), k["n_vertices"], len(k["triangles"])
     corner_matrices = _corner_matrices(k)
     phi, psi = np.empty((n, V)), np.empty((n, F))
@@ -413,7 +416,7 @@ def green_rows(local_points, k, gradients, scale):
     """The twin's interior values in the kernel's layout ``(m, rows)`` (psi times ``scale``, phi's
     gradients divided by it; zero rows for the points within ON_CAGE of an edge or a corner, which
     are finished on the host), those points ``(m,)`` bool, and the winding numbers ``(m,)``."""
-    phi, psi, gphi, gpsi, winding, near = _interior_numpy(local_points, k, gradients)
+    phi, psi, gphi, gpsi, winding, near = interior_numpy(local_points, k, gradients)
     blocks = [phi] + ([g / scale for g in gphi] if gradients else []) + [psi * scale] + (list(gpsi) if gradients else [])
     on_edge = near < ON_CAGE ** 2
     stacked = np.hstack(blocks)

@@ -12,7 +12,8 @@ from .atomic import atomic_output
 from .errors import GeometryFileError
 
 WRITES = (PolygonSoup,)
-_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
+#: One triangle of a binary STL file.
+RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
 
 
 def read(path):
@@ -34,7 +35,7 @@ def read(path):
 
 
 def _read_binary(path, data, count):
-    records = np.frombuffer(data, _RECORD, count, 84)
+    records = np.frombuffer(data, RECORD, count, 84)
     return PolygonSoup(records["corners"].astype(np.float64),
                        face_attributes={"attribute": records["attribute"].copy()},
                        source={"format": "stl", "header": data[:80]})
@@ -69,7 +70,7 @@ def _read_ascii(path):
 
 def write(path, soup):
     m = soup.corners.shape[0]
-    records = np.zeros(m, _RECORD)
+    records = np.zeros(m, RECORD)
     corners32 = soup.corners.astype(np.float32)
     records["corners"] = corners32
     records["normal"] = face_normals(corners32.astype(np.float64)).astype(np.float32)
