@@ -105,11 +105,15 @@ def source_digests():
     import spacedeform._kernels
     digests = {}
     for package in (sd, spacedeform._kernels):
-        folder = os.path.dirname(package.__file__)
-        for name in sorted(os.listdir(folder)):
-            if name.endswith((".py", ".cl")):
-                with open(os.path.join(folder, name), "rb") as source:
-                    digests[f"{package.__name__}/{name}"] = hashlib.sha256(source.read()).hexdigest()
+        root = os.path.dirname(package.__file__)
+        for folder, subfolders, names in sorted(os.walk(root)):
+            subfolders[:] = sorted(name for name in subfolders if name != "__pycache__")
+            for name in sorted(names):
+                if name.endswith((".py", ".cl")):
+                    path = os.path.join(folder, name)
+                    with open(path, "rb") as source:
+                        key = f"{package.__name__}/{os.path.relpath(path, root)}"
+                        digests[key] = hashlib.sha256(source.read()).hexdigest()
     return digests
 
 

@@ -2,7 +2,6 @@
 import os
 import shutil
 import subprocess
-import warnings
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from spacedeform.coordinates import METHODS  # noqa: E402
 from spacedeform.cli import main  # noqa: E402
 from spacedeform.datasets import fog_sphere, level_set_sphere, swirl_velocity, volume_cage  # noqa: E402
 from spacedeform.io.vdb import VolumeFileError  # noqa: E402
-from spacedeform.deformation.volume import OutsideCageWarning
+from spacedeform.deformation.volume import OutsideCageWarning  # noqa: E402
 from spacedeform.geometry import Volume  # noqa: E402
 
 from conftest import shared_data  # noqa: E402
@@ -52,7 +51,8 @@ def fog():
     return fog_sphere(1.0, VOXEL)
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) if m == "harmonic" else m
+                                    for m in sorted(METHODS)])
 def test_identity_cage_keeps_values(fog, method):
     out = deform(fog, lambda v: v, method=method)
     report = out.report[0]
@@ -200,6 +200,7 @@ def _vdb_print(path):
     return subprocess.run([tool, "-l", str(path)], capture_output=True, text=True, check=True).stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, grid, kind", [
     ("vdb/sphere.vdb", "ls_sphere", "float"),
     ("vdb/zeno_vel_VDB_bound_v02.vdb", "vel", "vec3s"),
@@ -252,9 +253,9 @@ def test_only_voxels_near_content_are_evaluated(fog):
 
 
 def test_support_test_matches_brute_force(fog):
-    from spacedeform.deformation.volume import SUPPORT_MARGIN, Content, _occupied_leaves
+    from spacedeform.deformation.volume.region import SUPPORT_MARGIN, Content, occupied_leaves
 
-    content = Content(fog, "float", _occupied_leaves(fog), 0.0)
+    content = Content(fog, "float", occupied_leaves(fog), 0.0)
     a = dense(fog, -20, 40) != 0
     rng = np.random.default_rng(3)
     points = rng.uniform(-19.5, 18.5, (20_000, 3))
@@ -266,7 +267,8 @@ def test_support_test_matches_brute_force(fog):
 
 def test_hierarchical_inside_test_matches_winding_numbers(fog):
     from spacedeform.mesh.queries import inside_cage
-    from spacedeform.deformation.volume import affine_of, inside_rest_cage
+    from spacedeform.deformation.volume.inside import inside_rest_cage
+    from spacedeform.deformation.volume.transform import affine_of
 
     cage, _ = cage_for(fog)
     A, b = affine_of(fog)

@@ -1,0 +1,262 @@
+"""One grid deformed by inverse mapping, stage by stage (see the package docstring)."""
+import time
+import warnings
+
+import numpy as np
+
+from ...geometry.volume import grid_kind
+from ...mesh.queries import inside_cage
+from .inside import count_outside, inside_rest_cage
+from .keys import CELL, CORNERS, LATTICE, LEAF, box_keys, in_sorted, linear_keys
+from .level_set import rebuild_level_set
+from .newton import CHORD_STEPS, inverse, matvec, newton
+from .region import Content, occupied_leaves
+from .report import GridReport, OutsideCageWarning
+from .sampling import BlockSampler, write_blocks
+from .transform import IndexTransform
+
+#: The LATTICE^3 voxels of a lattice cell (offsets from its first node), and their trilinear weights
+#: ``(LATTICE^3, 8)`` of the cell's 8 nodes (in the order of ``CORNERS``).
+VOXEL_OFFSETS = np.stack(np.meshgrid(*(np.arange(LATTICE),) * 3, indexing="ij"), -1).reshape(-1, 3)
+VOXEL_WEIGHTS = np.prod(np.where(CORNERS[None] == 1, (VOXEL_OFFSETS / LATTICE)[:, None, :],
+                                 1.0 - (VOXEL_OFFSETS / LATTICE)[:, None, :]), axis=2)
+#: Metadata that OpenVDB writes itself (file statistics) or that the grid object carries.
+_OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
+
+
+def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False):
+    """The grid deformed by ``fmap`` (a :class:`CageMap`), and its :class:`GridReport`."""
+    kind = grid_kind(grid)
+    report = GridReport(grid.name, kind, grid.gridClass)
+    report.tolerance = tolerance
+    level_set = kind == "float" and grid.gridClass == "level set"
+    use = jacobian_use(kind, preserve_mass, level_set)
+    background = np.array(grid.background, dtype=np.float64)
+    transform = IndexTransform(grid)
+    t0 = time.perf_counter()
+    report.input_active = grid.activeVoxelCount()
+    out_leaves, content = active_region(grid, kind, background, fmap, transform, report)
+    report.timings["active region"] = time.perf_counter() - t0
+    if report.active_outside_cage:
+        warnings.warn(f"grid {grid.name!r}: {report.active_outside_cage} active voxels lie outside the rest "
+                      f"cage; output voxels that map there get the background", OutsideCageWarning,
+                      stacklevel=3)
+
+    t0 = time.perf_counter()
+    # where J is used, Newton with exact Jacobians from the first step (J of the last evaluation,
+    # at the converged x); otherwise chord steps with the interpolated inverse Jacobian
+    ijk, x, exact_j, ok = inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations,
+                                      0 if use else CHORD_STEPS, report)
+    report.timings["inverse map"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    values = sample(grid, kind, background, x[ok], transform, fmap.cage, tolerance, report)
+    if use:
+        jacobians = exact_j[ok]  # exact at every converged voxel (evaluated at its final x)
+        report.exact_jacobians = int(np.isfinite(jacobians).all(axis=(1, 2)).sum())
+        values = carried_values(grid, use, values, jacobians, background)
+    report.timings["sampling"] = time.perf_counter() - t0
+
+    out = output_grid(grid, kind, level_set, ijk[ok], values, background, report)
+    report.output_active = out.activeVoxelCount()
+    report.evaluations = fmap.evaluations
+    return out, report
+
+
+def jacobian_use(kind, preserve_mass, level_set):
+    """What J at the output voxels is for: ``"vectors"`` (vec3s grids), ``"mass"`` (fog with
+    ``preserve_mass``), or None (not used)."""
+    if kind == "vec3s":
+        return "vectors"
+    return "mass" if preserve_mass and not level_set else None
+
+
+def active_region(grid, kind, background, fmap, transform, report):
+    """Stage 1: the output leaves ``(m, 3)`` that the input's leaves reach (their corners mapped by ``f``,
+    with a margin for the support and the map's bend) and the input's :class:`Content`; counts the input
+    active voxels outside the rest cage (voxel by voxel in leaves with a corner outside)."""
+    leaves = occupied_leaves(grid)
+    report.input_leaves = len(leaves)
+    corner_index = (leaves[:, None, :] + CORNERS[None] * LEAF - 0.5).reshape(-1, 3)
+    centre_index = leaves + (LEAF - 1) / 2.0
+    corner_keys, corner_inverse = np.unique(corner_index, axis=0, return_inverse=True)
+    corner_world = transform.to_world(corner_keys)
+    mapped = transform.to_index(fmap(np.concatenate([corner_world, transform.to_world(centre_index)])))
+    mapped_corners = mapped[:len(corner_keys)][corner_inverse.reshape(-1)].reshape(-1, 8, 3)
+    mapped_centres = mapped[len(corner_keys):]
+    bend = np.abs(mapped_centres - mapped_corners.mean(axis=1)).max(axis=1)
+    margin = (1.0 + 2.0 * bend)[:, None]
+    lo = np.floor_divide(np.ceil(mapped_corners.min(axis=1) - margin).astype(np.int64), LEAF)
+    hi = np.floor_divide(np.floor(mapped_corners.max(axis=1) + margin).astype(np.int64), LEAF)
+    out_leaves = box_keys(lo, hi) * LEAF if len(leaves) else np.zeros((0, 3), dtype=np.int64)
+    report.output_leaves = len(out_leaves)
+    content = Content(grid, kind, leaves, background)
+    report.content_blocks = len(content.blocks)
+    if len(leaves):
+        corner_inside = inside_cage(corner_world, fmap.cage)[corner_inverse.reshape(-1)].reshape(-1, 8)
+        partial = np.flatnonzero(~corner_inside.all(axis=1))
+        if partial.size:
+            report.active_outside_cage = count_outside(grid, kind, leaves[partial], background,
+                                                       transform.to_world, fmap.cage)
+    return out_leaves, content
+
+
+def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations, chord_steps, report):
+    """Stage 2: ``x = f^-1(y)`` at the output voxels that can see content: Newton on the lattice, then at
+    the voxels of the cells whose image touches content whose interpolated first guess is near content,
+    with ``chord_steps`` chord steps first. Returns the voxels ``ijk``, their ``x``, ``J`` at the last
+    exact evaluation (NaN where none) and the converged mask."""
+    cells, node_of, node_x, node_j = lattice_map(out_leaves, fmap, transform, tolerance, max_iterations,
+                                                 report)
+    touches = cells_near_content(transform.to_index(node_x)[node_of], content)
+    cells, interpolation = cells[touches], CellInterpolation(node_of[touches])
+    ijk = (cells[:, None, :] + VOXEL_OFFSETS[None]).reshape(-1, 3)
+    x0 = interpolation(node_x)
+    # voxels whose first guess lies near no content keep the background, unevaluated
+    kept = np.flatnonzero(content.supports(transform.to_index(x0)) & np.isfinite(x0).all(axis=1))
+    ijk, x0 = ijk[kept], x0[kept]
+    targets = transform.to_world(ijk.astype(np.float64))
+    report.evaluated = len(ijk)
+    chord = InterpolatedInverse(interpolation, inverse(node_j), kept)
+    x, exact_j, ok, residual = newton(fmap, targets, x0, transform.inverse, tolerance, max_iterations,
+                                      jacobian_inverse=chord, chord_steps=chord_steps)
+    report.converged = int(ok.sum())
+    report.not_converged = int((~ok).sum())
+    report.max_residual = float(residual[ok].max()) if ok.any() else 0.0
+    return ijk, x, exact_j, ok
+
+
+def lattice_map(out_leaves, fmap, transform, tolerance, max_iterations, report):
+    """The lattice cells ``(c, 3)`` of every LATTICE-th voxel of the output leaves, their node indices
+    ``(c, 8)``, and ``x`` and ``J`` at the nodes (Newton with exact Jacobians from the posed guess)."""
+    steps = np.arange(0, LEAF, LATTICE)
+    cell_offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+    cells = (out_leaves[:, None, :] + cell_offsets[None]).reshape(-1, 3)
+    node_coords = (cells[:, None, :] + CORNERS[None] * LATTICE).reshape(-1, 3)
+    nodes, node_of = np.unique(node_coords, axis=0, return_inverse=True)
+    report.lattice_nodes = len(nodes)
+    node_targets = transform.to_world(nodes.astype(np.float64))
+    guess = fmap.posed_guess(node_targets)
+    node_x, node_j, _, _ = newton(fmap, node_targets, guess, transform.inverse, tolerance, max_iterations)
+    missing = np.isnan(node_j).any(axis=(1, 2))
+    if missing.any():  # Jacobians where Newton stopped before evaluating one (never, in practice)
+        node_j[missing] = fmap(node_x[missing], jacobians=True)[1]
+    return cells, node_of.reshape(-1, 8), node_x, node_j
+
+
+def cells_near_content(cell_x, content):
+    """``(c,)`` bool: which cells (their nodes' ``x`` ``(c, 8, 3)``, input index space) have a rest-space
+    image (the box of the nodes widened by the trilinear support of one voxel) that touches an input block
+    of CELL^3 voxels with content; big images (strong compression) are kept, non-finite ones dropped."""
+    finite = np.isfinite(cell_x).all(axis=(1, 2))
+    cell_x[~finite] = 0.0
+    lo = np.floor_divide(np.floor(cell_x.min(axis=1) - 1.0).astype(np.int64), CELL)
+    hi = np.floor_divide(np.ceil(cell_x.max(axis=1) + 1.0).astype(np.int64), CELL)
+    touches = np.zeros(len(cell_x), dtype=bool)
+    wide = np.any(hi - lo > 3, axis=1)
+    touches[wide] = True
+    for corner in np.ndindex(4, 4, 4):
+        key = lo + np.array(corner)
+        valid = ~wide & ~touches & np.all(key <= hi, axis=1)
+        touches[valid] |= in_sorted(content.blocks, linear_keys(key[valid]))[0]
+    return touches & finite
+
+
+class CellInterpolation:
+    """Trilinear interpolation from the 8 nodes of each lattice cell (``node_of`` ``(c, 8)``) to its
+    LATTICE^3 voxels (row ``cell * LATTICE^3 + voxel``, voxels in the order of ``VOXEL_OFFSETS``)."""
+
+    def __init__(self, node_of):
+        self.node_of = node_of
+
+    def __call__(self, values):
+        """``values`` ``(nodes, ...)`` interpolated at every voxel of the cells."""
+        gathered = values[self.node_of]  # (cells, 8, ...)
+        return np.einsum("vc,nc...->nv...", VOXEL_WEIGHTS, gathered).reshape((-1,) + values.shape[1:])
+
+    def rows(self, values, rows):
+        """``self(values)[rows]`` without interpolating the other voxels."""
+        cell, voxel = np.divmod(rows, len(VOXEL_OFFSETS))
+        gathered = values[self.node_of[cell]]  # (m, 8, ...)
+        return np.einsum("mc,mc...->m...", VOXEL_WEIGHTS[voxel], gathered)
+
+
+class InterpolatedInverse:
+    """The chord steps' inverse Jacobians: the nodes' ``J^-1`` interpolated, on demand, at rows of the
+    evaluated ``voxels`` (rows of the :class:`CellInterpolation`)."""
+
+    def __init__(self, interpolation, node_jinv, voxels):
+        self.interpolation, self.node_jinv, self.voxels = interpolation, node_jinv, voxels
+
+    def __call__(self, rows):
+        return self.interpolation.rows(self.node_jinv, self.voxels[rows])
+
+
+def sample(grid, kind, background, x, transform, cage, tolerance, report):
+    """Stage 3: the input sampled at the world points ``x``, with the background where ``x`` lies outside
+    the rest cage (tested only where the value differs from the background)."""
+    sampler = BlockSampler(grid, kind)
+    sample_at = transform.to_index(x)
+    # within a tenth of the tolerance of a voxel centre, sample at the centre: identities and
+    # whole-voxel motions come out exact instead of picking up 1e-5 of the neighbours
+    nearest = np.round(sample_at)
+    snap = np.all(np.abs(sample_at - nearest) < 0.1 * tolerance, axis=1)
+    sample_at[snap] = nearest[snap]
+    values = sampler(sample_at)
+    single = values.astype(np.float32) != background.astype(np.float32)  # as stored
+    differs = single if kind == "float" else np.any(single, axis=1)
+    outside = np.zeros(len(values), dtype=bool)
+    rows = np.flatnonzero(differs)
+    inside, report.inside_tested = inside_rest_cage(sample_at[rows], cage, transform.to_world, transform.to_index)
+    outside[rows] = ~inside
+    values[outside] = background
+    report.outside_cage = int(outside.sum())
+    return values
+
+
+def carried_values(grid, use, values, jacobians, background):
+    """Stage 4: fog density divided by ``det J`` (``use == "mass"``), or vectors carried by ``J``
+    (``J^-T``, normalised where asked, for covariant types); ``jacobians`` at each value's voxel."""
+    if use == "mass":
+        det = np.linalg.det(jacobians)
+        return np.where(det > 0, values / np.where(det > 0, det, 1.0), background)
+    vector_type = grid.vectorType
+    if vector_type in ("covariant", "covariant normalize"):
+        carried = matvec(np.swapaxes(inverse(jacobians), 1, 2), values)
+        if vector_type == "covariant normalize":
+            length = np.linalg.norm(carried, axis=1, keepdims=True)
+            carried = np.where(length > 0, carried / np.where(length > 0, length, 1.0), carried)
+    else:
+        carried = matvec(jacobians, values)
+    return np.where(np.all(values == background, axis=1, keepdims=True), values, carried)
+
+
+def output_grid(grid, kind, level_set, ijk, values, background, report):
+    """Stage 5: the output grid with the input's name, class, vector type, transform and metadata, the
+    values at ``ijk`` (active where not the background), level sets rebuilt, pruned."""
+    out = type(grid)()
+    out.background = grid.background
+    out.transform = grid.transform.deepCopy()
+    out.name = grid.name
+    out.gridClass = grid.gridClass
+    if kind == "vec3s":
+        out.vectorType = grid.vectorType
+    write_blocks(out, ijk, values, background, kind)
+    if level_set:
+        t0 = time.perf_counter()
+        out = rebuild_level_set(out, grid, background)
+        report.timings["level-set rebuild"] = time.perf_counter() - t0
+    out.prune(tolerance=(0.0, 0.0, 0.0) if kind == "vec3s" else 0.0)
+    _copy_metadata(grid, out)
+    out.saveFloatAsHalf = grid.saveFloatAsHalf
+    return out
+
+
+def _copy_metadata(source, target):
+    for key, value in dict(source.metadata).items():
+        if key.startswith("file_") or key in _OWN_METADATA:
+            continue
+        try:
+            target[key] = value
+        except (TypeError, ValueError):  # a metadata type the Python module cannot set
+            pass

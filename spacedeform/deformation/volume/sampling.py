@@ -1,0 +1,68 @@
+"""Stage 3: trilinear samples of the input from dense blocks, and dense blocks written into the output."""
+import numpy as np
+
+from .keys import BLOCK, CORNERS, linear_keys
+
+
+class BlockSampler:
+    """Trilinear samples of a grid at index-space points (OpenVDB's BoxSampler), from dense blocks
+    of ``BLOCK + 1`` voxels per axis copied out of the tree where samples fall."""
+
+    def __init__(self, grid, kind):
+        self.grid = grid
+        self.kind = kind
+        self.shape = (BLOCK + 1,) * 3 + ((3,) if kind == "vec3s" else ())
+        self.copies = 0
+
+    def __call__(self, index_points):
+        n = len(index_points)
+        width = 3 if self.kind == "vec3s" else 1
+        out = np.empty((n, width), dtype=np.float64)
+        if n == 0:
+            return out if width == 3 else out[:, 0]
+        base = np.floor(index_points).astype(np.int64)
+        frac = index_points - base
+        keys = np.floor_divide(base, BLOCK)
+        linear = linear_keys(keys)
+        order = np.argsort(linear, kind="stable")
+        unique, starts = np.unique(linear[order], return_index=True)
+        ends = np.append(starts[1:], n)
+        block = np.empty(self.shape, dtype=np.float32)
+        for s, e in zip(starts, ends):
+            rows = order[s:e]
+            origin = keys[rows[0]] * BLOCK
+            self.grid.copyToArray(block, ijk=tuple(int(v) for v in origin))
+            self.copies += 1
+            local = base[rows] - origin
+            f = frac[rows]
+            values = block.reshape(-1, width) if width == 3 else block.reshape(-1, 1)
+            stride = np.array([(BLOCK + 1) ** 2, BLOCK + 1, 1])
+            flat = local @ stride
+            acc = np.zeros((len(rows), width))
+            for corner in CORNERS:
+                weight = np.prod(np.where(corner == 1, f, 1.0 - f), axis=1)
+                acc += weight[:, None] * values[flat + corner @ stride]
+            out[rows] = acc
+        return out if width == 3 else out[:, 0]
+
+
+def write_blocks(grid, ijk, values, background, kind):
+    """Scatter voxel values at integer index coordinates into ``grid`` by dense blocks;
+    voxels equal to the background stay inactive."""
+    if len(ijk) == 0:
+        return
+    keys = np.floor_divide(ijk, BLOCK)
+    linear = linear_keys(keys)
+    order = np.argsort(linear, kind="stable")
+    _, starts = np.unique(linear[order], return_index=True)
+    ends = np.append(starts[1:], len(ijk))
+    shape = (BLOCK,) * 3 + ((3,) if kind == "vec3s" else ())
+    block = np.empty(shape, dtype=np.float32)
+    tolerance = (0.0, 0.0, 0.0) if kind == "vec3s" else 0.0
+    for s, e in zip(starts, ends):
+        rows = order[s:e]
+        origin = keys[rows[0]] * BLOCK
+        block[...] = background
+        local = ijk[rows] - origin
+        block[local[:, 0], local[:, 1], local[:, 2]] = values[rows]
+        grid.copyFromArray(block, ijk=tuple(int(v) for v in origin), tolerance=tolerance)
