@@ -1,5 +1,5 @@
 // solid_angle_atan2(y, x) on vectors realv of REAL (both defined by the including kernel):
-// included by spacedeform.engine.kernel_source into kernels that sum solid angles.
+// included by spacedeform.backend.engine.kernel_source into kernels that sum solid angles.
 //
 // atan2: the library's in double; in float, atan on [0, 1] by a degree-8 polynomial in t^2
 // (absolute error 2.3e-8) and the usual octant reduction -- the library's vector atan2 halves

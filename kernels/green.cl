@@ -1,6 +1,6 @@
 // Green coordinates of points with respect to a closed triangle cage.
 // Lipman, Levin, Cohen-Or, "Green coordinates", SIGGRAPH 2008 (interior formula; the exterior
-// extension and points on the cage are finished on the host, see spacedeform/green.py).
+// extension and points on the cage are finished on the host, see spacedeform/coordinates/green.py).
 //
 // Build options: -DREAL=float|double -DLANES=<vector width> [-DGRADIENTS=1] [-DFLOAT_ATAN2=1]
 // [-DFLOAT_LOG1P=1] (float only: polynomial atan2 and log1p) [-DNONTEMPORAL=1] (CPUs: streaming

@@ -12,7 +12,7 @@
 //
 // Operator (without the 1/h^2 factor): (A u)_i = diag_i u_i - sum of the neighbours linked to i,
 // where bit 2 * axis + (0: -, 1: +) of links[i] marks a linked unknown neighbour. On the finest
-// level this is the symmetric Shortley-Weller scheme of harmonic.py (diag = sum of the coupling
+// level this is the symmetric Shortley-Weller scheme of harmonic/boundary.py (diag = sum of the coupling
 // weights, 1 per grid edge and 1/theta per edge cut by the cage, the cut edges' known values
 // being in the right-hand side); on coarse levels (spacing 2h) diag = 6 and every neighbour is
 // linked (the coarse right-hand side is 4 R r, R: full weighting). A is symmetric positive definite.

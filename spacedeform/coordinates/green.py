@@ -4,8 +4,8 @@ float64 twin.
 
 The deformation is x' = sum_i phi_i(x) v'_i + sum_j psi_j(x) s_j n'_j (vertex weights phi, face
 weights psi, posed unit normals n'_j and the paper's stretch factors s_j, see
-:func:`spacedeform.coordinates.stretch.stretched_face_normals`). Per triangle the interior formula of the paper (signed solid
-angle, the C_v log terms, Pt and J_v of its reference code) is evaluated in a rewritten form, see
+:func:`spacedeform.coordinates.stretch.stretched_face_normals`). Per triangle the interior formula
+of the paper (signed solid angle, the C_v log terms, Pt and J_v of its reference code) is evaluated in a rewritten form, see
 ``kernels/green.cl``: the solid angle by Van Oosterom & Strackee's atan2, the log terms as
 log1p(|d| (R + |d|) / P) with P = |a||b| + a.b computed without cancellation near an edge.
 
@@ -417,7 +417,8 @@ def green_rows(local_points, k, gradients, scale):
     gradients divided by it; zero rows for the points within ON_CAGE of an edge or a corner, which
     are finished on the host), those points ``(m,)`` bool, and the winding numbers ``(m,)``."""
     phi, psi, gphi, gpsi, winding, near = interior_numpy(local_points, k, gradients)
-    blocks = [phi] + ([g / scale for g in gphi] if gradients else []) + [psi * scale] + (list(gpsi) if gradients else [])
+    blocks = ([phi] + ([g / scale for g in gphi] if gradients else []) + [psi * scale]
+              + (list(gpsi) if gradients else []))
     on_edge = near < ON_CAGE ** 2
     stacked = np.hstack(blocks)
     stacked[on_edge] = 0.0
@@ -470,7 +471,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
     dtype : {"float32", "float64"}
         Precision on the OpenCL device (``device="numpy"`` always computes in float64).
     device : str or pyopencl.Device, optional
-        See :mod:`spacedeform.engine`; ``"numpy"`` selects the float64 NumPy twin.
+        See :mod:`spacedeform.backend.engine`; ``"numpy"`` selects the float64 NumPy twin.
     progress : bool
         Show a progress bar (only on a terminal).
     gradients : bool

@@ -296,7 +296,7 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     dtype : {"float32", "float64"}
         Precision on the OpenCL device (``device="numpy"`` always computes in float64).
     device : str or pyopencl.Device, optional
-        See :mod:`spacedeform.engine`; ``"numpy"`` selects the float64 NumPy twin.
+        See :mod:`spacedeform.backend.engine`; ``"numpy"`` selects the float64 NumPy twin.
     progress : bool
         Show a progress bar (only on a terminal).
     gradients : bool

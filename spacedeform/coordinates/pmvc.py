@@ -33,8 +33,8 @@ integration by runs and prefix sums, winding numbers summed in the set-up) and
 ``kernels/pmvc.cl``.
 
 Only points inside the cage have coordinates; the ``outside=`` policies are those of
-"outside" policies of :mod:`spacedeform.coordinates.outside`. Points are expressed about the cage's centre and in units of its
-size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_cage_frame`).
+:mod:`spacedeform.coordinates.outside`. Points are expressed about the cage's centre and in units
+of its size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_cage_frame`).
 """
 import numpy as np
 
@@ -381,11 +381,11 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     dtype : {"float32", "float64"}
         Precision on the OpenCL device (``device="numpy"``: the float64 ray-casting twin, slow).
     device : str or pyopencl.Device, optional
-        See :mod:`spacedeform.engine`.
+        See :mod:`spacedeform.backend.engine`.
     progress : bool
         Show a progress bar (only on a terminal).
     outside : {"error", "fixed", "mvc"}
-        Points outside the cage: see "outside" policies of :mod:`spacedeform.coordinates.outside`.
+        Points outside the cage: see :mod:`spacedeform.coordinates.outside`.
     form : {"position", "displacement"}
         How :meth:`Coordinates.deform` uses the weights (see the module's documentation).
     quadrature : {"midpoint", "moment"}

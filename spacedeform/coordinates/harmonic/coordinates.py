@@ -470,4 +470,5 @@ METHOD = Method(
                     choices=OUTSIDE_POLICIES),
              Option("tolerance", "relative residual of the Laplace solves (default 1e-6)"),
              Option("threshold", "weights below it are dropped (default 1e-5)"),
+             Option("max_iterations", "conjugate-gradient iterations at most per batch of vertices (default 200)"),
              Option("keep_grid", "keep the solved grid for look-ups at new points")))
