@@ -151,8 +151,10 @@ def test_command_line_flags_are_checked_against_the_method(tmp_path, capsys):
 
 def test_no_import_cycles():
     """Imports point one way, function-level ones included (the shared tool of the project)."""
-    tool = Path(__file__).resolve().parents[2] / "shared" / "tools" / "import_cycles.py"
-    if not tool.is_file():
+    candidates = [Path(__file__).resolve().parents[2] / "shared", Path("/work/shared")]
+    tool = next((c / "tools" / "import_cycles.py" for c in candidates if (c / "tools" / "import_cycles.py").is_file()),
+                None)
+    if tool is None:
         pytest.skip("the shared import-cycle tool is not on this machine")
     package = Path(sd.__file__).resolve().parent
     result = subprocess.run([sys.executable, str(tool), package.name], cwd=package.parent,
