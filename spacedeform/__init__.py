@@ -4,6 +4,8 @@ from .backend.engine import DeviceError
 from .coordinates import (METHODS, Coordinates, green_coordinates, harmonic_coordinates, mean_value_coordinates,
                           positive_mean_value_coordinates)
 from .deformation.binding import Binding, BindingError, bind
+from .editing.arap import ARAP
+from .editing.laplacian import LaplacianEditor
 from .deformation.one_pass import deform
 from .geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh, Volume
 from .io import GeometryFileError, read, write
@@ -11,7 +13,7 @@ from .mesh import Cage, CageError
 from .version import __version__
 
 __all__ = [
-    "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
+    "ARAP", "LaplacianEditor", "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
     "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "bind", "deform",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates",
     "read", "write", "__version__",

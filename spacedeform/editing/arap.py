@@ -1,0 +1,216 @@
+"""As-rigid-as-possible surface deformation (Sorkine & Alexa, "As-rigid-as-possible surface
+modeling", SGP 2007): a few handle vertices are placed, the others follow as rigidly as possible.
+
+The energy is a sum of weighted edge terms ``w ||(p'_a - p'_b) - R_r (p_a - p_b)||^2``, each edge
+of a triangle owned by one rotation ``R_r``:
+
+- ``"spokes"``: the paper's energy; rotations per vertex, the edges around each vertex (its spokes);
+- ``"spokes_and_rims"``: rotations per vertex, the edges of every triangle around it (Chao et al.
+  2010, CGAL's SPOKES_AND_RIMS): stiffer, and better behaved on irregular meshes;
+- ``"elements"``: one rotation per triangle, its three edges.
+
+It is minimised by the slides' local/global alternation: rotations by SVD of each owner's
+covariance with the det fix (:mod:`spacedeform.editing.rotations`), then the positions by one
+Poisson solve with the handles as hard constraints. Its matrix does not depend on the pose: it is
+factorised once, at construction, and every :meth:`ARAP.solve` reuses it. Neither step can
+increase the energy, so the recorded energy never increases from one iteration to the next.
+"""
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import splu
+
+from ..mesh.operators import half_edge_weights, incidence, mesh_arrays, triangle_edges
+from .rotations import best_rotations
+
+#: The rigidity energies of :class:`ARAP`.
+ENERGIES = ("spokes", "spokes_and_rims", "elements")
+
+
+def handle_indices(handles, n_vertices):
+    """``handles`` as sorted-free ``(k,)`` int64 vertex indices, refusing none, duplicates and
+    indices out of range (naming them)."""
+    indices = np.asarray(handles)
+    if indices.ndim != 1 or indices.size == 0 or indices.dtype.kind not in "iu":
+        raise ValueError(f"handles must be a non-empty sequence of vertex indices, got {indices.dtype} "
+                         f"{indices.shape}")
+    indices = indices.astype(np.int64)
+    out = np.flatnonzero((indices < 0) | (indices >= n_vertices))
+    if out.size:
+        raise ValueError(f"handles {indices[out][:10].tolist()} (rows {out[:10].tolist()}) are not vertices "
+                         f"of the mesh, which has {n_vertices}")
+    values, counts = np.unique(indices, return_counts=True)
+    if (counts > 1).any():
+        raise ValueError(f"handles repeat vertices {values[counts > 1][:10].tolist()}")
+    return indices
+
+
+def check_targets(targets, count):
+    """``targets`` as a ``(count, 3)`` float64 array of finite positions, else a ValueError."""
+    targets = np.asarray(targets, dtype=np.float64)
+    if targets.shape != (count, 3):
+        raise ValueError(f"targets must have shape ({count}, 3), one per handle, got {targets.shape}")
+    bad = np.flatnonzero(~np.isfinite(targets).all(axis=1))
+    if bad.size:
+        raise ValueError(f"targets of handles {bad[:10].tolist()} are not finite")
+    return targets
+
+
+class PoissonSystem:
+    """The global step ``L p = b`` with some vertices fixed: ``L`` restricted to the free vertices,
+    factorised once (SuperLU); ``solve`` gives every vertex's position."""
+
+    def __init__(self, matrix, fixed):
+        n = matrix.shape[0]
+        self.fixed = np.asarray(fixed, dtype=np.int64)
+        self.free = np.setdiff1d(np.arange(n), self.fixed)
+        matrix = sparse.csr_matrix(matrix)
+        self.free_free = matrix[self.free][:, self.free].tocsc()
+        self.free_fixed = matrix[self.free][:, self.fixed].tocsr()
+        try:
+            self.factor = splu(self.free_free)
+        except RuntimeError as error:   # exactly singular: a vertex held by no positive weight
+            raise ValueError(f"the deformation is undetermined: its matrix is singular ({error}); a vertex "
+                             f"or part of the mesh has only zero weights (clamped cotangents): try "
+                             f"weights='uniform'") from None
+        self.factorizations = 1
+
+    def solve(self, rhs, fixed_values):
+        """Positions ``(n, 3)``: the fixed vertices at ``fixed_values``, the free ones solving the system."""
+        out = np.empty((len(self.free) + len(self.fixed), 3))
+        out[self.fixed] = fixed_values
+        out[self.free] = self.factor.solve(np.ascontiguousarray(rhs[self.free] - self.free_fixed @ fixed_values))
+        return out
+
+
+def rigid_fit(rest, targets):
+    """The rotation and translation that best map the points ``rest`` onto ``targets`` (Kabsch);
+    a translation alone where the rest points do not span a plane (fewer than three, collinear)."""
+    centre, target_centre = rest.mean(axis=0), targets.mean(axis=0)
+    spread = np.linalg.svd(rest - centre, compute_uv=False)
+    if len(rest) < 3 or spread[1] <= 1e-9 * spread[0]:
+        return np.eye(3), target_centre - centre
+    rotation = best_rotations(((targets - target_centre).T @ (rest - centre))[None])[0]
+    return rotation, target_centre - centre @ rotation.T
+
+
+def check_components(triangles, n_vertices, held):
+    """Every connected component of the mesh must hold a handle, else its position is undetermined."""
+    edges = triangle_edges(triangles).reshape(-1, 2)
+    graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
+    _, label = connected_components(graph, directed=False)
+    used = np.unique(triangles)
+    loose = np.setdiff1d(np.unique(label[used]), label[held])
+    if loose.size:
+        first = [int(np.flatnonzero(label == c)[0]) for c in loose[:10]]
+        raise ValueError(f"{loose.size} parts of the mesh hold no handle and would be undetermined "
+                         f"(their first vertices: {first}): add a handle to each")
+
+
+class ARAP:
+    """As-rigid-as-possible deformation of a triangle mesh driven by handle vertices (module docstring).
+
+    Parameters
+    ----------
+    mesh : TriangleMesh, Cage or (vertices, triangles)
+        Closed or open, several components allowed (each must hold a handle); degenerate triangles
+        are refused by index.
+    handles : (k,) sequence of int
+        The vertices placed by :meth:`solve`.
+    energy : {"spokes", "spokes_and_rims", "elements"}
+    weights : {"cotangent", "uniform"}
+        Edge weights: half cotangents clamped at zero (:mod:`spacedeform.mesh.operators`), or one.
+
+    Attributes
+    ----------
+    energy_history : list of float
+        The energy after each iteration of the last :meth:`solve`.
+    factorizations : int
+        How many times the global matrix was factorised (once, at construction).
+    """
+
+    def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent"):
+        if energy not in ENERGIES:
+            raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
+        self.vertices, self.triangles = mesh_arrays(mesh)
+        self.energy = energy
+        n = len(self.vertices)
+        self.handles = handle_indices(handles, n)
+        unreferenced = np.setdiff1d(np.arange(n), self.triangles)   # no edge holds them: they stay
+        check_components(self.triangles, n, self.handles)
+        w = half_edge_weights(self.vertices, self.triangles, weights)                    # (F, 3)
+        edges = triangle_edges(self.triangles)                                            # (F, 3, 2)
+        F = len(self.triangles)
+        if energy == "spokes":       # each edge in the rotations of its two ends
+            owner = np.concatenate([edges[..., 0].reshape(-1), edges[..., 1].reshape(-1)])
+            term_edges = np.concatenate([edges.reshape(-1, 2)] * 2)
+            term_weights = np.concatenate([w.reshape(-1)] * 2)
+            self.n_rotations = n
+        elif energy == "spokes_and_rims":   # each edge of a triangle in the rotations of its 3 corners
+            owner = np.tile(self.triangles, (1, 3)).reshape(-1)
+            term_edges = np.repeat(edges, 3, axis=1).reshape(-1, 2)
+            term_weights = np.repeat(w, 3, axis=1).reshape(-1)
+            self.n_rotations = n
+        else:                        # each edge of a triangle in the triangle's rotation
+            owner = np.repeat(np.arange(F), 3)
+            term_edges = edges.reshape(-1, 2)
+            term_weights = w.reshape(-1)
+            self.n_rotations = F
+        keep = term_weights > 0
+        self.owner, term_edges, self.term_weights = owner[keep], term_edges[keep], term_weights[keep]
+        difference = incidence(term_edges, n)                       # (terms, V): p_a - p_b
+        self.rest_edges = difference @ self.vertices                 # (terms, 3)
+        self.difference = difference
+        self.weighted_transpose = (difference.T @ sparse.diags(self.term_weights)).tocsr()   # (V, terms)
+        self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
+                                        shape=(self.n_rotations, len(self.owner)))        # sums per rotation
+        self.system = PoissonSystem(self.weighted_transpose @ difference,
+                                    np.concatenate([self.handles, unreferenced]))
+        self.unreferenced = unreferenced
+        self.energy_history = []
+
+    @property
+    def factorizations(self):
+        return self.system.factorizations
+
+    def rotations(self, positions):
+        """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions``."""
+        current = self.difference @ positions
+        covariance = self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)
+        return best_rotations(covariance.reshape(-1, 3, 3))
+
+    def total_energy(self, positions, rotations):
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``."""
+        residual = self.difference @ positions - np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
+        return float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
+
+    def solve(self, targets, *, iterations=10, tolerance=None, initial=None):
+        """Positions ``(V, 3)`` with the handles at ``targets`` ``(k, 3)``, after at most
+        ``iterations`` local/global steps from ``initial`` (default: the rest shape moved by the
+        rigid motion that best fits the handles' rest positions to their targets, so that a rigid
+        motion of the handles is reproduced at once); the handles are put at their targets first.
+        Stops early when an iteration lowers the energy by less than ``tolerance`` times its value.
+        The energies are in :attr:`energy_history`."""
+        targets = check_targets(targets, len(self.handles))
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise ValueError(f"iterations must be a positive integer, not {iterations!r}")
+        if initial is None:
+            rotation, translation = rigid_fit(self.vertices[self.handles], targets)
+            positions = self.vertices @ rotation.T + translation
+        else:
+            positions = np.array(initial, dtype=np.float64)
+        if positions.shape != self.vertices.shape or not np.isfinite(positions).all():
+            raise ValueError(f"initial must be a finite ({len(self.vertices)}, 3) array, got {positions.shape}")
+        positions[self.handles] = targets
+        fixed_values = np.concatenate([targets, self.vertices[self.unreferenced]])
+        self.energy_history = []
+        for _ in range(iterations):
+            rotations = self.rotations(positions)
+            rhs = self.weighted_transpose @ np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
+            positions = self.system.solve(rhs, fixed_values)
+            energy = self.total_energy(positions, rotations)
+            previous = self.energy_history[-1] if self.energy_history else None
+            self.energy_history.append(energy)
+            if tolerance is not None and previous is not None and previous - energy <= tolerance * previous:
+                break
+        return positions

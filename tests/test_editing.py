@@ -1,0 +1,224 @@
+"""Handle-driven surface deformation: ARAP (three energies) and Laplacian editing. Invariants (rigid
+motions, rest shape, energy descent, one factorisation), agreement with libigl, bad input, real scans."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import spacedeform as sd
+from conftest import shared_data
+from spacedeform.datasets import icosphere
+from spacedeform.editing.arap import ENERGIES
+from spacedeform.editing.rotations import best_rotations
+from spacedeform.geometry import GeometryError
+from spacedeform.mesh.operators import laplacian
+
+HANDLES = [0, 5, 100, 130, 160]
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return icosphere(2, 1.0)
+
+
+def grid_patch(n=12):
+    """An open square patch of 2 n^2 triangles in the z = 0 plane."""
+    x, y = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    index = np.arange(x.size).reshape(n + 1, n + 1)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, 1:].ravel(), index[1:, :-1].ravel()
+    return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def bent_targets(vertices, handles):
+    targets = vertices[handles].copy()
+    targets[0] += [0.0, 0.0, 0.4]
+    targets[2] += [0.2, 0.0, 0.0]
+    return targets
+
+
+def test_best_rotations_are_rotations_closest_to_the_covariance():
+    rng = np.random.default_rng(0)
+    covariance = rng.normal(size=(200, 3, 3))
+    R = best_rotations(covariance)
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    # no random rotation gets closer: trace(R^T S) is maximal
+    best = np.einsum("nij,nij->n", R, covariance)
+    for _ in range(20):
+        other = Rotation.random(200, random_state=rng).as_matrix()
+        assert np.all(np.einsum("nij,nij->n", other, covariance) <= best + 1e-12)
+
+
+def test_laplacian_is_symmetric_positive_semidefinite_and_kills_constants(sphere):
+    v, t = sphere
+    for weights in ("cotangent", "uniform"):
+        L = laplacian(v, t, weights)
+        assert abs(L - L.T).max() < 1e-12
+        np.testing.assert_allclose(L @ np.ones(len(v)), 0.0, atol=1e-12)
+        assert np.linalg.eigvalsh(L.toarray()).min() > -1e-10
+
+
+@pytest.mark.parametrize("energy", ENERGIES)
+@pytest.mark.parametrize("angle", [30.0, 170.0])
+def test_arap_reproduces_rigid_motions(sphere, energy, angle):
+    v, t = sphere
+    axis = np.array([1.0, 2.0, 0.5]) / np.linalg.norm([1.0, 2.0, 0.5])
+    R = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
+    shift = np.array([0.3, -1.0, 2.0])
+    arap = sd.ARAP((v, t), HANDLES, energy=energy)
+    moved = arap.solve(v[HANDLES] @ R.T + shift)
+    np.testing.assert_allclose(moved, v @ R.T + shift, atol=1e-10)
+
+
+@pytest.mark.parametrize("energy", ["spokes", "spokes_and_rims"])
+def test_arap_iterations_converge_to_a_rigid_motion_from_the_rest_shape(sphere, energy):
+    v, t = sphere
+    R = Rotation.from_rotvec(np.radians(30) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    arap = sd.ARAP((v, t), HANDLES, energy=energy)
+    moved = arap.solve(v[HANDLES] @ R.T, iterations=300, initial=v)
+    np.testing.assert_allclose(moved, v @ R.T, atol=1e-8)
+
+
+@pytest.mark.parametrize("weights", ["cotangent", "uniform"])
+@pytest.mark.parametrize("energy", ENERGIES)
+def test_zero_motion_gives_the_rest_shape_and_energy_never_increases(sphere, energy, weights):
+    v, t = sphere
+    arap = sd.ARAP((v, t), HANDLES, energy=energy, weights=weights)
+    np.testing.assert_allclose(arap.solve(v[HANDLES]), v, atol=1e-12)
+    arap.solve(bent_targets(v, HANDLES), iterations=30)
+    history = np.array(arap.energy_history)
+    assert len(history) == 30 and history[0] > 0
+    assert np.all(np.diff(history) <= 1e-12 * history[0])
+
+
+def test_a_new_pose_reuses_the_factorisation(sphere):
+    v, t = sphere
+    arap = sd.ARAP((v, t), HANDLES)
+    for scale in (0.1, 0.2, 0.3):
+        arap.solve(v[HANDLES] + scale)
+    assert arap.factorizations == 1
+    editor = sd.LaplacianEditor((v, t), HANDLES)
+    editor.solve(v[HANDLES])
+    editor.solve(v[HANDLES] + 1)
+    assert editor.factorizations == 1
+    editor.solve(v[HANDLES], handle_weight=3.0)
+    assert editor.factorizations == 2
+
+
+def test_tolerance_stops_early(sphere):
+    v, t = sphere
+    arap = sd.ARAP((v, t), HANDLES)
+    arap.solve(bent_targets(v, HANDLES), iterations=500, tolerance=1e-3)
+    history = arap.energy_history
+    assert len(history) < 500
+    assert history[-2] - history[-1] <= 1e-3 * history[-2]
+
+
+@pytest.mark.parametrize("energy", ENERGIES)
+def test_arap_agrees_with_libigl(sphere, energy):
+    """libigl's arap_precomputation / arap_solve, same weights, start and iterations (its rotations
+    are fitted in single precision: agreement to 1e-4 of a 0.4 displacement)."""
+    igl = pytest.importorskip("igl")
+    v, t = sphere
+    handles = np.array(HANDLES)
+    targets = bent_targets(v, handles)
+    data = igl.ARAPData()
+    data.energy = {"spokes": igl.ARAP_ENERGY_TYPE_SPOKES, "spokes_and_rims": igl.ARAP_ENERGY_TYPE_SPOKES_AND_RIMS,
+                   "elements": igl.ARAP_ENERGY_TYPE_ELEMENTS}[energy]
+    data.max_iter = 10
+    igl.arap_precomputation(v, t.astype(np.int64), 3, handles.astype(np.int32), data)
+    theirs = igl.arap_solve(targets, data, v.copy())
+    ours = sd.ARAP((v, t), handles, energy=energy).solve(targets, iterations=10, initial=v)
+    assert np.abs(theirs - v).max() > 0.1
+    np.testing.assert_allclose(ours, theirs, atol=4e-4)
+
+
+def test_open_mesh_and_several_components():
+    v, t = grid_patch()
+    corners = [0, 12, 156, 168]
+    targets = v[corners].copy()
+    targets[3] += [0.0, 0.0, 0.5]
+    moved = sd.ARAP((v, t), corners).solve(targets, iterations=20)
+    np.testing.assert_allclose(moved[corners], targets, atol=1e-12)
+    assert np.isfinite(moved).all() and np.abs(moved).max() < 3
+    both = (np.vstack([v, v + [2.0, 0.0, 0.0]]), np.vstack([t, t + len(v)]))
+    moved = sd.ARAP(both, corners + [c + len(v) for c in corners]).solve(np.vstack([targets, targets + [2, 0, 0]]),
+                                                                         initial=both[0])
+    np.testing.assert_allclose(moved[:len(v)] + [2.0, 0.0, 0.0], moved[len(v):], atol=1e-10)   # independent
+    with pytest.raises(ValueError, match="parts of the mesh hold no handle"):
+        sd.ARAP(both, corners)
+
+
+def test_bad_input_is_refused_by_name(sphere):
+    v, t = sphere
+    with pytest.raises(GeometryError, match=r"degenerate triangles .*\[3\]"):
+        bad = t.copy()
+        bad[3] = [bad[3, 0], bad[3, 0], bad[3, 1]]
+        sd.ARAP((v, bad), HANDLES)
+    with pytest.raises(ValueError, match=r"handles \[9999\] \(rows \[1\]\) are not vertices"):
+        sd.ARAP((v, t), [0, 9999])
+    with pytest.raises(ValueError, match=r"handles repeat vertices \[5\]"):
+        sd.LaplacianEditor((v, t), [5, 1, 5])
+    with pytest.raises(ValueError, match="non-empty sequence"):
+        sd.ARAP((v, t), [])
+    arap = sd.ARAP((v, t), HANDLES)
+    with pytest.raises(ValueError, match=r"targets must have shape \(5, 3\)"):
+        arap.solve(v[:4])
+    nan = v[HANDLES].copy()
+    nan[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"targets of handles \[2\] are not finite"):
+        arap.solve(nan)
+    with pytest.raises(ValueError, match="energy must be one of"):
+        sd.ARAP((v, t), HANDLES, energy="stiff")
+
+
+@pytest.mark.parametrize("rotations", ["none", "implicit"])
+def test_laplacian_editing_rest_shape_and_translations(sphere, rotations):
+    v, t = sphere
+    editor = sd.LaplacianEditor((v, t), HANDLES, rotations=rotations)
+    np.testing.assert_allclose(editor.solve(v[HANDLES]), v, atol=1e-12)
+    np.testing.assert_allclose(editor.solve(v[HANDLES] + [1.0, -2.0, 0.5]), v + [1.0, -2.0, 0.5], atol=1e-11)
+
+
+def _anisotropy(rest, moved, triangles):
+    """Mean ratio of the singular values of each triangle's deformation gradient (1: no shear)."""
+    edges = np.stack([rest[triangles[:, 1]] - rest[triangles[:, 0]], rest[triangles[:, 2]] - rest[triangles[:, 0]]], 2)
+    moved_edges = np.stack([moved[triangles[:, 1]] - moved[triangles[:, 0]],
+                            moved[triangles[:, 2]] - moved[triangles[:, 0]]], 2)
+    s = np.linalg.svd(moved_edges @ np.linalg.pinv(edges), compute_uv=False)
+    return float((s[:, 0] / s[:, 1]).mean())
+
+
+def test_implicit_rotations_shear_the_detail_less():
+    v, t = icosphere(3, 1.0)
+    top, bottom = np.flatnonzero(v[:, 2] > 0.8), np.flatnonzero(v[:, 2] < -0.8)
+    handles = np.concatenate([top, bottom])
+    R = Rotation.from_rotvec([0.0, 0.5, 0.0]).as_matrix()
+    targets = v[handles].copy()
+    targets[:len(top)] = (v[top] - [0, 0, 0.9]) @ R.T + [0, 0, 0.9]
+    plain = sd.LaplacianEditor((v, t), handles).solve(targets)
+    implicit = sd.LaplacianEditor((v, t), handles, rotations="implicit").solve(targets)
+    assert _anisotropy(v, implicit, t) - 1 < 0.9 * (_anisotropy(v, plain, t) - 1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("energy", ENERGIES)
+def test_real_scan_stays_bounded_and_energy_decreases(energy):
+    """The shared bunny: 2 % of its edges have negative cotangent weights (libigl's spokes energy
+    diverges on it); the clamped weights keep every energy bounded and decreasing."""
+    mesh = sd.read(shared_data("scans/bunny_watertight.obj"), kind="mesh")
+    v, t = mesh.vertices, mesh.triangles
+    corners = v[t]
+    obtuse = [np.einsum("fi,fi->f", corners[:, (k + 1) % 3] - corners[:, k], corners[:, (k + 2) % 3] - corners[:, k]) < 0
+              for k in range(3)]
+    assert np.mean(obtuse) > 0.01    # negative cotangents at more than 1 % of the corners (4.7 %)
+    rng = np.random.default_rng(5)
+    handles = rng.choice(len(v), 5, replace=False)
+    size = np.linalg.norm(v.max(axis=0) - v.min(axis=0))
+    targets = v[handles].copy()
+    targets[0] += 0.15 * size * np.array([0.0, 1.0, 0.0])
+    arap = sd.ARAP(mesh, handles, energy=energy)
+    moved = arap.solve(targets, iterations=10)
+    history = np.array(arap.energy_history)
+    assert np.all(np.diff(history) <= 1e-10 * history[0])
+    assert np.abs(moved - v).max() < 2 * 0.15 * size
