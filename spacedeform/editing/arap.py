@@ -107,6 +107,78 @@ def check_components(triangles, n_vertices, held):
                          f"(their first vertices: {first}): add a handle to each")
 
 
+class RigidityEnergy:
+    """The ARAP energy of a triangle mesh as weighted edge terms ``w ||(p_a - p_b) - R_r (rest_a - rest_b)||^2``
+    (module docstring): the local step (:meth:`rotations`), the global step's matrix ``D^T W D``
+    (:attr:`matrix`, the same for every pose) and right-hand side (:meth:`rhs`), and the energy."""
+
+    def __init__(self, vertices, triangles, *, energy="spokes", weights="cotangent"):
+        if energy not in ENERGIES:
+            raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
+        n, F = len(vertices), len(triangles)
+        w = half_edge_weights(vertices, triangles, weights)                               # (F, 3)
+        edges = triangle_edges(triangles)                                                 # (F, 3, 2)
+        if energy == "spokes":       # each edge in the rotations of its two ends
+            owner = np.concatenate([edges[..., 0].reshape(-1), edges[..., 1].reshape(-1)])
+            term_edges = np.concatenate([edges.reshape(-1, 2)] * 2)
+            term_weights = np.concatenate([w.reshape(-1)] * 2)
+            self.n_rotations = n
+        elif energy == "spokes_and_rims":   # each edge of a triangle in the rotations of its 3 corners
+            owner = np.tile(triangles, (1, 3)).reshape(-1)
+            term_edges = np.repeat(edges, 3, axis=1).reshape(-1, 2)
+            term_weights = np.repeat(w, 3, axis=1).reshape(-1)
+            self.n_rotations = n
+        else:                        # each edge of a triangle in the triangle's rotation
+            owner = np.repeat(np.arange(F), 3)
+            term_edges = edges.reshape(-1, 2)
+            term_weights = w.reshape(-1)
+            self.n_rotations = F
+        keep = term_weights > 0
+        self.owner, term_edges, self.term_weights = owner[keep], term_edges[keep], term_weights[keep]
+        self.difference = incidence(term_edges, n)                   # (terms, V): p_a - p_b
+        self.rest_edges = self.difference @ vertices                 # (terms, 3)
+        self.weighted_transpose = (self.difference.T @ sparse.diags(self.term_weights)).tocsr()   # (V, terms)
+        self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
+                                        shape=(self.n_rotations, len(self.owner)))        # sums per rotation
+        self.matrix = (self.weighted_transpose @ self.difference).tocsr()
+
+    def rotations(self, positions):
+        """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions``."""
+        current = self.difference @ positions
+        covariance = self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)
+        return best_rotations(covariance.reshape(-1, 3, 3))
+
+    def rhs(self, rotations):
+        """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for ``rotations``."""
+        return self.weighted_transpose @ np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
+
+    def total(self, positions, rotations):
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``."""
+        residual = self.difference @ positions - np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
+        return float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
+
+
+def check_iterations(iterations):
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be a positive integer, not {iterations!r}")
+    return int(iterations)
+
+
+def alternate(rigidity, positions, global_step, extra_energy, iterations, tolerance, history):
+    """The local/global alternation from ``positions``: rotations, then ``global_step(rhs)`` for the
+    positions; appends ``rigidity.total + extra_energy(positions)`` to ``history`` after each
+    iteration, and stops early below ``tolerance`` (relative decrease). Returns the positions."""
+    for _ in range(iterations):
+        rotations = rigidity.rotations(positions)
+        positions = global_step(rigidity.rhs(rotations))
+        energy = rigidity.total(positions, rotations) + extra_energy(positions)
+        previous = history[-1] if history else None
+        history.append(energy)
+        if tolerance is not None and previous is not None and previous - energy <= tolerance * previous:
+            break
+    return positions
+
+
 class ARAP:
     """As-rigid-as-possible deformation of a triangle mesh driven by handle vertices (module docstring).
 
@@ -130,59 +202,19 @@ class ARAP:
     """
 
     def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent"):
-        if energy not in ENERGIES:
-            raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
         self.vertices, self.triangles = mesh_arrays(mesh)
         self.energy = energy
         n = len(self.vertices)
         self.handles = handle_indices(handles, n)
-        unreferenced = np.setdiff1d(np.arange(n), self.triangles)   # no edge holds them: they stay
+        self.rigidity = RigidityEnergy(self.vertices, self.triangles, energy=energy, weights=weights)
         check_components(self.triangles, n, self.handles)
-        w = half_edge_weights(self.vertices, self.triangles, weights)                    # (F, 3)
-        edges = triangle_edges(self.triangles)                                            # (F, 3, 2)
-        F = len(self.triangles)
-        if energy == "spokes":       # each edge in the rotations of its two ends
-            owner = np.concatenate([edges[..., 0].reshape(-1), edges[..., 1].reshape(-1)])
-            term_edges = np.concatenate([edges.reshape(-1, 2)] * 2)
-            term_weights = np.concatenate([w.reshape(-1)] * 2)
-            self.n_rotations = n
-        elif energy == "spokes_and_rims":   # each edge of a triangle in the rotations of its 3 corners
-            owner = np.tile(self.triangles, (1, 3)).reshape(-1)
-            term_edges = np.repeat(edges, 3, axis=1).reshape(-1, 2)
-            term_weights = np.repeat(w, 3, axis=1).reshape(-1)
-            self.n_rotations = n
-        else:                        # each edge of a triangle in the triangle's rotation
-            owner = np.repeat(np.arange(F), 3)
-            term_edges = edges.reshape(-1, 2)
-            term_weights = w.reshape(-1)
-            self.n_rotations = F
-        keep = term_weights > 0
-        self.owner, term_edges, self.term_weights = owner[keep], term_edges[keep], term_weights[keep]
-        difference = incidence(term_edges, n)                       # (terms, V): p_a - p_b
-        self.rest_edges = difference @ self.vertices                 # (terms, 3)
-        self.difference = difference
-        self.weighted_transpose = (difference.T @ sparse.diags(self.term_weights)).tocsr()   # (V, terms)
-        self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
-                                        shape=(self.n_rotations, len(self.owner)))        # sums per rotation
-        self.system = PoissonSystem(self.weighted_transpose @ difference,
-                                    np.concatenate([self.handles, unreferenced]))
-        self.unreferenced = unreferenced
+        self.unreferenced = np.setdiff1d(np.arange(n), self.triangles)   # no edge holds them: they stay
+        self.system = PoissonSystem(self.rigidity.matrix, np.concatenate([self.handles, self.unreferenced]))
         self.energy_history = []
 
     @property
     def factorizations(self):
         return self.system.factorizations
-
-    def rotations(self, positions):
-        """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions``."""
-        current = self.difference @ positions
-        covariance = self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)
-        return best_rotations(covariance.reshape(-1, 3, 3))
-
-    def total_energy(self, positions, rotations):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``."""
-        residual = self.difference @ positions - np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
-        return float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
 
     def solve(self, targets, *, iterations=10, tolerance=None, initial=None):
         """Positions ``(V, 3)`` with the handles at ``targets`` ``(k, 3)``, after at most
@@ -192,8 +224,7 @@ class ARAP:
         Stops early when an iteration lowers the energy by less than ``tolerance`` times its value.
         The energies are in :attr:`energy_history`."""
         targets = check_targets(targets, len(self.handles))
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
-            raise ValueError(f"iterations must be a positive integer, not {iterations!r}")
+        iterations = check_iterations(iterations)
         if initial is None:
             rotation, translation = rigid_fit(self.vertices[self.handles], targets)
             positions = self.vertices @ rotation.T + translation
@@ -204,13 +235,5 @@ class ARAP:
         positions[self.handles] = targets
         fixed_values = np.concatenate([targets, self.vertices[self.unreferenced]])
         self.energy_history = []
-        for _ in range(iterations):
-            rotations = self.rotations(positions)
-            rhs = self.weighted_transpose @ np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
-            positions = self.system.solve(rhs, fixed_values)
-            energy = self.total_energy(positions, rotations)
-            previous = self.energy_history[-1] if self.energy_history else None
-            self.energy_history.append(energy)
-            if tolerance is not None and previous is not None and previous - energy <= tolerance * previous:
-                break
-        return positions
+        return alternate(self.rigidity, positions, lambda rhs: self.system.solve(rhs, fixed_values),
+                         lambda _: 0.0, iterations, tolerance, self.energy_history)
