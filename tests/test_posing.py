@@ -78,3 +78,77 @@ def test_bad_input_is_refused(scene):
         poser.solve(points[:3])
     with pytest.raises(ValueError, match="iterations must be a positive integer"):
         poser.solve(points, iterations=0)
+
+
+# -- handle files and the commands ------------------------------------------------------------------
+
+def test_handle_files_json_and_csv(tmp_path):
+    from spacedeform.io.handles import read_handles
+
+    (tmp_path / "h.json").write_text('{"handles": [{"vertex": 3, "target": [1, 2, 3]}, '
+                                     '{"point": [0.5, 0, 0], "target": [0.5, 0, 1]}]}')
+    handles = read_handles(tmp_path / "h.json")
+    assert handles.vertex.tolist() == [3, -1] and not handles.all_vertices
+    np.testing.assert_array_equal(handles.target, [[1, 2, 3], [0.5, 0, 1]])
+    vertices = np.arange(15.0).reshape(5, 3)
+    np.testing.assert_array_equal(handles.positions(vertices), [vertices[3], [0.5, 0, 0]])
+    (tmp_path / "h.csv").write_text("x,y,z,tx,ty,tz\n0,0,0,1,1,1\n1,0,0,2,0,0\n")
+    handles = read_handles(tmp_path / "h.csv")
+    np.testing.assert_array_equal(handles.point, [[0, 0, 0], [1, 0, 0]])
+    np.testing.assert_array_equal(handles.target, [[1, 1, 1], [2, 0, 0]])
+
+
+@pytest.mark.parametrize("name, text, message", [
+    ("empty.json", '{"handles": []}', "no handle in the file"),
+    ("nan.json", '{"handles": [{"vertex": 1, "target": [0, NaN, 0]}]}', "handle row 1: target is not finite"),
+    ("both.json", '{"handles": [{"vertex": 1, "point": [0, 0, 0], "target": [0, 0, 0]}]}', "handle row 1: expected"),
+    ("extra.json", '{"handles": [{"vertex": 1, "target": [0, 0, 0], "weight": 2}]}', "unknown keys"),
+    ("negative.json", '{"handles": [{"vertex": -1, "target": [0, 0, 0]}]}', "vertex must be a non-negative"),
+    ("twice.csv", "vertex,tx,ty,tz\n2,0,0,0\n4,0,0,0\n2,1,1,1\n", "handle rows 1 and 3 give the same vertex 2"),
+    ("header.csv", "v,x,y,z\n2,0,0,0\n", "CSV header must be"),
+    ("short.csv", "vertex,tx,ty,tz\n2,0,0\n", "handle row 1: 3 values"),
+    ("words.csv", "x,y,z,tx,ty,tz\n0,0,zero,1,1,1\n", "handle row 1: z is not a number"),
+])
+def test_bad_handle_files_are_refused_naming_the_row(tmp_path, name, text, message):
+    from spacedeform.io.handles import read_handles
+
+    (tmp_path / name).write_text(text)
+    with pytest.raises(sd.GeometryFileError, match=message):
+        read_handles(tmp_path / name)
+
+
+def test_pose_deform_and_edit_commands(tmp_path, capsys):
+    import json
+
+    from spacedeform.cli import main
+    from spacedeform.datasets import icosphere
+
+    vertices, triangles = scan_cage()
+    sd.write(tmp_path / "rest.obj", sd.TriangleMesh(vertices, triangles))
+    scan = synthetic_scan(5000, seed=2)
+    sd.write(tmp_path / "scan.ply", scan)
+    points = scan.points[[10, 2000, 4000]]
+    targets = points + [[0.0, 0.0, 0.3], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    (tmp_path / "h.json").write_text(json.dumps({"handles": [{"point": p.tolist(), "target": t.tolist()}
+                                                             for p, t in zip(points, targets)]}))
+    assert main(["pose", "--cage", str(tmp_path / "rest.obj"), "--handles", str(tmp_path / "h.json"), "--quiet",
+                 str(tmp_path / "posed.obj")]) == 0
+    posed = sd.read(tmp_path / "posed.obj", kind="mesh")
+    np.testing.assert_array_equal(posed.triangles, triangles)
+    assert main(["deform", "--cage", str(tmp_path / "rest.obj"), "--handles", str(tmp_path / "h.json"), "--quiet",
+                 str(tmp_path / "scan.ply"), str(tmp_path / "out.ply")]) == 0
+    moved = sd.read(tmp_path / "out.ply")
+    assert np.abs(moved.points[[10, 2000, 4000]] - targets).max() < 0.03 * 0.3
+    ball_vertices, ball_triangles = icosphere(2, 1.0)
+    sd.write(tmp_path / "ball.obj", sd.TriangleMesh(ball_vertices, ball_triangles))
+    (tmp_path / "e.csv").write_text("vertex,tx,ty,tz\n0,%r,%r,%r\n50,%r,%r,%r\n"
+                                    % (*(ball_vertices[0] + [0, 0, 0.3]), *ball_vertices[50]))
+    for energy in ("spokes_and_rims", "laplacian"):
+        assert main(["edit", "--handles", str(tmp_path / "e.csv"), "--energy", energy, "--quiet",
+                     str(tmp_path / "ball.obj"), str(tmp_path / "edited.obj")]) == 0
+        edited = sd.read(tmp_path / "edited.obj", kind="mesh")
+        assert np.abs(edited.vertices[0] - (ball_vertices[0] + [0, 0, 0.3])).max() < 0.01
+    assert main(["edit", "--handles", str(tmp_path / "h.json"), str(tmp_path / "ball.obj"),
+                 str(tmp_path / "no.obj")]) == 1
+    assert "every handle must name a vertex" in capsys.readouterr().err
+    assert not (tmp_path / "no.obj").exists()

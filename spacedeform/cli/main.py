@@ -1,4 +1,4 @@
-"""The ``spacedeform`` command line: deform, bind, apply, validate-cage, info, demo.
+"""The ``spacedeform`` command line: deform, bind, apply, pose, edit, validate-cage, info, demo.
 
 Every command exits 0 on success; on failure it prints one line ``spacedeform: error: ...`` on
 stderr, exits 1 and leaves no output file (all writes are atomic).
@@ -12,9 +12,15 @@ import numpy
 from ..coordinates.registry import METHODS, method_named
 from ..deformation.binding import Binding, BindingError, bind
 from ..deformation.one_pass import deform
+from ..deformation.posing import POSER_ENERGIES, CagePoser
+from ..editing.arap import ENERGIES, ARAP
+from ..editing.laplacian import LaplacianEditor
+from ..geometry import TriangleMesh
 from ..geometry.volume import Volume
 from ..io import read, write
+from ..io.handles import read_handles
 from ..mesh.cage import as_cage, validate_cage_file
+from ..mesh.operators import WEIGHTS
 from ..backend.engine import device_report
 from ..version import __version__
 from .demo import run_demo
@@ -84,12 +90,24 @@ def _say(args, message):
         print(message, file=sys.stderr)
 
 
+def _posed_by_handles(args, cage):
+    """The cage posed by ``--handles`` (cage vertices or points anywhere) with ``--energy``."""
+    handles = read_handles(args.handles)
+    poser = CagePoser(cage, handles.positions(cage.vertices), method=args.method, energy=args.energy,
+                      handle_weight=args.handle_weight, device=args.device, **_method_options(args))
+    posed = poser.solve(handles.target, iterations=args.iterations)
+    _say(args, f"posed the {len(cage.vertices)}-vertex cage by {len(handles)} handles ({args.energy}, "
+               f"{args.method} coordinates)")
+    return posed
+
+
 def _deform(args):
     start = time.perf_counter()
     geometry = read(args.input)
     cage = as_cage(args.cage)
+    posed = args.posed if args.handles is None else _posed_by_handles(args, cage)
     if isinstance(geometry, Volume):
-        result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
+        result = deform(geometry, cage, posed, method=args.method, dtype=args.precision,
                         device=args.device, progress=not args.quiet, grids=args.grids,
                         preserve_mass=args.preserve_mass, **_method_options(args))
         write(args.output, result)
@@ -100,12 +118,48 @@ def _deform(args):
         return
     if args.grids is not None or args.preserve_mass:
         raise ValueError("--grids and --preserve-mass apply to volumes (.vdb input) only")
-    result = deform(geometry, cage, args.posed, method=args.method, dtype=args.precision,
+    result = deform(geometry, cage, posed, method=args.method, dtype=args.precision,
                     device=args.device, progress=not args.quiet, vectors=args.vectors,
                     distortion=args.distortion, **_method_options(args))
     write(args.output, result)
     _say(args, f"deformed {len(geometry.points)} points of {args.input} with {args.method} "
                f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s")
+
+
+def _pose(args):
+    cage = as_cage(args.cage)
+    write(args.posed_out, TriangleMesh(_posed_by_handles(args, cage), cage.triangles))
+    _say(args, f"wrote the posed cage to {args.posed_out}")
+
+
+def _edit(args):
+    start = time.perf_counter()
+    mesh = read(args.mesh, kind="mesh")
+    handles = read_handles(args.handles)
+    if not handles.all_vertices:
+        raise ValueError(f"{args.handles}: 'edit' moves mesh vertices: every handle must name a vertex (point "
+                         f"handles anywhere need a cage: 'spacedeform pose' or 'deform --handles')")
+    handles.positions(mesh.vertices)    # refuses vertices out of range, naming the rows
+    if args.energy == "laplacian":
+        moved = LaplacianEditor(mesh, handles.vertex, weights=args.weights, rotations="implicit").solve(
+            handles.target, handle_weight=args.handle_weight)
+    else:
+        moved = ARAP(mesh, handles.vertex, energy=args.energy, weights=args.weights).solve(
+            handles.target, iterations=args.iterations)
+    write(args.output, mesh.moved(moved))
+    _say(args, f"edited {len(mesh.vertices)} vertices of {args.mesh} by {len(handles)} handles ({args.energy}) "
+               f"into {args.output} in {time.perf_counter() - start:.2f} s")
+
+
+HANDLES_HELP = ('handle file: JSON {"handles": [{"vertex": i, "target": [x, y, z]}, {"point": [x, y, z], '
+                '"target": [x, y, z]}]} or CSV with the header vertex,tx,ty,tz or x,y,z,tx,ty,tz')
+
+
+def _add_pose_options(parser, energies, default, handle_weight):
+    parser.add_argument("--energy", choices=energies, default=default, help=f"rigidity energy (default: {default})")
+    parser.add_argument("--handle-weight", type=float, default=handle_weight,
+                        help=f"how strongly handles pull (default: {handle_weight:g})")
+    parser.add_argument("--iterations", type=int, default=10, help="ARAP iterations (default: 10)")
 
 
 def _bind(args):
@@ -153,7 +207,10 @@ def build_parser():
 
     p = commands.add_parser("deform", help="deform geometry from a rest cage to a posed cage in one pass")
     p.add_argument("--cage", required=True, help="rest cage file (OBJ, PLY, OFF)")
-    p.add_argument("--posed", required=True, help="posed cage file, same triangles as the rest cage")
+    pose = p.add_mutually_exclusive_group(required=True)
+    pose.add_argument("--posed", default=None, help="posed cage file, same triangles as the rest cage")
+    pose.add_argument("--handles", default=None, help=HANDLES_HELP + " (the cage is posed by them)")
+    _add_pose_options(p, POSER_ENERGIES, "arap", 100.0)
     _add_engine_options(p)
     _add_quiet(p)
     _add_jacobian_options(p)
@@ -185,6 +242,24 @@ def build_parser():
     p.add_argument("posed", metavar="POSED", help="posed cage file")
     p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")
     p.set_defaults(run=_apply)
+
+    p = commands.add_parser("pose", help="pose a cage by handles (cage vertices or points anywhere)")
+    p.add_argument("--cage", required=True, help="rest cage file")
+    p.add_argument("--handles", required=True, help=HANDLES_HELP + " (vertex: of the cage)")
+    _add_pose_options(p, POSER_ENERGIES, "arap", 100.0)
+    _add_engine_options(p)
+    _add_quiet(p)
+    p.add_argument("posed_out", metavar="POSED_OUT", help="posed cage file to write (OBJ, PLY, OFF)")
+    p.set_defaults(run=_pose)
+
+    p = commands.add_parser("edit", help="deform a mesh by handle vertices (ARAP or Laplacian editing)")
+    p.add_argument("--handles", required=True, help=HANDLES_HELP + " (vertex handles only: of the mesh)")
+    _add_pose_options(p, ENERGIES + ("laplacian",), "spokes_and_rims", 10.0)
+    p.add_argument("--weights", choices=WEIGHTS, default="cotangent", help="edge weights (default: cotangent)")
+    _add_quiet(p)
+    p.add_argument("mesh", metavar="MESH", help="triangle mesh file (OBJ, PLY, OFF, STL)")
+    p.add_argument("output", metavar="OUTPUT", help="edited mesh file")
+    p.set_defaults(run=_edit)
 
     p = commands.add_parser("validate-cage", help="check a cage file; exit 1 when it is not a valid cage")
     p.add_argument("file", metavar="FILE")
