@@ -260,8 +260,10 @@ def test_run_demo(tmp_path):
     from spacedeform.cli.demo import run_demo
 
     result = run_demo(tmp_path / "out", n_points=5000, device="numpy", dtype="float64", progress=False)
-    for name in ("scan_rest.ply", "scan_deformed.ply", "cage_rest.ply", "cage_posed.ply", "before_after.png"):
+    for name in ("scan_rest.ply", "scan_deformed.ply", "cage_rest.ply", "cage_posed.ply", "before_after.png",
+                 "scan_handles.ply", "cage_handles.ply", "handles_before_after.png"):
         assert (tmp_path / "out" / name).is_file()
     _png_ok(tmp_path / "out" / "before_after.png")
+    _png_ok(tmp_path / "out" / "handles_before_after.png")
     assert set(result["timings"]) >= {"generate", "deform", "write", "picture", "total"}
     assert result["paths"]["before_after"] == tmp_path / "out" / "before_after.png"

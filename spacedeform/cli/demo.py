@@ -12,12 +12,13 @@ import matplotlib
 import numpy as np
 
 from ..deformation.one_pass import deform
+from ..deformation.posing import CagePoser
 from ..geometry import TriangleMesh, Volume
 from ..io import write
 from ..io.atomic import atomic_output
 from ..mesh.cage import Cage
 
-__all__ = ["run_demo", "before_after_picture", "volume_demo"]
+__all__ = ["run_demo", "before_after_picture", "handles_demo", "volume_demo"]
 
 
 def _cage_edges(triangles):
@@ -49,7 +50,8 @@ def _shade(cloud, index):
 
 
 def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, triangles, *,
-                         max_points=30_000, seed=0, titles=("rest", "deformed"), colour_by=None):
+                         max_points=30_000, seed=0, titles=("rest", "deformed"), colour_by=None, markers=None,
+                         suptitle="mean value coordinates"):
     """Write a PNG of the rest and deformed clouds side by side, cage wireframes overlaid.
 
     Parameters
@@ -72,6 +74,10 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
     colour_by : str, optional
         A scalar attribute of ``deformed`` (e.g. ``"distortion"``): a third panel shows the
         deformed cloud coloured by it, with a colour bar.
+    markers : ((k, 3), (k, 3)) array_like, optional
+        Points drawn large in red on the rest and the deformed panels (handles and their targets).
+    suptitle : str
+        What the figure's title says deformed the scan.
 
     Returns
     -------
@@ -123,6 +129,9 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
                    depthshade=False)
         ax.add_collection3d(Line3DCollection(cage[edges], colors=(0.15, 0.15, 0.2, 0.55), linewidths=0.7))
         ax.scatter(cage[:, 0], cage[:, 1], cage[:, 2], c="k", s=4, depthshade=False)
+        if markers is not None and k < 2:
+            shown = np.asarray(markers[k], dtype=np.float64)
+            ax.scatter(shown[:, 0], shown[:, 1], shown[:, 2], c="red", s=60, depthshade=False, edgecolors="k")
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_zlim(lo[2], hi[2])
@@ -138,7 +147,7 @@ def before_after_picture(path, rest, deformed, cage_vertices, posed_vertices, tr
             from matplotlib.colors import Normalize
             fig.colorbar(ScalarMappable(Normalize(low, high), colour_map), ax=ax, shrink=0.5, pad=0.08,
                          label=f"{colour_by} (s_max / s_min of the Jacobian)")
-    fig.suptitle("spacedeform: cage-based deformation of a synthetic scan (mean value coordinates)")
+    fig.suptitle(f"spacedeform: cage-based deformation of a synthetic scan ({suptitle})")
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.92, wspace=-0.2)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(path) as handle:
@@ -153,7 +162,8 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
     ----------
     outdir : str or os.PathLike
         Output folder, created if needed. Receives ``scan_rest.ply``, ``scan_deformed.ply``,
-        ``cage_rest.ply``, ``cage_posed.ply`` and ``before_after.png``.
+        ``cage_rest.ply``, ``cage_posed.ply`` and ``before_after.png``; ``scan_handles.ply``,
+        ``cage_handles.ply`` and ``handles_before_after.png`` (:func:`handles_demo`); and the volume's.
     n_points : int
         Number of points of the synthetic scan.
     device : str, optional
@@ -214,6 +224,12 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
     t0 = step("picture", t0)
     print(f"picture: {paths['before_after']} ... {timings['picture']:.2f} s", flush=True)
 
+    paths.update(handles_demo(outdir, scan, cage, device=device, dtype=dtype, progress=progress))
+    t0 = step("handles", t0)
+    print(f"handles: the scan posed by three handles (its top pulled aside; ARAP of the cage, no hand-posed "
+          f"cage); scan_handles.ply, cage_handles.ply, handles_before_after.png ... {timings['handles']:.2f} s",
+          flush=True)
+
     try:
         import pyopenvdb  # noqa: F401
     except ImportError:
@@ -233,6 +249,30 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
         "timings": timings,
         "paths": paths,
     }
+
+
+def handles_demo(outdir, scan, cage, *, device=None, dtype="float32", progress=True):
+    """The scan posed by three handles on it, with no posed cage given: its highest point pulled
+    sideways by a quarter of its height, its lowest point and a point half-way up held, the cage
+    posed by :class:`~spacedeform.CagePoser` (ARAP) and the scan deformed through it. Writes
+    ``scan_handles.ply``, ``cage_handles.ply`` and ``handles_before_after.png``; returns the paths."""
+    outdir = Path(outdir)
+    points = scan.points
+    height = float(np.ptp(points[:, 2]))
+    middle = np.flatnonzero(np.abs(points[:, 2] - points[:, 2].min() - 0.5 * height) < 0.05 * height)
+    rows = [int(np.argmax(points[:, 2])), int(np.argmin(points[:, 2])), int(middle[np.argmax(points[middle, 0])])]
+    handles = points[rows]
+    targets = handles + [[0.25 * height, 0.0, -0.05 * height], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    posed = CagePoser(cage, handles, energy="arap").solve(targets)
+    moved = deform(scan, cage, posed, method="mvc", device=device, dtype=dtype, progress=progress)
+    paths = {"scan_handles": outdir / "scan_handles.ply", "cage_handles": outdir / "cage_handles.ply"}
+    write(paths["scan_handles"], moved)
+    write(paths["cage_handles"], TriangleMesh(posed, cage.triangles))
+    paths["handles_before_after"] = before_after_picture(
+        outdir / "handles_before_after.png", scan, moved, cage.vertices, posed, cage.triangles,
+        titles=("rest, three handles (red)", "posed by moving one handle"), markers=(handles, targets),
+        suptitle="its cage posed by three handles (ARAP)")
+    return paths
 
 
 def _max_projection(grid, lo, size, axis=1):
