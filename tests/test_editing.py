@@ -114,7 +114,7 @@ def test_tolerance_stops_early(sphere):
     assert history[-2] - history[-1] <= 1e-3 * history[-2]
 
 
-@pytest.mark.parametrize("energy", ENERGIES)
+@pytest.mark.parametrize("energy", ["spokes", "spokes_and_rims", "elements"])
 def test_arap_agrees_with_libigl(sphere, energy):
     """libigl's arap_precomputation / arap_solve, same weights, start and iterations (its rotations
     are fitted in single precision: agreement to 1e-4 of a 0.4 displacement)."""
@@ -131,6 +131,25 @@ def test_arap_agrees_with_libigl(sphere, energy):
     ours = sd.ARAP((v, t), handles, energy=energy).solve(targets, iterations=10, initial=v)
     assert np.abs(theirs - v).max() > 0.1
     np.testing.assert_allclose(ours, theirs, atol=4e-4)
+
+
+def test_smooth_rotations_are_smoother_than_arap_on_the_same_pose():
+    v, t = icosphere(3, 1.0)
+    handles = [0, 5, 100, 300, 600]
+    targets = v[handles].copy()
+    targets[0] += [0.0, 0.0, 0.5]
+    targets[2] += [0.3, 0.0, 0.0]
+    plain = sd.ARAP((v, t), handles, energy="spokes")
+    smooth = sd.ARAP((v, t), handles, energy="smooth_rotations")
+    rough_plain = smooth.rigidity.roughness(plain.rigidity.rotations(plain.solve(targets, iterations=20)))
+    smooth.solve(targets, iterations=20)
+    rough_smooth = smooth.rigidity.roughness(smooth.rigidity.previous)
+    assert rough_smooth < 0.5 * rough_plain
+    with pytest.raises(ValueError, match="smoothness applies to energy='smooth_rotations' only"):
+        sd.ARAP((v, t), handles, smoothness=0.1)
+    stiffer = sd.ARAP((v, t), handles, energy="smooth_rotations", smoothness=0.2)
+    stiffer.solve(targets, iterations=20)
+    assert stiffer.rigidity.roughness(stiffer.rigidity.previous) / 0.2 < rough_smooth / 0.02
 
 
 def test_open_mesh_and_several_components():

@@ -20,7 +20,7 @@ def scene():
     return cage, scan, rows
 
 
-@pytest.mark.parametrize("energy", ["arap", "laplacian"])
+@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "laplacian"])
 def test_rigid_motions_of_the_handles_move_the_cage_rigidly(scene, energy):
     cage, scan, rows = scene
     for points in (scan.points[rows], cage.vertices[[0, 7, 20, 33]]):   # anywhere, and at cage vertices
@@ -29,7 +29,7 @@ def test_rigid_motions_of_the_handles_move_the_cage_rigidly(scene, energy):
         np.testing.assert_allclose(poser.solve(points), cage.vertices, atol=1e-10)
 
 
-@pytest.mark.parametrize("energy", ["arap", "laplacian"])
+@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "laplacian"])
 def test_handles_pull_the_cage_and_the_scan_follows(scene, energy):
     cage, scan, rows = scene
     points = scan.points[rows]
@@ -40,7 +40,7 @@ def test_handles_pull_the_cage_and_the_scan_follows(scene, energy):
     moved = sd.bind(scan, cage, progress=False).apply(posed)
     assert np.abs(moved.points[rows] - targets).max() < 0.03 * 0.3 * cage.scale
     assert np.abs(posed - cage.vertices).max() < 3 * 0.3 * cage.scale
-    if energy == "arap":
+    if energy != "laplacian":
         history = np.array(poser.energy_history)
         assert len(history) == 10 and np.all(np.diff(history) <= 1e-12 * history[0])
         poser.solve(targets * 1.01)

@@ -94,7 +94,8 @@ def _posed_by_handles(args, cage):
     """The cage posed by ``--handles`` (cage vertices or points anywhere) with ``--energy``."""
     handles = read_handles(args.handles)
     poser = CagePoser(cage, handles.positions(cage.vertices), method=args.method, energy=args.energy,
-                      handle_weight=args.handle_weight, device=args.device, **_method_options(args))
+                      handle_weight=args.handle_weight, smoothness=args.smoothness, device=args.device,
+                      **_method_options(args))
     posed = poser.solve(handles.target, iterations=args.iterations)
     _say(args, f"posed the {len(cage.vertices)}-vertex cage by {len(handles)} handles ({args.energy}, "
                f"{args.method} coordinates)")
@@ -144,8 +145,8 @@ def _edit(args):
         moved = LaplacianEditor(mesh, handles.vertex, weights=args.weights, rotations="implicit").solve(
             handles.target, handle_weight=args.handle_weight)
     else:
-        moved = ARAP(mesh, handles.vertex, energy=args.energy, weights=args.weights).solve(
-            handles.target, iterations=args.iterations)
+        moved = ARAP(mesh, handles.vertex, energy=args.energy, weights=args.weights,
+                     smoothness=args.smoothness).solve(handles.target, iterations=args.iterations)
     write(args.output, mesh.moved(moved))
     _say(args, f"edited {len(mesh.vertices)} vertices of {args.mesh} by {len(handles)} handles ({args.energy}) "
                f"into {args.output} in {time.perf_counter() - start:.2f} s")
@@ -160,6 +161,8 @@ def _add_pose_options(parser, energies, default, handle_weight):
     parser.add_argument("--handle-weight", type=float, default=handle_weight,
                         help=f"how strongly handles pull (default: {handle_weight:g})")
     parser.add_argument("--iterations", type=int, default=10, help="ARAP iterations (default: 10)")
+    parser.add_argument("--smoothness", type=float, default=None,
+                        help="smooth_rotations: weight of the rotation coupling (default: 0.02)")
 
 
 def _bind(args):

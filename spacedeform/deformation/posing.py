@@ -6,6 +6,7 @@ the cage vertices), so where the posed cage ``C'`` puts it is ``W C'``. The pose
 
 - ``"arap"``: surface ARAP on the cage's triangles (spokes and rims, :mod:`spacedeform.editing.arap`),
   by the local/global alternation, its matrix (rigidity plus ``handle_weight^2 W^T W``) factorised once;
+- ``"smooth_rotations"``: the same with Levi & Gotsman's smooth-rotation energy (``smoothness=``);
 - ``"laplacian"``: Laplacian editing of the cage with implicit rotations
   (:mod:`spacedeform.editing.laplacian`), one linear solve, in the frame of the rigid motion that
   best fits the handles (the linearised rotations then only carry what that motion does not).
@@ -24,7 +25,7 @@ from ..mesh.cage import as_cage
 from ..mesh.operators import laplacian
 
 #: The rigidity energies of the cage in :class:`CagePoser`.
-POSER_ENERGIES = ("arap", "laplacian")
+POSER_ENERGIES = ("arap", "smooth_rotations", "laplacian")
 
 
 class CagePoser:
@@ -38,7 +39,9 @@ class CagePoser:
     method : str
         A coordinate method of :data:`spacedeform.coordinates.METHODS` without face weights
         (its deformation is linear in the cage vertices): ``"mvc"``, ``"harmonic"``, ``"pmvc"``.
-    energy : {"arap", "laplacian"}
+    energy : {"arap", "smooth_rotations", "laplacian"}
+    smoothness : float, optional
+        The smooth-rotation term's weight (``energy="smooth_rotations"``; default 0.02).
     handle_weight : float
         How strongly the handles pull against the cage's rigidity (the energy is scale-free:
         it does not depend on the cage's size).
@@ -54,9 +57,11 @@ class CagePoser:
     """
 
     def __init__(self, cage, handle_points, *, method="mvc", energy="arap", handle_weight=100.0,
-                 dtype="float64", device=None, **options):
+                 smoothness=None, dtype="float64", device=None, **options):
         if energy not in POSER_ENERGIES:
             raise ValueError(f"energy must be one of {POSER_ENERGIES}, not {energy!r}")
+        if smoothness is not None and energy != "smooth_rotations":
+            raise ValueError("smoothness applies to energy='smooth_rotations' only")
         if not (np.isfinite(handle_weight) and handle_weight > 0):
             raise ValueError(f"handle_weight must be a positive number, not {handle_weight!r}")
         self.cage = as_cage(cage)
@@ -79,8 +84,9 @@ class CagePoser:
         self.handle_weight = float(handle_weight)
         vertices, triangles = self.cage.vertices, self.cage.triangles
         pull = self.handle_weight ** 2 * self.handle_coordinates.T @ self.handle_coordinates      # (V, V)
-        if energy == "arap":
-            self.rigidity = RigidityEnergy(vertices, triangles, energy="spokes_and_rims")
+        if energy != "laplacian":
+            self.rigidity = RigidityEnergy(vertices, triangles, smoothness=smoothness,
+                                           energy="spokes_and_rims" if energy == "arap" else energy)
             normal = self.rigidity.matrix.toarray() + pull
         else:
             spread = np.linalg.svd(self.handle_points - self.handle_points.mean(axis=0), compute_uv=False)
@@ -107,7 +113,7 @@ class CagePoser:
         """Posed cage vertices ``(V, 3)`` for the handles' ``targets`` ``(k, 3)``: from the rest cage
         moved by the rigid motion that best fits the handles to their targets (a rigid motion of the
         handles is reproduced exactly), ``iterations`` local/global steps (``"arap"``), stopping
-        early below ``tolerance`` (relative energy decrease)."""
+        early below ``tolerance`` (relative energy decrease); ``"laplacian"`` is one solve."""
         targets = check_targets(targets, len(self.handle_points))
         iterations = check_iterations(iterations)
         rotation, translation = rigid_fit(self.handle_points, targets)
@@ -117,6 +123,7 @@ class CagePoser:
             return local @ rotation.T + translation
         pulled = self.handle_weight ** 2 * self.handle_coordinates.T @ targets       # (V, 3)
         start = self.cage.vertices @ rotation.T + translation
+        self.rigidity.start(rotation)
         self.energy_history = []
         return alternate(self.rigidity, start, lambda rhs: linalg.cho_solve(self.factor, rhs + pulled),
                          lambda positions: self._handle_energy(positions, targets), iterations, tolerance,

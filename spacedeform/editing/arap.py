@@ -7,7 +7,14 @@ of a triangle owned by one rotation ``R_r``:
 - ``"spokes"``: the paper's energy; rotations per vertex, the edges around each vertex (its spokes);
 - ``"spokes_and_rims"``: rotations per vertex, the edges of every triangle around it (Chao et al.
   2010, CGAL's SPOKES_AND_RIMS): stiffer, and better behaved on irregular meshes;
-- ``"elements"``: one rotation per triangle, its three edges.
+- ``"elements"``: one rotation per triangle, its three edges;
+- ``"smooth_rotations"``: the spokes energy plus Levi & Gotsman's term that couples neighbouring
+  rotations ("Smooth rotation enhanced as-rigid-as-possible mesh animation", TVCG 2015),
+  ``smoothness * A * sum_i sum_j w_ij ||R_i - R_j||_F^2`` (``A`` the surface area, so that the
+  weight is scale-free; default 0.02, CGAL's SRE_ARAP ``sre_alpha``). Its local step updates
+  the rotations one colour class at a time (no two neighbours in a class), each the best for its
+  covariance plus ``2 smoothness A sum_j w_ij R_j``: an exact block descent, so the energy still
+  never increases.
 
 It is minimised by the slides' local/global alternation: rotations by SVD of each owner's
 covariance with the det fix (:mod:`spacedeform.editing.rotations`), then the positions by one
@@ -24,7 +31,19 @@ from ..mesh.operators import half_edge_weights, incidence, mesh_arrays, triangle
 from .rotations import best_rotations
 
 #: The rigidity energies of :class:`ARAP`.
-ENERGIES = ("spokes", "spokes_and_rims", "elements")
+ENERGIES = ("spokes", "spokes_and_rims", "elements", "smooth_rotations")
+#: Default weight of the smooth-rotation term (times the surface area).
+SMOOTHNESS = 0.02
+
+
+def greedy_colours(adjacency):
+    """``(V,)`` colour of each vertex such that no edge of ``adjacency`` (CSR) joins two of a colour."""
+    colour = [-1] * adjacency.shape[0]
+    indptr, indices = adjacency.indptr.tolist(), adjacency.indices.tolist()
+    for vertex in np.argsort(-np.diff(adjacency.indptr), kind="stable").tolist():
+        taken = {colour[j] for j in indices[indptr[vertex]:indptr[vertex + 1]]}
+        colour[vertex] = next(c for c in range(len(taken) + 1) if c not in taken)
+    return np.array(colour, dtype=np.int64)
 
 
 def handle_indices(handles, n_vertices):
@@ -112,13 +131,15 @@ class RigidityEnergy:
     (module docstring): the local step (:meth:`rotations`), the global step's matrix ``D^T W D``
     (:attr:`matrix`, the same for every pose) and right-hand side (:meth:`rhs`), and the energy."""
 
-    def __init__(self, vertices, triangles, *, energy="spokes", weights="cotangent"):
+    def __init__(self, vertices, triangles, *, energy="spokes", weights="cotangent", smoothness=None):
         if energy not in ENERGIES:
             raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
+        if smoothness is not None and energy != "smooth_rotations":
+            raise ValueError("smoothness applies to energy='smooth_rotations' only")
         n, F = len(vertices), len(triangles)
         w = half_edge_weights(vertices, triangles, weights)                               # (F, 3)
         edges = triangle_edges(triangles)                                                 # (F, 3, 2)
-        if energy == "spokes":       # each edge in the rotations of its two ends
+        if energy in ("spokes", "smooth_rotations"):       # each edge in the rotations of its two ends
             owner = np.concatenate([edges[..., 0].reshape(-1), edges[..., 1].reshape(-1)])
             term_edges = np.concatenate([edges.reshape(-1, 2)] * 2)
             term_weights = np.concatenate([w.reshape(-1)] * 2)
@@ -141,21 +162,65 @@ class RigidityEnergy:
         self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
                                         shape=(self.n_rotations, len(self.owner)))        # sums per rotation
         self.matrix = (self.weighted_transpose @ self.difference).tocsr()
+        self.coupling = None
+        if energy == "smooth_rotations":
+            smoothness = SMOOTHNESS if smoothness is None else float(smoothness)
+            if not (np.isfinite(smoothness) and smoothness >= 0):
+                raise ValueError(f"smoothness must be a non-negative number, not {smoothness!r}")
+            corners = vertices[triangles]
+            area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]),
+                                        axis=1).sum()
+            # w_ij of each vertex pair (the sum over the edge's triangles), times smoothness * area
+            pairs = edges.reshape(-1, 2)
+            coupling = sparse.coo_matrix((np.concatenate([w.reshape(-1)] * 2),
+                                          (np.concatenate([pairs[:, 0], pairs[:, 1]]),
+                                           np.concatenate([pairs[:, 1], pairs[:, 0]]))), shape=(n, n)).tocsr()
+            coupling.sum_duplicates()
+            self.coupling = smoothness * area * coupling
+            colour = greedy_colours(coupling)
+            self.colours = [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
+            self.colour_coupling = [self.coupling[members] for members in self.colours]
+            self.previous = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+
+    def start(self, rotation):
+        """Before a solve: the smooth-rotation term's rotations all set to ``rotation`` (the start's)."""
+        if self.coupling is not None:
+            self.previous = np.broadcast_to(rotation, self.previous.shape).copy()
 
     def rotations(self, positions):
-        """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions``."""
+        """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
+        smooth-rotation term, one colour class after another from the last rotations)."""
         current = self.difference @ positions
-        covariance = self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)
-        return best_rotations(covariance.reshape(-1, 3, 3))
+        covariance = (self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)).reshape(-1, 3, 3)
+        if self.coupling is None:
+            return best_rotations(covariance)
+        rotations = self.previous.copy()
+        for members, coupling in zip(self.colours, self.colour_coupling):
+            pull = (coupling @ rotations.reshape(-1, 9)).reshape(-1, 3, 3)
+            rotations[members] = best_rotations(covariance[members] + 2.0 * pull)
+        self.previous = rotations
+        return rotations
 
     def rhs(self, rotations):
         """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for ``rotations``."""
         return self.weighted_transpose @ np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
 
     def total(self, positions, rotations):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``."""
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``, plus
+        the smooth-rotation term where there is one."""
         residual = self.difference @ positions - np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
-        return float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
+        energy = float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
+        if self.coupling is not None:
+            energy += self.roughness(rotations)
+        return energy
+
+    def roughness(self, rotations):
+        """The smooth-rotation term ``smoothness A sum_i sum_j w_ij ||R_i - R_j||_F^2`` (0 without one)."""
+        if self.coupling is None:
+            return 0.0
+        coupling = self.coupling.tocoo()
+        difference = rotations[coupling.row] - rotations[coupling.col]
+        return float(np.dot(coupling.data, np.einsum("nij,nij->n", difference, difference)))
 
 
 def check_iterations(iterations):
@@ -189,9 +254,11 @@ class ARAP:
         are refused by index.
     handles : (k,) sequence of int
         The vertices placed by :meth:`solve`.
-    energy : {"spokes", "spokes_and_rims", "elements"}
+    energy : {"spokes", "spokes_and_rims", "elements", "smooth_rotations"}
     weights : {"cotangent", "uniform"}
         Edge weights: half cotangents clamped at zero (:mod:`spacedeform.mesh.operators`), or one.
+    smoothness : float, optional
+        The weight of the smooth-rotation term (``energy="smooth_rotations"``; default 0.02).
 
     Attributes
     ----------
@@ -201,12 +268,13 @@ class ARAP:
         How many times the global matrix was factorised (once, at construction).
     """
 
-    def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent"):
+    def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent", smoothness=None):
         self.vertices, self.triangles = mesh_arrays(mesh)
         self.energy = energy
         n = len(self.vertices)
         self.handles = handle_indices(handles, n)
-        self.rigidity = RigidityEnergy(self.vertices, self.triangles, energy=energy, weights=weights)
+        self.rigidity = RigidityEnergy(self.vertices, self.triangles, energy=energy, weights=weights,
+                                       smoothness=smoothness)
         check_components(self.triangles, n, self.handles)
         self.unreferenced = np.setdiff1d(np.arange(n), self.triangles)   # no edge holds them: they stay
         self.system = PoissonSystem(self.rigidity.matrix, np.concatenate([self.handles, self.unreferenced]))
@@ -229,7 +297,8 @@ class ARAP:
             rotation, translation = rigid_fit(self.vertices[self.handles], targets)
             positions = self.vertices @ rotation.T + translation
         else:
-            positions = np.array(initial, dtype=np.float64)
+            rotation, positions = np.eye(3), np.array(initial, dtype=np.float64)
+        self.rigidity.start(rotation)
         if positions.shape != self.vertices.shape or not np.isfinite(positions).all():
             raise ValueError(f"initial must be a finite ({len(self.vertices)}, 3) array, got {positions.shape}")
         positions[self.handles] = targets
