@@ -8,14 +8,16 @@ from .editing.arap import ARAP
 from .editing.laplacian import LaplacianEditor
 from .deformation.one_pass import deform
 from .deformation.posing import CagePoser
-from .geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh, Volume
+from .geometry import GeometryError, PointCloud, PolygonSoup, TetMesh, TriangleMesh, Volume
 from .io import GeometryFileError, read, write
 from .mesh import Cage, CageError
+from .mesh.tetrahedralize import tetrahedralize
 from .version import __version__
 
 __all__ = [
     "ARAP", "CagePoser", "LaplacianEditor", "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
-    "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "bind", "deform",
+    "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "TetMesh", "TriangleMesh", "Volume", "bind",
+    "deform", "tetrahedralize",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates",
     "read", "write", "__version__",
 ]

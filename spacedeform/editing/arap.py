@@ -27,7 +27,8 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
-from ..mesh.operators import half_edge_weights, incidence, mesh_arrays, triangle_edges
+from ..geometry.tets import TetMesh
+from ..mesh.operators import cell_edges, half_edge_weights, incidence, mesh_arrays, tet_edge_weights
 from .rotations import best_rotations
 
 #: The rigidity energies of :class:`ARAP`.
@@ -113,12 +114,13 @@ def rigid_fit(rest, targets):
     return rotation, target_centre - centre @ rotation.T
 
 
-def check_components(triangles, n_vertices, held):
-    """Every connected component of the mesh must hold a handle, else its position is undetermined."""
-    edges = triangle_edges(triangles).reshape(-1, 2)
+def check_components(cells, n_vertices, held):
+    """Every connected component of the mesh (triangles or tetrahedra) must hold a handle, else its
+    position is undetermined."""
+    edges = cell_edges(cells).reshape(-1, 2)
     graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
     _, label = connected_components(graph, directed=False)
-    used = np.unique(triangles)
+    used = np.unique(cells)
     loose = np.setdiff1d(np.unique(label[used]), label[held])
     if loose.size:
         first = [int(np.flatnonzero(label == c)[0]) for c in loose[:10]]
@@ -127,30 +129,37 @@ def check_components(triangles, n_vertices, held):
 
 
 class RigidityEnergy:
-    """The ARAP energy of a triangle mesh as weighted edge terms ``w ||(p_a - p_b) - R_r (rest_a - rest_b)||^2``
-    (module docstring): the local step (:meth:`rotations`), the global step's matrix ``D^T W D``
-    (:attr:`matrix`, the same for every pose) and right-hand side (:meth:`rhs`), and the energy."""
+    """The ARAP energy of a triangle or tetrahedral mesh as weighted edge terms
+    ``w ||(p_a - p_b) - R_r (rest_a - rest_b)||^2`` (module docstring): the local step
+    (:meth:`rotations`), the global step's matrix ``D^T W D`` (:attr:`matrix`, the same for every
+    pose) and right-hand side (:meth:`rhs`), and the energy. ``cells`` are triangles ``(F, 3)`` or
+    tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
+    per tetrahedron, its six edges with the volume cotangent weights)."""
 
-    def __init__(self, vertices, triangles, *, energy="spokes", weights="cotangent", smoothness=None):
+    def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None):
         if energy not in ENERGIES:
             raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
         if smoothness is not None and energy != "smooth_rotations":
             raise ValueError("smoothness applies to energy='smooth_rotations' only")
-        n, F = len(vertices), len(triangles)
-        w = half_edge_weights(vertices, triangles, weights)                               # (F, 3)
-        edges = triangle_edges(triangles)                                                 # (F, 3, 2)
+        tetrahedral = cells.shape[1] == 4
+        if tetrahedral and energy != "elements":
+            raise ValueError(f"a tetrahedral mesh takes energy='elements' (one rotation per tetrahedron), "
+                             f"not {energy!r}")
+        n, F = len(vertices), len(cells)
+        w = (tet_edge_weights if tetrahedral else half_edge_weights)(vertices, cells, weights)   # (F, 3 or 6)
+        edges = cell_edges(cells)                                                         # (F, 3 or 6, 2)
         if energy in ("spokes", "smooth_rotations"):       # each edge in the rotations of its two ends
             owner = np.concatenate([edges[..., 0].reshape(-1), edges[..., 1].reshape(-1)])
             term_edges = np.concatenate([edges.reshape(-1, 2)] * 2)
             term_weights = np.concatenate([w.reshape(-1)] * 2)
             self.n_rotations = n
         elif energy == "spokes_and_rims":   # each edge of a triangle in the rotations of its 3 corners
-            owner = np.tile(triangles, (1, 3)).reshape(-1)
+            owner = np.tile(cells, (1, 3)).reshape(-1)
             term_edges = np.repeat(edges, 3, axis=1).reshape(-1, 2)
             term_weights = np.repeat(w, 3, axis=1).reshape(-1)
             self.n_rotations = n
-        else:                        # each edge of a triangle in the triangle's rotation
-            owner = np.repeat(np.arange(F), 3)
+        else:                        # each edge of a cell in the cell's rotation
+            owner = np.repeat(np.arange(F), edges.shape[1])
             term_edges = edges.reshape(-1, 2)
             term_weights = w.reshape(-1)
             self.n_rotations = F
@@ -167,7 +176,7 @@ class RigidityEnergy:
             smoothness = SMOOTHNESS if smoothness is None else float(smoothness)
             if not (np.isfinite(smoothness) and smoothness >= 0):
                 raise ValueError(f"smoothness must be a non-negative number, not {smoothness!r}")
-            corners = vertices[triangles]
+            corners = vertices[cells]
             area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]),
                                         axis=1).sum()
             # w_ij of each vertex pair (the sum over the edge's triangles), times smoothness * area
@@ -249,9 +258,10 @@ class ARAP:
 
     Parameters
     ----------
-    mesh : TriangleMesh, Cage or (vertices, triangles)
+    mesh : TriangleMesh, Cage, (vertices, triangles) or TetMesh
         Closed or open, several components allowed (each must hold a handle); degenerate triangles
-        are refused by index.
+        are refused by index. A :class:`~spacedeform.TetMesh` gets volume ARAP (``energy="elements"``,
+        one rotation per tetrahedron).
     handles : (k,) sequence of int
         The vertices placed by :meth:`solve`.
     energy : {"spokes", "spokes_and_rims", "elements", "smooth_rotations"}
@@ -269,14 +279,17 @@ class ARAP:
     """
 
     def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent", smoothness=None):
-        self.vertices, self.triangles = mesh_arrays(mesh)
+        if isinstance(mesh, TetMesh):
+            self.vertices, self.cells = mesh.vertices, mesh.tets
+        else:
+            self.vertices, self.cells = mesh_arrays(mesh)
         self.energy = energy
         n = len(self.vertices)
         self.handles = handle_indices(handles, n)
-        self.rigidity = RigidityEnergy(self.vertices, self.triangles, energy=energy, weights=weights,
+        self.rigidity = RigidityEnergy(self.vertices, self.cells, energy=energy, weights=weights,
                                        smoothness=smoothness)
-        check_components(self.triangles, n, self.handles)
-        self.unreferenced = np.setdiff1d(np.arange(n), self.triangles)   # no edge holds them: they stay
+        check_components(self.cells, n, self.handles)
+        self.unreferenced = np.setdiff1d(np.arange(n), self.cells)   # no edge holds them: they stay
         self.system = PoissonSystem(self.rigidity.matrix, np.concatenate([self.handles, self.unreferenced]))
         self.energy_history = []
 

@@ -16,6 +16,10 @@ ext     read as                                write accepts
 .off    TriangleMesh                           TriangleMesh, PolygonSoup
 .stl    PolygonSoup                            PolygonSoup, TriangleMesh (binary STL)
 .vdb    Volume (float and vec3s grids)         Volume
+.mesh   TetMesh (MEDIT, through meshio)        TetMesh
+.msh    TetMesh (Gmsh)                         TetMesh
+.vtk    TetMesh (legacy VTK)                   TetMesh
+.node   TetMesh (TetGen .node + .ele pair)     TetMesh (both files)
 ======  =====================================  ==========================================
 
 ``read(path, kind="soup")`` reads a mesh file as a PolygonSoup, ``kind="mesh"`` welds an STL
@@ -34,14 +38,16 @@ __all__ = ["read", "write", "GeometryFileError", "atomic_output", "SUPPORTED_EXT
 
 
 def _formats():
-    from . import las, obj, off, pcd, ply, stl, vdb, xyz
+    from . import las, obj, off, pcd, ply, stl, tets, vdb, xyz
     return {
         ".ply": ply, ".pcd": pcd, ".xyz": xyz, ".las": las, ".laz": las,
         ".obj": obj, ".off": off, ".stl": stl, ".vdb": vdb,
+        ".mesh": tets, ".msh": tets, ".vtk": tets, ".node": tets, ".ele": tets,
     }
 
 
-SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl", ".vdb")
+SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl", ".vdb", ".mesh", ".msh",
+                        ".vtk", ".node", ".ele")
 _KINDS = (None, "cloud", "mesh", "soup")
 
 

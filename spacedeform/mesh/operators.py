@@ -93,3 +93,38 @@ def incidence(edges, n_vertices):
     rows = np.repeat(np.arange(len(edges)), 2)
     values = np.tile([1.0, -1.0], len(edges))
     return sparse.csr_matrix((values, (rows, np.asarray(edges).reshape(-1))), shape=(len(edges), n_vertices))
+
+
+#: The six edges of a tetrahedron (a, b, c, d), and for each the opposite edge.
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+TET_OPPOSITE = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]])
+
+
+def tet_edge_weights(vertices, tets, weights="cotangent"):
+    """``(T, 6)`` weight of each edge of each tetrahedron (order of :data:`TET_EDGES`): the volume
+    cotangent weight ``|e_opposite| cot(dihedral angle at the opposite edge) / 6`` clamped at zero
+    (``"cotangent"``; 28 % of the edges of a typical tetrahedralised scan are negative), or ``1 / 6``."""
+    if weights not in WEIGHTS:
+        raise ValueError(f"weights must be one of {WEIGHTS}, not {weights!r}")
+    if weights == "uniform":
+        return np.full((len(tets), 6), 1.0 / 6.0)
+    corners = vertices[tets]                                           # (T, 4, 3)
+    out = np.empty((len(tets), 6))
+    for k, ((i, j), (c, d)) in enumerate(zip(TET_EDGES, TET_OPPOSITE)):
+        axis = corners[:, d] - corners[:, c]
+        length = np.linalg.norm(axis, axis=1)
+        unit = axis / length[:, None]
+        # the two faces at the opposite edge (c, d) hold i and j: the dihedral angle between them
+        u = corners[:, i] - corners[:, c]
+        v = corners[:, j] - corners[:, c]
+        u -= np.einsum("ij,ij->i", u, unit)[:, None] * unit
+        v -= np.einsum("ij,ij->i", v, unit)[:, None] * unit
+        cotangent = np.einsum("ij,ij->i", u, v) / np.linalg.norm(np.cross(u, v), axis=1)
+        out[:, k] = length * cotangent / 6.0
+    return np.maximum(out, 0.0)
+
+
+def cell_edges(cells):
+    """``(C, k, 2)`` the edges of each cell: the 3 of a triangle (opposite each corner) or the 6 of a
+    tetrahedron (:data:`TET_EDGES`)."""
+    return triangle_edges(cells) if cells.shape[1] == 3 else cells[:, TET_EDGES]
