@@ -241,3 +241,29 @@ def test_real_scan_stays_bounded_and_energy_decreases(energy):
     history = np.array(arap.energy_history)
     assert np.all(np.diff(history) <= 1e-10 * history[0])
     assert np.abs(moved - v).max() < 2 * 0.15 * size
+
+
+@pytest.mark.parametrize("dtype, atol", [("float64", 1e-12), ("float32", 2e-5)])
+def test_rotation_kernel_matches_the_svd_twin(engine, dtype, atol):
+    """kernels/rotations.cl (Horn's quaternions, Jacobi) against the SVD with the det fix, on random
+    covariances and on near-rotations (ARAP's usual case), reflections included."""
+    from spacedeform.editing.rotations import RotationKernel
+
+    if dtype == "float64" and not engine.has_float64:
+        pytest.skip("device without float64")
+    rng = np.random.default_rng(3)
+    covariances = rng.normal(size=(4000, 3, 3))
+    near = Rotation.random(2000, random_state=4).as_matrix() * rng.uniform(0.5, 2.0, (2000, 1, 1))
+    covariances[:2000] = near + 1e-3 * rng.normal(size=(2000, 3, 3))
+    covariances[2000:2100] *= -1.0                                    # negative determinants
+    R = RotationKernel(engine, dtype)(covariances)
+    np.testing.assert_allclose(R, best_rotations(covariances), atol=atol)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=atol)
+
+
+def test_arap_on_the_numpy_twin_matches_the_kernel(sphere, engine):
+    v, t = sphere
+    targets = bent_targets(v, HANDLES)
+    kernel = sd.ARAP((v, t), HANDLES, device=engine).solve(targets)
+    twin = sd.ARAP((v, t), HANDLES, device="numpy").solve(targets)
+    np.testing.assert_allclose(kernel, twin, atol=1e-12)

@@ -21,6 +21,7 @@ from ..coordinates.base import as_query_points
 from ..coordinates.registry import method_named
 from ..editing.arap import RigidityEnergy, alternate, check_iterations, check_targets, rigid_fit
 from ..editing.laplacian import implicit_transform_matrix, one_rings
+from ..editing.rotations import rotation_solver
 from ..mesh.cage import as_cage
 from ..mesh.operators import laplacian
 
@@ -46,7 +47,8 @@ class CagePoser:
         How strongly the handles pull against the cage's rigidity (the energy is scale-free:
         it does not depend on the cage's size).
     dtype, device, **options
-        For the handles' coordinates (float64 by default: there are few of them).
+        For the handles' coordinates (float64 by default: there are few of them) and the ARAP
+        local step (:mod:`spacedeform.editing.rotations`).
 
     Attributes
     ----------
@@ -86,7 +88,8 @@ class CagePoser:
         pull = self.handle_weight ** 2 * self.handle_coordinates.T @ self.handle_coordinates      # (V, V)
         if energy != "laplacian":
             self.rigidity = RigidityEnergy(vertices, triangles, smoothness=smoothness,
-                                           energy="spokes_and_rims" if energy == "arap" else energy)
+                                           energy="spokes_and_rims" if energy == "arap" else energy,
+                                           local_step=rotation_solver(device, dtype))
             normal = self.rigidity.matrix.toarray() + pull
         else:
             spread = np.linalg.svd(self.handle_points - self.handle_points.mean(axis=0), compute_uv=False)

@@ -16,8 +16,9 @@ of a triangle owned by one rotation ``R_r``:
   covariance plus ``2 smoothness A sum_j w_ij R_j``: an exact block descent, so the energy still
   never increases.
 
-It is minimised by the slides' local/global alternation: rotations by SVD of each owner's
-covariance with the det fix (:mod:`spacedeform.editing.rotations`), then the positions by one
+It is minimised by the slides' local/global alternation: rotations fitted to each owner's
+covariance (:mod:`spacedeform.editing.rotations`: an OpenCL kernel, or the SVD with the det fix as
+its NumPy twin), then the positions by one
 Poisson solve with the handles as hard constraints. Its matrix does not depend on the pose: it is
 factorised once, at construction, and every :meth:`ARAP.solve` reuses it. Neither step can
 increase the energy, so the recorded energy never increases from one iteration to the next.
@@ -29,7 +30,7 @@ from scipy.sparse.linalg import splu
 
 from ..geometry.tets import TetMesh
 from ..mesh.operators import cell_edges, half_edge_weights, incidence, mesh_arrays, tet_edge_weights
-from .rotations import best_rotations
+from .rotations import best_rotations, rotation_solver
 
 #: The rigidity energies of :class:`ARAP`.
 ENERGIES = ("spokes", "spokes_and_rims", "elements", "smooth_rotations")
@@ -136,7 +137,8 @@ class RigidityEnergy:
     tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
     per tetrahedron, its six edges with the volume cotangent weights)."""
 
-    def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None):
+    def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None,
+                 local_step=best_rotations):
         if energy not in ENERGIES:
             raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
         if smoothness is not None and energy != "smooth_rotations":
@@ -171,6 +173,7 @@ class RigidityEnergy:
         self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
                                         shape=(self.n_rotations, len(self.owner)))        # sums per rotation
         self.matrix = (self.weighted_transpose @ self.difference).tocsr()
+        self.local_step = local_step
         self.coupling = None
         if energy == "smooth_rotations":
             smoothness = SMOOTHNESS if smoothness is None else float(smoothness)
@@ -202,11 +205,11 @@ class RigidityEnergy:
         current = self.difference @ positions
         covariance = (self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)).reshape(-1, 3, 3)
         if self.coupling is None:
-            return best_rotations(covariance)
+            return self.local_step(covariance)
         rotations = self.previous.copy()
         for members, coupling in zip(self.colours, self.colour_coupling):
             pull = (coupling @ rotations.reshape(-1, 9)).reshape(-1, 3, 3)
-            rotations[members] = best_rotations(covariance[members] + 2.0 * pull)
+            rotations[members] = self.local_step(covariance[members] + 2.0 * pull)
         self.previous = rotations
         return rotations
 
@@ -269,6 +272,9 @@ class ARAP:
         Edge weights: half cotangents clamped at zero (:mod:`spacedeform.mesh.operators`), or one.
     smoothness : float, optional
         The weight of the smooth-rotation term (``energy="smooth_rotations"``; default 0.02).
+    device, dtype
+        Where the local step runs (:mod:`spacedeform.editing.rotations`): an OpenCL device (the
+        default one, as for the coordinates) in ``dtype``, or ``"numpy"`` for the SVD twin.
 
     Attributes
     ----------
@@ -278,7 +284,8 @@ class ARAP:
         How many times the global matrix was factorised (once, at construction).
     """
 
-    def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent", smoothness=None):
+    def __init__(self, mesh, handles, *, energy="spokes", weights="cotangent", smoothness=None, device=None,
+                 dtype="float64"):
         if isinstance(mesh, TetMesh):
             self.vertices, self.cells = mesh.vertices, mesh.tets
         else:
@@ -287,7 +294,7 @@ class ARAP:
         n = len(self.vertices)
         self.handles = handle_indices(handles, n)
         self.rigidity = RigidityEnergy(self.vertices, self.cells, energy=energy, weights=weights,
-                                       smoothness=smoothness)
+                                       smoothness=smoothness, local_step=rotation_solver(device, dtype))
         check_components(self.cells, n, self.handles)
         self.unreferenced = np.setdiff1d(np.arange(n), self.cells)   # no edge holds them: they stay
         self.system = PoissonSystem(self.rigidity.matrix, np.concatenate([self.handles, self.unreferenced]))

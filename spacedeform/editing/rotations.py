@@ -1,13 +1,58 @@
-"""The local step of ARAP: the rotation closest to each covariance ``S = sum_j w_j e'_j e_j^T``,
-``R = U diag(1, 1, det(U V^T)) V^T`` for ``S = U Sigma V^T`` (Sorkine & Alexa 2007; the slides'
-"det fix" keeps R a rotation, never a reflection)."""
+"""The local step of ARAP: the rotation closest to each covariance ``S = sum_j w_j e'_j e_j^T``.
+
+The NumPy twin is the slides' SVD, ``R = U diag(1, 1, det(U V^T)) V^T`` for ``S = U Sigma V^T``
+(Sorkine & Alexa 2007; the "det fix" keeps R a rotation, never a reflection). The OpenCL kernel
+(``kernels/rotations.cl``) computes the same maximiser of ``trace(R^T S)`` by Horn's quaternion
+method, one work-item per covariance; they agree to 3e-14 in float64 and 5e-6 in float32.
+"""
 import numpy as np
+
+from ..backend.engine import NUMPY, resolve_device
+from ..backend.kernel_host import KernelHost
+
+#: Cyclic Jacobi sweeps of the kernel's 4x4 eigenproblem (converged to rounding after 5-6).
+SWEEPS = 8
 
 
 def best_rotations(covariances):
-    """``(n, 3, 3)`` rotations maximising ``trace(R^T S)`` for each covariance ``S`` ``(n, 3, 3)``."""
+    """``(n, 3, 3)`` rotations maximising ``trace(R^T S)`` for each covariance ``S`` ``(n, 3, 3)``
+    (the NumPy float64 twin)."""
     u, _, vt = np.linalg.svd(covariances)
     d = np.sign(np.linalg.det(u @ vt))
     d[d == 0] = 1.0
     u[:, :, 2] *= d[:, None]          # the smallest singular value's column (numpy sorts them down)
     return u @ vt
+
+
+class RotationKernel(KernelHost):
+    """The local step on an OpenCL device: ``kernel(covariances)`` gives the rotations ``(n, 3, 3)``
+    float64 (computed in the kernel's ``dtype``)."""
+
+    def __init__(self, engine, dtype="float64"):
+        import pyopencl as cl
+
+        super().__init__(engine, dtype)
+        self.kernel = cl.Kernel(engine.program("rotations", self.dtype, SWEEPS=SWEEPS), "best_rotations")
+        self.chunk = engine.chunk_points(2 * 9 * np.dtype(self.real).itemsize, self.dtype)
+
+    def __call__(self, covariances):
+        import pyopencl as cl
+
+        flat = np.ascontiguousarray(np.asarray(covariances).reshape(-1, 9), dtype=self.real)
+        out = np.empty_like(flat)
+        context, queue = self.engine.context, self.engine.queue
+        for start in range(0, len(flat), self.chunk):
+            part = flat[start:start + self.chunk]
+            source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=part)
+            target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY, part.nbytes)
+            self.kernel(queue, (len(part),), None, source, target, np.int32(len(part)))
+            cl.enqueue_copy(queue, out[start:start + len(part)], target)
+        queue.finish()
+        return out.reshape(-1, 3, 3).astype(np.float64)
+
+
+def rotation_solver(device=None, dtype="float64"):
+    """The local step for ``device`` (as the coordinates take it): :func:`best_rotations` for
+    ``"numpy"``, else a :class:`RotationKernel` in ``dtype``."""
+    engine = resolve_device(device)
+    return best_rotations if engine == NUMPY else RotationKernel(engine, dtype)
