@@ -166,13 +166,20 @@ class RigidityEnergy:
             term_weights = w.reshape(-1)
             self.n_rotations = F
         keep = term_weights > 0
-        self.owner, term_edges, self.term_weights = owner[keep], term_edges[keep], term_weights[keep]
-        self.difference = incidence(term_edges, n)                   # (terms, V): p_a - p_b
-        self.rest_edges = self.difference @ vertices                 # (terms, 3)
-        self.weighted_transpose = (self.difference.T @ sparse.diags(self.term_weights)).tocsr()   # (V, terms)
-        self.gather = sparse.csr_matrix((self.term_weights, (self.owner, np.arange(len(self.owner)))),
-                                        shape=(self.n_rotations, len(self.owner)))        # sums per rotation
-        self.matrix = (self.weighted_transpose @ self.difference).tocsr()
+        owner, term_edges, term_weights = owner[keep], term_edges[keep], term_weights[keep]
+        difference = incidence(term_edges, n)                        # (terms, V): p_a - p_b
+        rest_edges = difference @ vertices                           # (terms, 3)
+        self.matrix = (difference.T @ sparse.diags(term_weights) @ difference).tocsr()
+        # C (V, 3R): C[v, 3 r + y] = sum over r's terms (a, b) of +-w e_y (+ at a, - at b), so that
+        # the covariances are C^T p and the global step's right-hand side is C R (one product each)
+        rows = np.concatenate([term_edges[:, 0], term_edges[:, 1]])
+        weighted = term_weights[:, None] * rest_edges
+        self.edges_to_rotations = sparse.csr_matrix(
+            (np.concatenate([weighted, -weighted]).reshape(-1),
+             (np.repeat(rows, 3), (3 * np.concatenate([owner, owner])[:, None] + np.arange(3)).reshape(-1))),
+            shape=(n, 3 * self.n_rotations))
+        self.edges_to_rotations.sum_duplicates()
+        self.rest_energy = float(np.dot(term_weights, np.einsum("ti,ti->t", rest_edges, rest_edges)))
         self.local_step = local_step
         self.coupling = None
         if energy == "smooth_rotations":
@@ -202,8 +209,7 @@ class RigidityEnergy:
     def rotations(self, positions):
         """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
         smooth-rotation term, one colour class after another from the last rotations)."""
-        current = self.difference @ positions
-        covariance = (self.gather @ np.einsum("ti,tj->tij", current, self.rest_edges).reshape(-1, 9)).reshape(-1, 3, 3)
+        covariance = self.covariances(positions)
         if self.coupling is None:
             return self.local_step(covariance)
         rotations = self.previous.copy()
@@ -213,15 +219,21 @@ class RigidityEnergy:
         self.previous = rotations
         return rotations
 
+    def covariances(self, positions):
+        """``(R, 3, 3)``: ``S_r = sum w (p_a - p_b) (rest_a - rest_b)^T`` over each rotation's terms."""
+        return (self.edges_to_rotations.T @ positions).reshape(-1, 3, 3).transpose(0, 2, 1)
+
     def rhs(self, rotations):
         """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for ``rotations``."""
-        return self.weighted_transpose @ np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
+        return self.edges_to_rotations @ rotations.transpose(0, 2, 1).reshape(-1, 3)
 
     def total(self, positions, rotations):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations``, plus
-        the smooth-rotation term where there is one."""
-        residual = self.difference @ positions - np.einsum("tij,tj->ti", rotations[self.owner], self.rest_edges)
-        energy = float(np.dot(self.term_weights, np.einsum("ti,ti->t", residual, residual)))
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations`` (as
+        ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a - rest_b||^2``), plus the smooth-rotation
+        term where there is one."""
+        stretched = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
+        turned = float(np.einsum("rij,rij->", rotations, self.covariances(positions)))
+        energy = max(stretched - 2.0 * turned + self.rest_energy, 0.0)
         if self.coupling is not None:
             energy += self.roughness(rotations)
         return energy

@@ -1,0 +1,197 @@
+"""ARAP per new pose: spacedeform against libigl (and Open3D when installed), same meshes, same
+handles, 10 iterations, the factorisation timed apart; volume ARAP on a tetrahedralised bunny;
+CagePoser on cages of 162 and 642 vertices.
+
+    python benchmarks/bench_arap.py [--quick] [--json PATH]
+
+Meshes: the 40,962- and 163,842-vertex icospheres, and the shared bunny and armadillo (skipped
+without ../shared/data). Five handles (seeded); the first moves by a quarter of the bounding-box
+diagonal, the others stay. Each figure is the best of --repeats. "bounded" is the largest
+displacement over the largest handle displacement (a diverging energy gives thousands). A table
+is printed and JSON written to benchmarks/results/.
+"""
+import argparse
+import datetime
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_mvc import machine_info, versions, write_json  # noqa: E402
+
+import spacedeform as sd  # noqa: E402
+from spacedeform.backend.engine import resolve_device  # noqa: E402
+from spacedeform.datasets import icosphere, shared_file  # noqa: E402
+
+ENERGIES = ("spokes", "spokes_and_rims", "elements", "smooth_rotations")
+LIBIGL = {"spokes": "ARAP_ENERGY_TYPE_SPOKES", "spokes_and_rims": "ARAP_ENERGY_TYPE_SPOKES_AND_RIMS",
+          "elements": "ARAP_ENERGY_TYPE_ELEMENTS"}
+ITERATIONS = 10
+
+
+def best_of(repeats, function):
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        times.append(time.perf_counter() - start)
+    return min(times), result
+
+
+def pose(vertices, seed=0):
+    rng = np.random.default_rng(seed)
+    handles = rng.choice(len(vertices), 5, replace=False)
+    size = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    targets = vertices[handles].copy()
+    targets[0] += 0.25 * size * np.array([0.0, 0.0, 1.0])
+    return handles, targets, 0.25 * size
+
+
+def meshes(quick):
+    found = {"icosphere 40,962": icosphere(6, 1.0)}
+    if not quick:
+        found["icosphere 163,842"] = icosphere(7, 1.0)
+    for name, relative in (("bunny", "scans/bunny_watertight.obj"), ("armadillo", "scans/armadillo.obj")):
+        try:
+            mesh = sd.read(shared_file(relative), kind="mesh")
+        except (KeyError, FileNotFoundError):
+            continue
+        found[name] = (mesh.vertices, mesh.triangles)
+    return found
+
+
+def time_spacedeform(cells, vertices, handles, targets, energy, repeats, mesh=None):
+    start = time.perf_counter()
+    arap = sd.ARAP(mesh if mesh is not None else (vertices, cells), handles, energy=energy)
+    setup = time.perf_counter() - start
+    arap.solve(targets, iterations=1)        # warm-up: kernels built
+    seconds, moved = best_of(repeats, lambda: arap.solve(targets, iterations=ITERATIONS))
+    history = np.array(arap.energy_history)
+    return {"setup_s": setup, "pose_s": seconds, "moved": moved,
+            "energy_decreasing": bool(np.all(np.diff(history) <= 1e-10 * history[0]))}
+
+
+def time_libigl(cells, vertices, handles, targets, energy, repeats):
+    try:
+        import igl
+    except ImportError:
+        return None
+    data = igl.ARAPData()
+    data.energy = getattr(igl, LIBIGL[energy])
+    data.max_iter = ITERATIONS
+    start = time.perf_counter()
+    igl.arap_precomputation(vertices, cells.astype(np.int64), 3, handles.astype(np.int32), data)
+    setup = time.perf_counter() - start
+    seconds, moved = best_of(repeats, lambda: igl.arap_solve(targets, data, vertices.copy()))
+    return {"setup_s": setup, "pose_s": seconds, "moved": moved}
+
+
+def time_open3d(vertices, triangles, handles, targets, repeats):
+    try:
+        import open3d as o3d
+    except ImportError:
+        return None
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    ids = o3d.utility.IntVector(handles.tolist())
+    positions = o3d.utility.Vector3dVector(targets)
+    seconds, moved = best_of(repeats, lambda: mesh.deform_as_rigid_as_possible(ids, positions,
+                                                                               max_iter=ITERATIONS))
+    return {"setup_s": None, "pose_s": seconds, "moved": np.asarray(moved.vertices)}
+
+
+def bounded(moved, vertices, move):
+    return float(np.abs(moved - vertices).max() / move)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the 40,962-vertex icosphere and the scans only")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    engine = resolve_device(None)
+    rows = []
+    print(f"device {engine.name}; {ITERATIONS} iterations, 5 handles, best of {args.repeats}")
+    print(f"{'mesh':18} {'energy':17} {'V':>8} {'setup s':>8} {'pose s':>8} {'libigl s':>9} {'÷ libigl':>9} "
+          f"{'open3d s':>9} {'bounded':>8} {'libigl bnd':>10} {'descent':>8}")
+    for name, (vertices, triangles) in meshes(args.quick).items():
+        handles, targets, move = pose(vertices)
+        for energy in ENERGIES:
+            ours = time_spacedeform(triangles, vertices, handles, targets, energy, args.repeats)
+            theirs = time_libigl(triangles, vertices, handles, targets, energy, args.repeats) \
+                if energy in LIBIGL else None
+            o3d = time_open3d(vertices, triangles, handles, targets, args.repeats) if energy == "spokes" else None
+            row = {"mesh": name, "energy": energy, "vertices": len(vertices), "setup_s": ours["setup_s"],
+                   "pose_s": ours["pose_s"], "bounded": bounded(ours["moved"], vertices, move),
+                   "energy_decreasing": ours["energy_decreasing"],
+                   "libigl_setup_s": theirs and theirs["setup_s"], "libigl_pose_s": theirs and theirs["pose_s"],
+                   "libigl_bounded": theirs and bounded(theirs["moved"], vertices, move),
+                   "open3d_pose_s": o3d and o3d["pose_s"]}
+            row["libigl_over_ours"] = row["libigl_pose_s"] / row["pose_s"] if theirs else None
+            rows.append(row)
+            print(f"{name:18} {energy:17} {len(vertices):8,} {row['setup_s']:8.2f} {row['pose_s']:8.3f} "
+                  f"{row['libigl_pose_s'] or float('nan'):9.3f} {row['libigl_over_ours'] or float('nan'):9.2f} "
+                  f"{row['open3d_pose_s'] or float('nan'):9.3f} {row['bounded']:8.2f} "
+                  f"{row['libigl_bounded'] or float('nan'):10.2f} {str(row['energy_decreasing']):>8}", flush=True)
+    # volume ARAP on the tetrahedralised bunny (or icosphere)
+    volume = None
+    try:
+        source = sd.read(shared_file("scans/bunny_watertight.obj"), kind="mesh")
+        source_name = "bunny"
+    except (KeyError, FileNotFoundError):
+        source, source_name = sd.TriangleMesh(*icosphere(5, 1.0)), "icosphere 10,242"
+    try:
+        start = time.perf_counter()
+        tets = sd.tetrahedralize(source)
+        tetrahedralize_s = time.perf_counter() - start
+    except ImportError as error:
+        print(f"volume ARAP: skipped ({error})")
+    else:
+        handles, targets, move = pose(tets.vertices)
+        ours = time_spacedeform(tets.tets, tets.vertices, handles, targets, "elements", args.repeats, mesh=tets)
+        theirs = time_libigl(tets.tets, tets.vertices, handles, targets, "elements", args.repeats)
+        volume = {"mesh": source_name, "vertices": len(tets.vertices), "tets": len(tets.tets),
+                  "tetrahedralize_s": tetrahedralize_s, "setup_s": ours["setup_s"], "pose_s": ours["pose_s"],
+                  "bounded": bounded(ours["moved"], tets.vertices, move), "energy_decreasing": ours["energy_decreasing"],
+                  "libigl_setup_s": theirs and theirs["setup_s"], "libigl_pose_s": theirs and theirs["pose_s"],
+                  "libigl_bounded": theirs and bounded(theirs["moved"], tets.vertices, move)}
+        volume["libigl_over_ours"] = volume["libigl_pose_s"] / volume["pose_s"] if theirs else None
+        print(f"volume ARAP, {source_name} tetrahedralised ({len(tets.vertices):,} vertices, {len(tets.tets):,} tets, "
+              f"{tetrahedralize_s:.1f} s): setup {volume['setup_s']:.2f} s, pose {volume['pose_s']:.3f} s; libigl "
+              f"{volume['libigl_pose_s'] or float('nan'):.3f} s (÷ ours {volume['libigl_over_ours'] or float('nan'):.2f});"
+              f" bounded {volume['bounded']:.2f} (libigl {volume['libigl_bounded'] or float('nan'):.2f})")
+    posers = []
+    for subdivisions in (2, 3):
+        cage = sd.Cage(*icosphere(subdivisions, 1.3))
+        rng = np.random.default_rng(1)
+        handles = rng.normal(size=(5, 3))
+        handles *= 0.8 / np.linalg.norm(handles, axis=1, keepdims=True)
+        targets = handles.copy()
+        targets[0] += [0.0, 0.0, 0.3]
+        start = time.perf_counter()
+        poser = sd.CagePoser(cage, handles)
+        setup = time.perf_counter() - start
+        poser.solve(targets)
+        seconds, _ = best_of(max(args.repeats, 10), lambda: poser.solve(targets))
+        posers.append({"cage_vertices": len(cage.vertices), "setup_s": setup, "pose_s": seconds})
+        print(f"CagePoser, {len(cage.vertices)}-vertex cage: setup {setup * 1e3:.1f} ms, new pose {seconds * 1e3:.1f} ms")
+    result = {"benchmark": "bench_arap", "started": datetime.datetime.now().isoformat(timespec="seconds"),
+              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False),
+              "iterations": ITERATIONS, "repeats": args.repeats, "surface": rows, "volume": volume,
+              "cage_poser": posers}
+    from importlib import metadata
+    for package in ("libigl", "open3d", "pytetwild"):
+        try:
+            result["versions"][package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    path = args.json or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                     f"bench_arap-{datetime.date.today().isoformat()}.json")
+    write_json(result, path)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
