@@ -2,10 +2,10 @@
 handles, 10 iterations, the factorisation timed apart; volume ARAP on a tetrahedralised bunny;
 CagePoser on cages of 162 and 642 vertices.
 
-    python benchmarks/bench_arap.py [--quick] [--json PATH]
+    python benchmarks/bench_arap.py [--quick] [--volume-bunny] [--json PATH]
 
 Meshes: the 40,962- and 163,842-vertex icospheres, and the shared bunny and armadillo (skipped
-without ../shared/data). Five handles (seeded); the first moves by a quarter of the bounding-box
+without ../shared/data); volume ARAP on a tetrahedralised icosphere (``--volume-bunny``: the bunny). Five handles (seeded); the first moves by a quarter of the bounding-box
 diagonal, the others stay. Each figure is the best of --repeats. "bounded" is the largest
 displacement over the largest handle displacement (a diverging energy gives thousands). A table
 is printed and JSON written to benchmarks/results/.
@@ -110,6 +110,8 @@ def main():
     parser.add_argument("--quick", action="store_true", help="the 40,962-vertex icosphere and the scans only")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--volume-bunny", action="store_true",
+                        help="volume ARAP on the tetrahedralised shared bunny (fTetWild: minutes)")
     args = parser.parse_args()
     engine = resolve_device(None)
     rows = []
@@ -135,12 +137,12 @@ def main():
                   f"{row['libigl_pose_s'] or float('nan'):9.3f} {row['libigl_over_ours'] or float('nan'):9.2f} "
                   f"{row['open3d_pose_s'] or float('nan'):9.3f} {row['bounded']:8.2f} "
                   f"{row['libigl_bounded'] or float('nan'):10.2f} {str(row['energy_decreasing']):>8}", flush=True)
-    # volume ARAP on the tetrahedralised bunny (or icosphere)
+    # volume ARAP on a tetrahedralised icosphere (fTetWild on the 34,834-vertex bunny ran more than
+    # 8 minutes here: --volume-bunny asks for it)
     volume = None
-    try:
-        source = sd.read(shared_file("scans/bunny_watertight.obj"), kind="mesh")
-        source_name = "bunny"
-    except (KeyError, FileNotFoundError):
+    if args.volume_bunny:
+        source, source_name = sd.read(shared_file("scans/bunny_watertight.obj"), kind="mesh"), "bunny"
+    else:
         source, source_name = sd.TriangleMesh(*icosphere(5, 1.0)), "icosphere 10,242"
     try:
         start = time.perf_counter()
