@@ -100,12 +100,13 @@ class CagePoser:
             self.operator = (sparse.kron(L, sparse.identity(3))
                              - implicit_transform_matrix(vertices, L @ vertices, one_rings(triangles, len(vertices))))
             normal = (self.operator.T @ self.operator).toarray() + np.kron(pull, np.eye(3))
+        self.factorizations = 0
         try:
             self.factor = linalg.cho_factor(normal)
         except linalg.LinAlgError:
             raise ValueError(f"the handles do not determine the cage's pose with energy={energy!r} (the "
                              f"laplacian energy needs at least three handles not on one line)") from None
-        self.factorizations = 1
+        self.factorizations += 1
         self.energy_history = []
 
     def _handle_energy(self, positions, targets):

@@ -88,13 +88,19 @@ class PoissonSystem:
         matrix = sparse.csr_matrix(matrix)
         self.free_free = matrix[self.free][:, self.free].tocsc()
         self.free_fixed = matrix[self.free][:, self.fixed].tocsr()
+        self.factorizations = 0
+        self.factor = self._factorise()
+
+    def _factorise(self):
+        """SuperLU of the free vertices' block, counted in :attr:`factorizations`."""
         try:
-            self.factor = splu(self.free_free)
+            factor = splu(self.free_free)
         except RuntimeError as error:   # exactly singular: a vertex held by no positive weight
             raise ValueError(f"the deformation is undetermined: its matrix is singular ({error}); a vertex "
                              f"or part of the mesh has only zero weights (clamped cotangents): try "
                              f"weights='uniform'") from None
-        self.factorizations = 1
+        self.factorizations += 1
+        return factor
 
     def solve(self, rhs, fixed_values):
         """Positions ``(n, 3)``: the fixed vertices at ``fixed_values``, the free ones solving the system."""
@@ -196,6 +202,7 @@ class RigidityEnergy:
                                            np.concatenate([pairs[:, 1], pairs[:, 0]]))), shape=(n, n)).tocsr()
             coupling.sum_duplicates()
             self.coupling = smoothness * area * coupling
+            self.coupling_pairs = self.coupling.tocoo()
             colour = greedy_colours(coupling)
             self.colours = [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
             self.colour_coupling = [self.coupling[members] for members in self.colours]
@@ -209,7 +216,10 @@ class RigidityEnergy:
     def rotations(self, positions):
         """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
         smooth-rotation term, one colour class after another from the last rotations)."""
-        covariance = self.covariances(positions)
+        return self.rotations_for(self.covariances(positions))
+
+    def rotations_for(self, covariance):
+        """The local step from the covariances ``(R, 3, 3)`` of :meth:`covariances`."""
         if self.coupling is None:
             return self.local_step(covariance)
         rotations = self.previous.copy()
@@ -227,12 +237,12 @@ class RigidityEnergy:
         """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for ``rotations``."""
         return self.edges_to_rotations @ rotations.transpose(0, 2, 1).reshape(-1, 3)
 
-    def total(self, positions, rotations):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` and ``rotations`` (as
-        ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a - rest_b||^2``), plus the smooth-rotation
-        term where there is one."""
+    def total(self, positions, rotations, covariance):
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` (their covariances
+        ``covariance``) and ``rotations``, as ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a -
+        rest_b||^2``, plus the smooth-rotation term where there is one."""
         stretched = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
-        turned = float(np.einsum("rij,rij->", rotations, self.covariances(positions)))
+        turned = float(np.einsum("rij,rij->", rotations, covariance))
         energy = max(stretched - 2.0 * turned + self.rest_energy, 0.0)
         if self.coupling is not None:
             energy += self.roughness(rotations)
@@ -242,9 +252,9 @@ class RigidityEnergy:
         """The smooth-rotation term ``smoothness A sum_i sum_j w_ij ||R_i - R_j||_F^2`` (0 without one)."""
         if self.coupling is None:
             return 0.0
-        coupling = self.coupling.tocoo()
-        difference = rotations[coupling.row] - rotations[coupling.col]
-        return float(np.dot(coupling.data, np.einsum("nij,nij->n", difference, difference)))
+        pairs = self.coupling_pairs
+        difference = rotations[pairs.row] - rotations[pairs.col]
+        return float(np.dot(pairs.data, np.einsum("nij,nij->n", difference, difference)))
 
 
 def check_iterations(iterations):
@@ -256,11 +266,14 @@ def check_iterations(iterations):
 def alternate(rigidity, positions, global_step, extra_energy, iterations, tolerance, history):
     """The local/global alternation from ``positions``: rotations, then ``global_step(rhs)`` for the
     positions; appends ``rigidity.total + extra_energy(positions)`` to ``history`` after each
-    iteration, and stops early below ``tolerance`` (relative decrease). Returns the positions."""
+    iteration, and stops early below ``tolerance`` (relative decrease). Returns the positions. The
+    covariances of each iteration's positions serve its energy and the next local step."""
+    covariance = rigidity.covariances(positions)
     for _ in range(iterations):
-        rotations = rigidity.rotations(positions)
+        rotations = rigidity.rotations_for(covariance)
         positions = global_step(rigidity.rhs(rotations))
-        energy = rigidity.total(positions, rotations) + extra_energy(positions)
+        covariance = rigidity.covariances(positions)
+        energy = rigidity.total(positions, rotations, covariance) + extra_energy(positions)
         previous = history[-1] if history else None
         history.append(energy)
         if tolerance is not None and previous is not None and previous - energy <= tolerance * previous:
