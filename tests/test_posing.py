@@ -20,7 +20,7 @@ def scene():
     return cage, scan, rows
 
 
-@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "laplacian"])
+@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "volume_arap", "laplacian"])
 def test_rigid_motions_of_the_handles_move_the_cage_rigidly(scene, energy):
     cage, scan, rows = scene
     for points in (scan.points[rows], cage.vertices[[0, 7, 20, 33]]):   # anywhere, and at cage vertices
@@ -29,7 +29,7 @@ def test_rigid_motions_of_the_handles_move_the_cage_rigidly(scene, energy):
         np.testing.assert_allclose(poser.solve(points), cage.vertices, atol=1e-10)
 
 
-@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "laplacian"])
+@pytest.mark.parametrize("energy", ["arap", "smooth_rotations", "volume_arap", "laplacian"])
 def test_handles_pull_the_cage_and_the_scan_follows(scene, energy):
     cage, scan, rows = scene
     points = scan.points[rows]
@@ -45,6 +45,18 @@ def test_handles_pull_the_cage_and_the_scan_follows(scene, energy):
         assert len(history) == 10 and np.all(np.diff(history) <= 1e-12 * history[0])
         poser.solve(targets * 1.01)
         assert poser.factorizations == 1
+
+
+def test_volume_arap_solves_the_cage_with_its_interior(scene):
+    pytest.importorskip("tetgen")
+    cage, scan, rows = scene
+    poser = sd.CagePoser(cage, scan.points[rows], energy="volume_arap")
+    tets = poser.tets
+    np.testing.assert_array_equal(tets.vertices[:len(cage.vertices)], cage.vertices)
+    assert len(tets.vertices) > len(cage.vertices) or len(tets.tets) > len(cage.triangles) // 2
+    assert tets.volume() == pytest.approx(cage.signed_volume(), rel=1e-9)
+    assert poser.rigidity.n_rotations == len(tets.tets)
+    assert sd.CagePoser(cage, scan.points[rows]).tets is None
 
 
 def test_a_posed_cage_deforms_a_volume():

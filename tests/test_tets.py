@@ -1,5 +1,5 @@
 """Tetrahedral meshes and volume ARAP: TetMesh, its files (meshio), the volume cotangent weights,
-ARAP on tetrahedra (rigid motions, descent, libigl), and tetrahedralize (fTetWild)."""
+ARAP on tetrahedra (rigid motions, descent, libigl), and tetrahedralize (TetGen, fTetWild)."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 import spacedeform as sd
 from spacedeform.geometry import GeometryError
 from spacedeform.mesh.operators import TET_EDGES, tet_edge_weights
+from spacedeform.geometry.tets import signed_volumes
 
 
 def kuhn_grid(n):
@@ -111,16 +112,45 @@ def test_volume_arap_agrees_with_libigl():
     np.testing.assert_allclose(ours, theirs, atol=1e-5)
 
 
-def test_tetrahedralize_fills_a_closed_mesh():
-    pytest.importorskip("pytetwild")
+def test_tetrahedralize_with_tetgen_keeps_the_surface():
+    pytest.importorskip("tetgen")
     from spacedeform.datasets import icosphere
 
     vertices, triangles = icosphere(3, 1.0)
     mesh = sd.tetrahedralize((vertices, triangles), max_volume=0.002)
     assert isinstance(mesh, sd.TetMesh)
+    np.testing.assert_array_equal(mesh.vertices[:len(vertices)], vertices)
+    boundary = {tuple(sorted(face)) for face in mesh.boundary_triangles()}
+    assert boundary == {tuple(sorted(face)) for face in triangles}
+    assert mesh.volume() == pytest.approx(sd.Cage(vertices, triangles).signed_volume(), rel=1e-9)
+    volumes = signed_volumes(mesh.vertices, mesh.tets)
+    assert volumes.min() > 0 and np.mean(volumes <= 0.002) > 0.95 and volumes.max() < 2 * 0.002
+    with pytest.raises(ValueError, match="max_volume must be a positive number"):
+        sd.tetrahedralize((vertices, triangles), max_volume=-1)
+    with pytest.raises(ValueError, match="method must be one of tetgen, ftetwild"):
+        sd.tetrahedralize((vertices, triangles), method="delaunay")
+
+
+def test_tetgen_refuses_a_self_intersecting_surface_without_leaving_files(tmp_path, monkeypatch):
+    pytest.importorskip("tetgen")
+    from spacedeform.datasets import icosphere
+
+    vertices, triangles = icosphere(1, 1.0)
+    crossing = np.vstack([vertices, vertices * 0.5 + [0.6, 0.0, 0.0]])
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(GeometryError, match="TetGen cannot fill this surface.*self-intersections"):
+        sd.tetrahedralize((crossing, np.vstack([triangles, triangles + len(vertices)])))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_tetrahedralize_with_ftetwild_fills_a_closed_mesh():
+    pytest.importorskip("pytetwild")
+    from spacedeform.datasets import icosphere
+
+    vertices, triangles = icosphere(3, 1.0)
+    mesh = sd.tetrahedralize((vertices, triangles), max_volume=0.002, method="ftetwild")
+    assert isinstance(mesh, sd.TetMesh)
     sphere = sd.Cage(vertices, triangles).signed_volume()
     assert mesh.volume() == pytest.approx(sphere, rel=0.02)
     assert np.mean(np.abs(mesh.volume() / len(mesh.tets))) < 0.002
     sd.Cage(mesh.vertices, mesh.boundary_triangles())    # a closed, manifold, outward boundary
-    with pytest.raises(ValueError, match="max_volume must be a positive number"):
-        sd.tetrahedralize((vertices, triangles), max_volume=-1)

@@ -7,6 +7,10 @@ the cage vertices), so where the posed cage ``C'`` puts it is ``W C'``. The pose
 - ``"arap"``: surface ARAP on the cage's triangles (spokes and rims, :mod:`spacedeform.editing.arap`),
   by the local/global alternation, its matrix (rigidity plus ``handle_weight^2 W^T W``) factorised once;
 - ``"smooth_rotations"``: the same with Levi & Gotsman's smooth-rotation energy (``smoothness=``);
+- ``"volume_arap"``: volume ARAP (one rotation per tetrahedron, Sorkine & Alexa 2007's elements
+  energy) on a tetrahedralisation of the cage's interior by TetGen that keeps the cage's vertices and
+  triangles (:func:`spacedeform.tetrahedralize`), so the cage resists bending as a solid rather
+  than as a shell; the interior vertices are solved with the cage's and dropped;
 - ``"laplacian"``: Laplacian editing of the cage with implicit rotations
   (:mod:`spacedeform.editing.laplacian`), one linear solve, in the frame of the rigid motion that
   best fits the handles (the linearised rotations then only carry what that motion does not).
@@ -23,10 +27,11 @@ from ..editing.arap import RigidityEnergy, alternate, check_iterations, check_ta
 from ..editing.laplacian import implicit_transform_matrix, one_rings
 from ..editing.rotations import rotation_solver
 from ..mesh.cage import as_cage
-from ..mesh.operators import laplacian
+from ..mesh.operators import TET_EDGES, laplacian
+from ..mesh.tetrahedralize import tetrahedralize
 
 #: The rigidity energies of the cage in :class:`CagePoser`.
-POSER_ENERGIES = ("arap", "smooth_rotations", "laplacian")
+POSER_ENERGIES = ("arap", "smooth_rotations", "volume_arap", "laplacian")
 
 
 class CagePoser:
@@ -40,7 +45,7 @@ class CagePoser:
     method : str
         A coordinate method of :data:`spacedeform.coordinates.METHODS` without face weights
         (its deformation is linear in the cage vertices): ``"mvc"``, ``"harmonic"``, ``"pmvc"``.
-    energy : {"arap", "smooth_rotations", "laplacian"}
+    energy : {"arap", "smooth_rotations", "volume_arap", "laplacian"}
     smoothness : float, optional
         The smooth-rotation term's weight (``energy="smooth_rotations"``; default 0.02).
     handle_weight : float
@@ -53,8 +58,10 @@ class CagePoser:
     Attributes
     ----------
     handle_coordinates : (k, V) ndarray of float64
+    tets : TetMesh or None
+        The cage's tetrahedralisation (``"volume_arap"``): its first ``V`` vertices are the cage's.
     energy_history : list of float
-        The energy after each iteration of the last :meth:`solve` (``"arap"``).
+        The energy after each iteration of the last :meth:`solve` (all but ``"laplacian"``).
     factorizations : int
     """
 
@@ -86,7 +93,20 @@ class CagePoser:
         self.handle_weight = float(handle_weight)
         vertices, triangles = self.cage.vertices, self.cage.triangles
         pull = self.handle_weight ** 2 * self.handle_coordinates.T @ self.handle_coordinates      # (V, V)
-        if energy != "laplacian":
+        self.tets = None
+        self.rest_positions = vertices
+        if energy == "volume_arap":
+            self.tets = tetrahedralize(self.cage)
+            self.rest_positions = self.tets.vertices
+            # the volume cotangent weights have the units of a length: divided by the mean edge, the
+            # energy is scale-free as the surface one is
+            corners = self.tets.vertices[self.tets.tets]
+            mean_edge = np.mean(np.linalg.norm(corners[:, TET_EDGES[:, 0]] - corners[:, TET_EDGES[:, 1]], axis=2))
+            self.rigidity = RigidityEnergy(self.tets.vertices, self.tets.tets, energy="elements",
+                                           scale=1.0 / mean_edge, local_step=rotation_solver(device, dtype))
+            normal = self.rigidity.matrix.toarray()
+            normal[:len(vertices), :len(vertices)] += pull
+        elif energy != "laplacian":
             self.rigidity = RigidityEnergy(vertices, triangles, smoothness=smoothness,
                                            energy="spokes_and_rims" if energy == "arap" else energy,
                                            local_step=rotation_solver(device, dtype))
@@ -125,10 +145,12 @@ class CagePoser:
             pulled = self.handle_weight ** 2 * self.handle_coordinates.T @ ((targets - translation) @ rotation)
             local = linalg.cho_solve(self.factor, pulled.reshape(-1)).reshape(-1, 3)
             return local @ rotation.T + translation
-        pulled = self.handle_weight ** 2 * self.handle_coordinates.T @ targets       # (V, 3)
-        start = self.cage.vertices @ rotation.T + translation
+        n = len(self.cage.vertices)
+        pulled = np.zeros_like(self.rest_positions)
+        pulled[:n] = self.handle_weight ** 2 * self.handle_coordinates.T @ targets      # (V, 3)
+        start = self.rest_positions @ rotation.T + translation
         self.rigidity.start(rotation)
         self.energy_history = []
         return alternate(self.rigidity, start, lambda rhs: linalg.cho_solve(self.factor, rhs + pulled),
-                         lambda positions: self._handle_energy(positions, targets), iterations, tolerance,
-                         self.energy_history)
+                         lambda positions: self._handle_energy(positions[:n], targets), iterations, tolerance,
+                         self.energy_history)[:n]

@@ -141,10 +141,11 @@ class RigidityEnergy:
     (:meth:`rotations`), the global step's matrix ``D^T W D`` (:attr:`matrix`, the same for every
     pose) and right-hand side (:meth:`rhs`), and the energy. ``cells`` are triangles ``(F, 3)`` or
     tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
-    per tetrahedron, its six edges with the volume cotangent weights)."""
+    per tetrahedron, its six edges with the volume cotangent weights). ``scale`` multiplies every
+    term's weight."""
 
     def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None,
-                 local_step=best_rotations):
+                 scale=1.0, local_step=best_rotations):
         if energy not in ENERGIES:
             raise ValueError(f"energy must be one of {ENERGIES}, not {energy!r}")
         if smoothness is not None and energy != "smooth_rotations":
@@ -172,7 +173,7 @@ class RigidityEnergy:
             term_weights = w.reshape(-1)
             self.n_rotations = F
         keep = term_weights > 0
-        owner, term_edges, term_weights = owner[keep], term_edges[keep], term_weights[keep]
+        owner, term_edges, term_weights = owner[keep], term_edges[keep], scale * term_weights[keep]
         difference = incidence(term_edges, n)                        # (terms, V): p_a - p_b
         rest_edges = difference @ vertices                           # (terms, 3)
         self.matrix = (difference.T @ sparse.diags(term_weights) @ difference).tocsr()

@@ -1,36 +1,105 @@
-"""Tetrahedral meshes of closed surfaces, for volume ARAP, through fTetWild (Hu et al., "Fast
-tetrahedral meshing in the wild", SIGGRAPH 2020; the PyPI package ``pytetwild``, MPL-2.0): robust to
-the self-intersections and gaps of real scans, but it remeshes the surface (the tetrahedra's
-boundary approximates the input within ``epsilon`` of its size, its vertices are new)."""
+"""Tetrahedral meshes of closed surfaces, for volume ARAP, through one of two well-kept libraries:
+
+- ``method="tetgen"`` (the default): TetGen's constrained Delaunay tetrahedralisation (Si, "TetGen, a
+  Delaunay-based quality tetrahedral mesh generator", ACM TOMS 2015; the PyPI package ``tetgen``, its
+  wrapper MIT, TetGen itself AGPL-3.0). The boundary is the input surface, unchanged: the input's
+  vertices are the first vertices of the result, in their order, and the boundary triangles are the
+  input's. It needs a clean surface (no self-intersections).
+- ``method="ftetwild"``: fTetWild (Hu et al., "Fast tetrahedral meshing in the wild", SIGGRAPH 2020;
+  the PyPI package ``pytetwild``, MPL-2.0): robust to the self-intersections and gaps of real scans,
+  but it remeshes the surface (the boundary approximates the input within ``epsilon`` of its size,
+  its vertices are new), and it is slow (minutes for a 35,000-vertex scan here).
+"""
+import contextlib
+import os
+import tempfile
+
 import numpy as np
 
+from ..geometry.kinds import GeometryError
 from ..geometry.tets import TetMesh
 from .operators import mesh_arrays
 
+TETRAHEDRALIZE_METHODS = ("tetgen", "ftetwild")
 
-def tetrahedralize(closed_mesh, *, max_volume=None, epsilon=1e-3):
+
+def tetrahedralize(closed_mesh, *, max_volume=None, method="tetgen", epsilon=1e-3):
     """A :class:`~spacedeform.TetMesh` filling ``closed_mesh`` (a TriangleMesh, a Cage or
     ``(vertices, triangles)``).
 
     Parameters
     ----------
     max_volume : float, optional
-        The largest tetrahedron volume wanted, in the input's units (it sets fTetWild's target
-        edge length, that of a regular tetrahedron of this volume); default: an edge of 5 % of the
-        bounding-box diagonal.
+        The largest tetrahedron volume wanted, in the input's units. TetGen then adds interior
+        vertices (quality tetrahedra, radius-edge ratio 1.414) but never splits the boundary, so a
+        few tetrahedra may exceed it (1 % of them, by up to a third, in a sphere); fTetWild
+        takes it as the target edge length of a regular tetrahedron of this volume. Default: TetGen
+        only adds what its quality bound needs; fTetWild an edge of 5 % of the bounding-box diagonal.
+    method : {"tetgen", "ftetwild"}
+        Which library (see the module's note): TetGen keeps the surface exactly, fTetWild tolerates a
+        broken one.
     epsilon : float
-        How far the boundary may stray from the input, relative to its bounding-box diagonal.
+        fTetWild only: how far the boundary may stray from the input, relative to its diagonal.
     """
+    if method not in TETRAHEDRALIZE_METHODS:
+        raise ValueError(f"tetrahedralize: method must be one of {', '.join(TETRAHEDRALIZE_METHODS)}, "
+                         f"not {method!r}")
+    if max_volume is not None and not (np.isfinite(max_volume) and max_volume > 0):
+        raise ValueError(f"max_volume must be a positive number, not {max_volume!r}")
+    vertices, triangles = mesh_arrays(closed_mesh)
+    if method == "tetgen":
+        return _tetgen(vertices, triangles, max_volume)
+    return _ftetwild(vertices, triangles, max_volume, epsilon)
+
+
+def _tetgen(vertices, triangles, max_volume):
+    try:
+        import tetgen
+    except ImportError as error:
+        raise ImportError(f"tetrahedralize(method='tetgen') needs tetgen: pip install tetgen ({error})") from None
+    # p: the input is a surface to fill; q1.414: quality bound; Y: never split the boundary, so the
+    # input's vertices and triangles stay those of the result; a: the volume bound; Q: quiet
+    switches = "pq1.414Y" + ("" if max_volume is None else f"a{max_volume:.17g}") + "Q"
+    generator = tetgen.TetGen(np.ascontiguousarray(vertices, dtype=np.float64),
+                              np.ascontiguousarray(triangles, dtype=np.int32))
+    try:
+        with _native_output_silenced():
+            tet_vertices, tets = generator.tetrahedralize(switches=switches)[:2]
+    except RuntimeError as error:
+        raise GeometryError(f"tetrahedralize: TetGen cannot fill this surface: {error} "
+                            f"(method='ftetwild' tolerates self-intersections, and remeshes the surface)") from None
+    if not np.array_equal(tet_vertices[:len(vertices)], vertices):
+        raise GeometryError("tetrahedralize: TetGen moved or dropped input vertices (duplicate vertices "
+                            "in the surface?)")
+    return TetMesh(tet_vertices, tets)
+
+
+def _ftetwild(vertices, triangles, max_volume, epsilon):
     try:
         import pytetwild
     except ImportError as error:
-        raise ImportError(f"tetrahedralize needs pytetwild and pyvista: pip install pytetwild pyvista "
-                          f"({error})") from None
-    vertices, triangles = mesh_arrays(closed_mesh)
+        raise ImportError(f"tetrahedralize(method='ftetwild') needs pytetwild and pyvista: "
+                          f"pip install pytetwild pyvista ({error})") from None
     options = {"epsilon": float(epsilon), "quiet": True}
     if max_volume is not None:
-        if not (np.isfinite(max_volume) and max_volume > 0):
-            raise ValueError(f"max_volume must be a positive number, not {max_volume!r}")
         options["edge_length_abs"] = float((6.0 * np.sqrt(2.0) * max_volume) ** (1.0 / 3.0))
     tet_vertices, tets = pytetwild.tetrahedralize(vertices, triangles.astype(np.int32), **options)
     return TetMesh(tet_vertices, tets)
+
+
+@contextlib.contextmanager
+def _native_output_silenced():
+    """TetGen's C++ code prints to the process's standard output and, on a failure, writes its
+    skipped faces to files in the working directory: send the first to /dev/null and the second to
+    a temporary directory."""
+    saved_directory = os.getcwd()
+    saved_stdout = os.dup(1)
+    with tempfile.TemporaryDirectory(prefix="spacedeform-tetgen-") as scratch, open(os.devnull, "w") as null:
+        try:
+            os.chdir(scratch)
+            os.dup2(null.fileno(), 1)
+            yield
+        finally:
+            os.dup2(saved_stdout, 1)
+            os.close(saved_stdout)
+            os.chdir(saved_directory)
