@@ -143,12 +143,14 @@ def test_tetgen_refuses_a_self_intersecting_surface_without_leaving_files(tmp_pa
     assert list(tmp_path.iterdir()) == []
 
 
-def test_tetrahedralize_with_ftetwild_fills_a_closed_mesh():
+def test_tetrahedralize_with_ftetwild_fills_a_closed_mesh(tmp_path, monkeypatch):
     pytest.importorskip("pytetwild")
     from spacedeform.datasets import icosphere
 
     vertices, triangles = icosphere(3, 1.0)
+    monkeypatch.chdir(tmp_path)
     mesh = sd.tetrahedralize((vertices, triangles), max_volume=0.002, method="ftetwild")
+    assert list(tmp_path.iterdir()) == []
     assert isinstance(mesh, sd.TetMesh)
     sphere = sd.Cage(vertices, triangles).signed_volume()
     assert mesh.volume() == pytest.approx(sphere, rel=0.02)

@@ -83,15 +83,16 @@ def _ftetwild(vertices, triangles, max_volume, epsilon):
     options = {"epsilon": float(epsilon), "quiet": True}
     if max_volume is not None:
         options["edge_length_abs"] = float((6.0 * np.sqrt(2.0) * max_volume) ** (1.0 / 3.0))
-    tet_vertices, tets = pytetwild.tetrahedralize(vertices, triangles.astype(np.int32), **options)
+    with _native_output_silenced():
+        tet_vertices, tets = pytetwild.tetrahedralize(vertices, triangles.astype(np.int32), **options)
     return TetMesh(tet_vertices, tets)
 
 
 @contextlib.contextmanager
 def _native_output_silenced():
-    """TetGen's C++ code prints to the process's standard output and, on a failure, writes its
-    skipped faces to files in the working directory: send the first to /dev/null and the second to
-    a temporary directory."""
+    """TetGen and fTetWild print to the process's standard output from C++ and write files into
+    the working directory (TetGen its skipped faces on a failure, fTetWild ``__tracked_surface.stl``):
+    send the first to /dev/null and the second to a temporary directory."""
     saved_directory = os.getcwd()
     saved_stdout = os.dup(1)
     with tempfile.TemporaryDirectory(prefix="spacedeform-tetgen-") as scratch, open(os.devnull, "w") as null:
