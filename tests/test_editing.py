@@ -243,10 +243,12 @@ def test_real_scan_stays_bounded_and_energy_decreases(energy):
     assert np.abs(moved - v).max() < 2 * 0.15 * size
 
 
-@pytest.mark.parametrize("dtype, atol", [("float64", 1e-12), ("float32", 2e-5)])
-def test_rotation_kernel_matches_the_svd_twin(engine, dtype, atol):
-    """kernels/rotations.cl (Horn's quaternions, Jacobi) against the SVD with the det fix, on random
-    covariances and on near-rotations (ARAP's usual case), reflections included."""
+@pytest.mark.parametrize("dtype, atol, per_condition", [("float64", 1e-12, 1e-13), ("float32", 2e-6, 4e-6)])
+def test_rotation_kernel_matches_the_svd_twin(engine, dtype, atol, per_condition):
+    """kernels/rotations.cl (Horn's quaternions, QCP) against the SVD with the det fix, on near-rotations
+    (ARAP's usual case) to ``atol``, and on random covariances, reflections included, to
+    ``per_condition`` times the problem's condition ``|S| / gap`` (the gap between Horn's two largest
+    eigenvalues, ``2 (s2 + det(S) s3)``: where it closes, the best rotation is ill-determined)."""
     from spacedeform.editing.rotations import RotationKernel
 
     if dtype == "float64" and not engine.has_float64:
@@ -257,8 +259,16 @@ def test_rotation_kernel_matches_the_svd_twin(engine, dtype, atol):
     covariances[:2000] = near + 1e-3 * rng.normal(size=(2000, 3, 3))
     covariances[2000:2100] *= -1.0                                    # negative determinants
     R = RotationKernel(engine, dtype)(covariances)
-    np.testing.assert_allclose(R, best_rotations(covariances), atol=atol)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=atol)
+    twin = best_rotations(covariances)
+    error = np.abs(R - twin).max(axis=(1, 2))
+    assert error[:2000].max() < atol
+    singular = np.linalg.svd(covariances, compute_uv=False)
+    gap = 2.0 * (singular[:, 1] + np.sign(np.linalg.det(covariances)) * singular[:, 2])
+    condition = np.linalg.norm(covariances, axis=(1, 2)) / gap
+    assert np.max(error / condition) < per_condition
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12 if dtype == "float64" else 1e-5)
+    zero = RotationKernel(engine, dtype)(np.zeros((3, 3, 3)))
+    np.testing.assert_array_equal(zero, np.broadcast_to(np.eye(3), (3, 3, 3)))
 
 
 def test_arap_on_the_numpy_twin_matches_the_kernel(sphere, engine):

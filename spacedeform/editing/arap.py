@@ -26,10 +26,10 @@ increase the energy, so the recorded energy never increases from one iteration t
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
 
 from ..geometry.tets import TetMesh
 from ..mesh.operators import cell_edges, half_edge_weights, incidence, mesh_arrays, tet_edge_weights
+from .cholesky import NotPositiveDefinite, SparseCholesky
 from .rotations import best_rotations, rotation_solver
 
 #: The rigidity energies of :class:`ARAP`.
@@ -79,7 +79,8 @@ def check_targets(targets, count):
 
 class PoissonSystem:
     """The global step ``L p = b`` with some vertices fixed: ``L`` restricted to the free vertices,
-    factorised once (SuperLU); ``solve`` gives every vertex's position."""
+    factorised once (sparse Cholesky, :mod:`spacedeform.editing.cholesky`); ``solve`` gives every
+    vertex's position."""
 
     def __init__(self, matrix, fixed):
         n = matrix.shape[0]
@@ -92,10 +93,10 @@ class PoissonSystem:
         self.factor = self._factorise()
 
     def _factorise(self):
-        """SuperLU of the free vertices' block, counted in :attr:`factorizations`."""
+        """The Cholesky factor of the free vertices' block, counted in :attr:`factorizations`."""
         try:
-            factor = splu(self.free_free)
-        except RuntimeError as error:   # exactly singular: a vertex held by no positive weight
+            factor = SparseCholesky(self.free_free)
+        except NotPositiveDefinite as error:   # singular: a vertex held by no positive weight
             raise ValueError(f"the deformation is undetermined: its matrix is singular ({error}); a vertex "
                              f"or part of the mesh has only zero weights (clamped cotangents): try "
                              f"weights='uniform'") from None
@@ -106,7 +107,7 @@ class PoissonSystem:
         """Positions ``(n, 3)``: the fixed vertices at ``fixed_values``, the free ones solving the system."""
         out = np.empty((len(self.free) + len(self.fixed), 3))
         out[self.fixed] = fixed_values
-        out[self.free] = self.factor.solve(np.ascontiguousarray(rhs[self.free] - self.free_fixed @ fixed_values))
+        out[self.free] = self.factor.solve(rhs[self.free] - self.free_fixed @ fixed_values)
         return out
 
 

@@ -11,10 +11,10 @@ unknown positions, so the system stays linear and small rotations of the detail 
 """
 import numpy as np
 from scipy import sparse
-from scipy.sparse.linalg import splu
 
 from ..mesh.operators import laplacian, mesh_arrays
 from .arap import check_components, check_targets, handle_indices
+from .cholesky import NotPositiveDefinite, SparseCholesky
 
 #: How :class:`LaplacianEditor` treats the detail's orientation.
 ROTATIONS = ("none", "implicit")
@@ -109,8 +109,12 @@ class LaplacianEditor:
                                           shape=(size, size))
             if self.rotations == "implicit":
                 selection = sparse.kron(selection, sparse.identity(3))
-            normal = (self.operator.T @ self.operator + handle_weight ** 2 * selection).tocsc()
-            self._factors[handle_weight] = splu(normal)
+            normal = self.operator.T @ self.operator + handle_weight ** 2 * selection
+            try:
+                self._factors[handle_weight] = SparseCholesky(normal)
+            except NotPositiveDefinite:
+                raise ValueError("the handles do not determine the edit: its least-squares matrix is singular "
+                                 "(a part of the mesh with only zero weights? try weights='uniform')") from None
             self.factorizations += 1
         return self._factors[handle_weight]
 
@@ -126,7 +130,7 @@ class LaplacianEditor:
         out = self.vertices.copy()
         if self.rotations == "none":
             rhs = self.operator.T @ self.delta[self.moving] + pulled
-            out[self.moving] = factor.solve(np.ascontiguousarray(rhs))
+            out[self.moving] = factor.solve(rhs)
         else:
             out[self.moving] = factor.solve(pulled.reshape(-1)).reshape(-1, 3)
         return out

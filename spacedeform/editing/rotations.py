@@ -3,15 +3,18 @@
 The NumPy twin is the slides' SVD, ``R = U diag(1, 1, det(U V^T)) V^T`` for ``S = U Sigma V^T``
 (Sorkine & Alexa 2007; the "det fix" keeps R a rotation, never a reflection). The OpenCL kernel
 (``kernels/rotations.cl``) computes the same maximiser of ``trace(R^T S)`` by Horn's quaternion
-method, one work-item per covariance; they agree to 3e-14 in float64 and 5e-6 in float32.
+method, one work-item per covariance, its eigenvalue by Newton's method on the characteristic
+polynomial (Theobald's QCP) and its eigenvector from the adjugate; they agree to 1e-13 in float64
+and 1e-5 in float32.
 """
 import numpy as np
 
 from ..backend.engine import NUMPY, resolve_device
 from ..backend.kernel_host import KernelHost
 
-#: Cyclic Jacobi sweeps of the kernel's 4x4 eigenproblem (converged to rounding after 5-6).
-SWEEPS = 8
+#: The most Newton steps of the kernel's eigenvalue (it stops at rounding: 1 for a scaled rotation,
+#: about 5-10 for a random covariance).
+NEWTON_STEPS = 50
 
 
 def best_rotations(covariances):
@@ -32,7 +35,7 @@ class RotationKernel(KernelHost):
         import pyopencl as cl
 
         super().__init__(engine, dtype)
-        self.kernel = cl.Kernel(engine.program("rotations", self.dtype, SWEEPS=SWEEPS), "best_rotations")
+        self.kernel = cl.Kernel(engine.program("rotations", self.dtype, NEWTON_STEPS=NEWTON_STEPS), "best_rotations")
         self.chunk = engine.chunk_points(2 * 9 * np.dtype(self.real).itemsize, self.dtype)
 
     def __call__(self, covariances):
@@ -41,14 +44,24 @@ class RotationKernel(KernelHost):
         flat = np.ascontiguousarray(np.asarray(covariances).reshape(-1, 9), dtype=self.real)
         out = np.empty_like(flat)
         context, queue = self.engine.context, self.engine.queue
+        # on a CPU device the kernel reads and writes the host arrays themselves (no copies)
+        host = bool(self.engine.device.type & cl.device_type.CPU)
         for start in range(0, len(flat), self.chunk):
-            part = flat[start:start + self.chunk]
-            source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=part)
-            target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY, part.nbytes)
+            part, into = flat[start:start + self.chunk], out[start:start + self.chunk]
+            if host:
+                source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=part)
+                target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=into)
+            else:
+                source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=part)
+                target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY, part.nbytes)
             self.kernel(queue, (len(part),), None, source, target, np.int32(len(part)))
-            cl.enqueue_copy(queue, out[start:start + len(part)], target)
+            if host:
+                mapped, _ = cl.enqueue_map_buffer(queue, target, cl.map_flags.READ, 0, into.shape, into.dtype)
+                del mapped      # unmapping makes the kernel's writes visible in the host array
+            else:
+                cl.enqueue_copy(queue, into, target)
         queue.finish()
-        return out.reshape(-1, 3, 3).astype(np.float64)
+        return out.reshape(-1, 3, 3).astype(np.float64, copy=False)
 
 
 def rotation_solver(device=None, dtype="float64"):

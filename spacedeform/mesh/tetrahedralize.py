@@ -10,12 +10,9 @@
   but it remeshes the surface (the boundary approximates the input within ``epsilon`` of its size,
   its vertices are new), and it is slow (minutes for a 35,000-vertex scan here).
 """
-import contextlib
-import os
-import tempfile
-
 import numpy as np
 
+from ..backend.native import native_output_silenced
 from ..geometry.kinds import GeometryError
 from ..geometry.tets import TetMesh
 from .operators import mesh_arrays
@@ -63,7 +60,7 @@ def _tetgen(vertices, triangles, max_volume):
     generator = tetgen.TetGen(np.ascontiguousarray(vertices, dtype=np.float64),
                               np.ascontiguousarray(triangles, dtype=np.int32))
     try:
-        with _native_output_silenced():
+        with native_output_silenced():
             tet_vertices, tets = generator.tetrahedralize(switches=switches)[:2]
     except RuntimeError as error:
         raise GeometryError(f"tetrahedralize: TetGen cannot fill this surface: {error} "
@@ -83,24 +80,7 @@ def _ftetwild(vertices, triangles, max_volume, epsilon):
     options = {"epsilon": float(epsilon), "quiet": True}
     if max_volume is not None:
         options["edge_length_abs"] = float((6.0 * np.sqrt(2.0) * max_volume) ** (1.0 / 3.0))
-    with _native_output_silenced():
+    with native_output_silenced():
         tet_vertices, tets = pytetwild.tetrahedralize(vertices, triangles.astype(np.int32), **options)
     return TetMesh(tet_vertices, tets)
 
-
-@contextlib.contextmanager
-def _native_output_silenced():
-    """TetGen and fTetWild print to the process's standard output from C++ and write files into
-    the working directory (TetGen its skipped faces on a failure, fTetWild ``__tracked_surface.stl``):
-    send the first to /dev/null and the second to a temporary directory."""
-    saved_directory = os.getcwd()
-    saved_stdout = os.dup(1)
-    with tempfile.TemporaryDirectory(prefix="spacedeform-tetgen-") as scratch, open(os.devnull, "w") as null:
-        try:
-            os.chdir(scratch)
-            os.dup2(null.fileno(), 1)
-            yield
-        finally:
-            os.dup2(saved_stdout, 1)
-            os.close(saved_stdout)
-            os.chdir(saved_directory)
