@@ -1,4 +1,4 @@
-"""The ``spacedeform`` command line: deform, bind, apply, pose, edit, validate-cage, info, demo.
+"""The ``spacedeform`` command line: deform, bind, apply, fit, pose, edit, validate-cage, info, demo.
 
 Every command exits 0 on success; on failure it prints one line ``spacedeform: error: ...`` on
 stderr, exits 1 and leaves no output file (all writes are atomic).
@@ -9,6 +9,7 @@ import time
 
 import numpy
 
+from ..coordinates.outside import deformed_points, needs_rest_points
 from ..coordinates.registry import METHODS, method_named
 from ..deformation.binding import Binding, BindingError, bind
 from ..deformation.one_pass import deform
@@ -185,6 +186,30 @@ def _apply(args):
     _say(args, f"applied {args.posed} to {len(binding)} points of {source} into {args.output}")
 
 
+def _fit(args):
+    start = time.perf_counter()
+    binding = Binding.load(args.binding)
+    targets = read(args.targets)
+    indices = None
+    if "index" in getattr(targets, "attributes", {}):
+        indices = targets.attributes["index"]
+    elif len(targets.points) != len(binding):
+        raise ValueError(f"{args.targets} has {len(targets.points)} points and the binding {len(binding)}: give "
+                         f"every bound point in order, or an 'index' attribute naming each target's point")
+    if needs_rest_points(binding.coordinates):
+        if not binding.source:
+            raise BindingError(f"{args.binding} keeps its rest points but records no geometry file")
+        binding.attach(read(binding.source))
+    posed = binding.fit(targets.points, indices=indices, smoothness=args.smoothness, rigid=args.rigid)
+    write(args.posed_out, TriangleMesh(posed, binding.cage.triangles))
+    moved = deformed_points(binding.coordinates, posed, None if binding.geometry is None else binding.geometry.points)
+    error = numpy.linalg.norm((moved if indices is None else moved[indices]) - targets.points, axis=1)
+    _say(args, f"fitted the {len(posed)}-vertex cage to {len(targets.points)} targets of {args.targets} "
+               f"({'rigid' if args.rigid else f'smoothness {args.smoothness:g}'}): distance to the targets "
+               f"{numpy.sqrt(numpy.mean(error ** 2)):.4g} RMS, {error.max():.4g} at most; wrote {args.posed_out} "
+               f"in {time.perf_counter() - start:.2f} s")
+
+
 def _validate_cage(args):
     ok, text = validate_cage_file(args.file)
     print(text)
@@ -263,6 +288,17 @@ def build_parser():
     p.add_argument("mesh", metavar="MESH", help="triangle mesh file (OBJ, PLY, OFF, STL)")
     p.add_argument("output", metavar="OUTPUT", help="edited mesh file")
     p.set_defaults(run=_edit)
+
+    p = commands.add_parser("fit", help="fit the posed cage whose deformation best matches target positions")
+    p.add_argument("--smoothness", type=float, default=1e-3,
+                   help="weight of the cage Laplacian of the displacement (default: 1e-3; 0: plain least squares)")
+    p.add_argument("--rigid", action="store_true", help="fit one rigid motion of the cage")
+    _add_quiet(p)
+    p.add_argument("binding", metavar="BINDING", help="binding file from 'spacedeform bind'")
+    p.add_argument("targets", metavar="TARGETS",
+                   help="point file: the bound points' targets in order, or with an 'index' attribute")
+    p.add_argument("posed_out", metavar="POSED_OUT", help="posed cage file to write (OBJ, PLY, OFF)")
+    p.set_defaults(run=_fit)
 
     p = commands.add_parser("validate-cage", help="check a cage file; exit 1 when it is not a valid cage")
     p.add_argument("file", metavar="FILE")

@@ -13,11 +13,12 @@ import numpy as np
 from scipy import sparse
 
 from ..coordinates.base import Coordinates
-from ..coordinates.outside import deformed_points
+from ..coordinates.outside import deformed_points, needs_rest_points
 from ..coordinates.registry import method_named
 from ..io.atomic import atomic_output
 from ..mesh.cage import Cage, as_cage, posed_positions
 from ..version import __version__
+from .fitting import fitted_pose
 from .jacobians import DerivedAttributes
 
 FORMAT = "spacedeform-binding"
@@ -101,6 +102,20 @@ class Binding:
             derived.add(slice(None), self.coordinates.jacobians(posed))
         return derived.moved(self.geometry, deformed_points(self.coordinates, posed, points_of(self.geometry)),
                              exact_normals=exact)
+
+    def fit(self, targets, *, indices=None, smoothness=1e-3, rigid=False):
+        """Posed cage vertices ``(V, 3)`` whose deformation best matches ``targets`` ``(m, 3)``: where
+        the bound points (all, or those at ``indices``) should go (least squares on the weights plus
+        ``smoothness`` times the cage Laplacian of the displacement; ``rigid=True``: one rigid motion;
+        :mod:`spacedeform.deformation.fitting`). The geometry must be attached when the deformation
+        keeps rest points (displacement form, fixed outside points)."""
+        points = None
+        if needs_rest_points(self.coordinates):
+            if self.geometry is None:
+                raise BindingError("this binding keeps its rest points (displacement form or fixed outside "
+                                   "points): attach its geometry before fitting")
+            points = points_of(self.geometry)
+        return fitted_pose(self.coordinates, points, targets, indices=indices, smoothness=smoothness, rigid=rigid)
 
     def save(self, path):
         """Write the binding atomically to ``path`` (``.npz``: arrays and a JSON header)."""
