@@ -158,5 +158,26 @@ def test_unknown_method_and_inputs_untouched(cage, scan):
 def test_posed_cage_file_must_have_the_rest_triangles(tmp_path, cage):
     path = tmp_path / "posed.obj"
     sd.write(path, sd.TriangleMesh(cage.vertices, cage.triangles[:, ::-1]))
-    with pytest.raises(sd.CageError, match="posed cage's triangles differ"):
+    with pytest.raises(sd.CageError, match=r"faces differ from the rest cage's: its face 0 \[\d+, \d+, \d+\] is not"):
         sd.deform(np.zeros((2, 3)), cage, path, progress=False)
+
+
+def test_posed_cage_file_with_faces_reordered_and_rotated_is_the_same_cage(tmp_path):
+    """Polygons compared before triangulation, as sets, each up to the rotation of its corners."""
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    quads = [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]
+    rest_path, posed_path = tmp_path / "rest.obj", tmp_path / "posed.obj"
+    sd.write(rest_path, sd.TriangleMesh(vertices, faces=quads))
+    with pytest.warns(UserWarning, match="triangulated 6 quads"):
+        cage = sd.Cage.load(rest_path)
+    shuffled = [quads[i][k:] + quads[i][:k] for i, k in zip([5, 2, 0, 4, 1, 3], [1, 2, 3, 0, 1, 2])]
+    sd.write(posed_path, sd.TriangleMesh(vertices * 2.0, faces=shuffled))
+    moved = sd.deform(np.array([[0.5, 0.5, 0.5]]), cage, posed_path, progress=False)
+    np.testing.assert_allclose(moved, [[1.0, 1.0, 1.0]], atol=1e-5)
+    flipped = shuffled[:5] + [shuffled[5][::-1]]
+    sd.write(posed_path, sd.TriangleMesh(vertices * 2.0, faces=flipped))
+    with pytest.raises(sd.CageError, match=r"its face 5 \[2, 1, 5, 6\] is not a face of the rest cage"):
+        sd.deform(np.array([[0.5, 0.5, 0.5]]), cage, posed_path, progress=False)
+    sd.write(posed_path, sd.TriangleMesh(vertices[:7], faces=quads[:1]))
+    with pytest.raises(sd.CageError, match="the posed cage has 7 vertices, the rest cage 8"):
+        sd.deform(np.array([[0.5, 0.5, 0.5]]), cage, posed_path, progress=False)

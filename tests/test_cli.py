@@ -123,3 +123,19 @@ def test_real_lidar_tile_keeps_every_dimension(tmp_path, name):
     for dimension in before.point_format.dimension_names:
         if dimension not in ("X", "Y", "Z"):
             assert np.array_equal(after[dimension], before[dimension]), dimension
+
+
+def test_notes_print_as_one_line_each(tmp_path, capsys):
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    quads = [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]
+    sd.write(tmp_path / "rest.obj", sd.TriangleMesh(vertices, faces=quads))
+    sd.write(tmp_path / "posed.obj", sd.TriangleMesh(vertices * 1.1, faces=quads))
+    sd.write(tmp_path / "points.ply", sd.PointCloud(np.full((5, 3), 0.5)))
+    command = ["deform", "--cage", str(tmp_path / "rest.obj"), "--posed", str(tmp_path / "posed.obj"),
+               str(tmp_path / "points.ply"), str(tmp_path / "out.ply")]
+    assert main(command) == 0
+    err = capsys.readouterr().err
+    assert f"spacedeform: note: {tmp_path / 'rest.obj'}: triangulated 6 quads into 12 triangles" in err
+    assert "Warning" not in err and ".py:" not in err
+    assert main(command + ["--quiet"]) == 0
+    assert capsys.readouterr().err == ""

@@ -6,6 +6,7 @@ stderr, exits 1 and leaves no output file (all writes are atomic).
 import argparse
 import sys
 import time
+import warnings
 
 import numpy
 
@@ -21,7 +22,9 @@ from ..geometry.volume import Volume
 from ..io import read, write
 from ..io.handles import read_handles
 from ..mesh.cage import as_cage, validate_cage_file
+from ..mesh.make_cage import make_cage
 from ..mesh.operators import WEIGHTS
+from ..notes import Note
 from ..backend.engine import device_report
 from ..version import __version__
 from .demo import run_demo
@@ -124,8 +127,10 @@ def _deform(args):
                     device=args.device, progress=not args.quiet, vectors=args.vectors,
                     distortion=args.distortion, **_method_options(args))
     write(args.output, result)
+    missing = int(getattr(geometry, "missing", numpy.zeros(0)).sum())
     _say(args, f"deformed {len(geometry.points)} points of {args.input} with {args.method} "
-               f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s")
+               f"({len(cage.vertices)}-vertex cage) into {args.output} in {time.perf_counter() - start:.2f} s"
+               + (f"; {missing} missing points (NaN) passed through unchanged" if missing else ""))
 
 
 def _pose(args):
@@ -208,6 +213,20 @@ def _fit(args):
                f"({'rigid' if args.rigid else f'smoothness {args.smoothness:g}'}): distance to the targets "
                f"{numpy.sqrt(numpy.mean(error ** 2)):.4g} RMS, {error.max():.4g} at most; wrote {args.posed_out} "
                f"in {time.perf_counter() - start:.2f} s")
+
+
+def _cage(args):
+    start = time.perf_counter()
+    geometry = read(args.input)
+    try:
+        cage = make_cage(geometry, vertices=args.vertices, margin=args.margin)
+    except ImportError as error:
+        raise RuntimeError(str(error)) from None
+    write(args.output, TriangleMesh(cage.vertices, cage.triangles))
+    for note in cage.notes:
+        _say(args, f"spacedeform: note: {note}")
+    _say(args, f"wrote the {len(cage.vertices)}-vertex cage of {args.input} to {args.output} in "
+               f"{time.perf_counter() - start:.2f} s")
 
 
 def _validate_cage(args):
@@ -300,6 +319,16 @@ def build_parser():
     p.add_argument("posed_out", metavar="POSED_OUT", help="posed cage file to write (OBJ, PLY, OFF)")
     p.set_defaults(run=_fit)
 
+    p = commands.add_parser("cage", help="make a cage enclosing geometry: an alpha wrap, enclosure checked")
+    p.add_argument("--vertices", type=int, default=200, help="about how many cage vertices (default: 200)")
+    p.add_argument("--margin", type=float, default=None,
+                   help="smallest distance from the input's points to the cage, in its units (default: 0.25 %% "
+                        "of its bounding-box diagonal)")
+    _add_quiet(p)
+    p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL, VDB)")
+    p.add_argument("output", metavar="OUTPUT", help="cage file to write (OBJ, PLY, OFF)")
+    p.set_defaults(run=_cage)
+
     p = commands.add_parser("validate-cage", help="check a cage file; exit 1 when it is not a valid cage")
     p.add_argument("file", metavar="FILE")
     p.set_defaults(run=_validate_cage)
@@ -317,10 +346,20 @@ def build_parser():
     return parser
 
 
+def _print_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings as one line each: ``spacedeform: note: ...`` for notes, ``spacedeform: warning: ...``."""
+    kind = "note" if issubclass(category, Note) else "warning"
+    print(f"spacedeform: {kind}: {' '.join(str(message).split())}", file=sys.stderr)
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        status = args.run(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _print_warning
+            warnings.simplefilter("ignore" if getattr(args, "quiet", False) else "always", Note)
+            warnings.filterwarnings("ignore", message="Non-empty compiler output")   # pyopencl's build log
+            status = args.run(args)
     except KeyboardInterrupt:
         print("spacedeform: interrupted", file=sys.stderr)
         return 130

@@ -15,6 +15,7 @@ from scipy import sparse
 from ..coordinates.base import Coordinates
 from ..coordinates.outside import deformed_points, needs_rest_points
 from ..coordinates.registry import method_named
+from ..geometry.kinds import PointCloud
 from ..io.atomic import atomic_output
 from ..mesh.cage import Cage, as_cage, posed_positions
 from ..version import __version__
@@ -32,6 +33,14 @@ class BindingError(ValueError):
 def points_of(geometry):
     points = getattr(geometry, "points", geometry)
     return np.asarray(points, dtype=np.float64)
+
+
+def bound_part(geometry):
+    """The part of ``geometry`` that a binding's coordinates are for: a point cloud without its
+    missing points (they pass through every deformation unchanged), else the geometry itself."""
+    if isinstance(geometry, PointCloud) and geometry.missing.any():
+        return geometry.present_part()
+    return geometry
 
 
 def points_hash(points):
@@ -55,7 +64,7 @@ class Binding:
         self.coordinates = coordinates
         self.geometry = geometry
         self.source = source
-        self.points_sha256 = points_sha256 or points_hash(points_of(geometry))
+        self.points_sha256 = points_sha256 or points_hash(points_of(bound_part(geometry)))
 
     @property
     def cage(self):
@@ -73,7 +82,7 @@ class Binding:
 
     def attach(self, geometry):
         """Attach the geometry this binding was made for, refusing any other."""
-        points = points_of(geometry)
+        points = points_of(bound_part(geometry))
         if points.ndim != 2 or len(points) != len(self):
             raise BindingError(f"the binding is for {len(self)} points, the geometry has "
                                f"{len(points) if points.ndim == 2 else points.shape}")
@@ -96,12 +105,13 @@ class Binding:
             raise BindingError("this binding has no geometry attached: pass geometry= to Binding.load "
                                "or call attach(geometry)")
         posed = posed_positions(self.cage, posed_cage)
-        derived = DerivedAttributes(self.geometry, vectors, distortion)
+        part = bound_part(self.geometry)
+        derived = DerivedAttributes(part, vectors, distortion)
         exact = self.coordinates.gradients is not None or derived.needs_jacobian
         if derived.needed and exact:
             derived.add(slice(None), self.coordinates.jacobians(posed))
-        return derived.moved(self.geometry, deformed_points(self.coordinates, posed, points_of(self.geometry)),
-                             exact_normals=exact)
+        moved = derived.moved(part, deformed_points(self.coordinates, posed, points_of(part)), exact_normals=exact)
+        return moved if part is self.geometry else self.geometry.with_present_part(moved)
 
     def fit(self, targets, *, indices=None, smoothness=1e-3, rigid=False):
         """Posed cage vertices ``(V, 3)`` whose deformation best matches ``targets`` ``(m, 3)``: where
@@ -114,7 +124,7 @@ class Binding:
             if self.geometry is None:
                 raise BindingError("this binding keeps its rest points (displacement form or fixed outside "
                                    "points): attach its geometry before fitting")
-            points = points_of(self.geometry)
+            points = points_of(bound_part(self.geometry))
         return fitted_pose(self.coordinates, points, targets, indices=indices, smoothness=smoothness, rigid=rigid)
 
     def save(self, path):
@@ -217,6 +227,8 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     Parameters
     ----------
     geometry : PointCloud, TriangleMesh, PolygonSoup or (n, 3) array_like
+        A point cloud's missing points (``PointCloud.missing``) are not bound: the binding counts
+        the others, and :meth:`Binding.apply` passes the missing ones through unchanged.
     cage : Cage or path
     method : str
         A key of :data:`spacedeform.coordinates.METHODS`: ``"mvc"`` (mean value coordinates), ...
@@ -229,6 +241,6 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     """
     spec = method_named(method)
     cage = as_cage(cage)
-    coordinates = spec.coordinates(points_of(geometry), cage, dtype=dtype, device=device, progress=progress,
+    coordinates = spec.coordinates(points_of(bound_part(geometry)), cage, dtype=dtype, device=device, progress=progress,
                                    **spec.check_options(options))
     return Binding(coordinates, geometry, source=source)

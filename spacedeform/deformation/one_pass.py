@@ -8,6 +8,7 @@ import numpy as np
 
 from ..coordinates.base import apply_weights, jacobians_from_gradients
 from ..coordinates.registry import method_named
+from ..geometry.kinds import PointCloud
 from ..geometry.volume import Volume
 from ..mesh.cage import as_cage, posed_positions
 from .binding import points_of
@@ -26,6 +27,7 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
     Jacobian where the method has gradients; mesh normals are recomputed from the faces.
 
+    A point cloud's missing points (``PointCloud.missing``) pass through unchanged, never evaluated.
     A :class:`~spacedeform.geometry.Volume` is deformed by inverse mapping instead
     (:func:`spacedeform.deformation.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
     ``tolerance=`` and ``max_iterations=`` in ``options``).
@@ -33,6 +35,10 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     if isinstance(geometry, Volume):
         return deform_volume(geometry, cage, posed_cage, method, dtype=dtype, device=device,
                              progress=progress, **options)
+    if isinstance(geometry, PointCloud) and geometry.missing.any():     # missing points pass through
+        return geometry.with_present_part(deform(geometry.present_part(), cage, posed_cage, method, dtype=dtype,
+                                                 device=device, progress=progress, vectors=vectors,
+                                                 distortion=distortion, **options))
     spec = method_named(method)
     spec.check_options(options)
     cage = as_cage(cage)

@@ -96,13 +96,28 @@ class PointCloud:
         classification, LAS extra dimensions, ...), in file order.
     source : object, optional
         Opaque format-specific state a writer uses to write the file back losslessly.
+    allow_missing : bool
+        Rows with a NaN coordinate are *missing* points (an organized cloud's pixels without a
+        return, as PCL writes them) rather than an error: they keep their place, are never
+        deformed, and pass through every deformation unchanged. Infinities are still refused.
+
+    Attributes
+    ----------
+    missing : (n,) ndarray of bool
+        The missing rows (all False unless ``allow_missing``).
     """
 
-    def __init__(self, points, normals=None, attributes=None, source=None):
-        self._points = _points_array(points, "points")
+    def __init__(self, points, normals=None, attributes=None, source=None, *, allow_missing=False):
+        points = np.array(points, dtype=np.float64, copy=True)
+        self.missing = (np.isnan(points).any(axis=1) if allow_missing and points.ndim == 2
+                        else np.zeros(points.shape[0] if points.ndim else 0, dtype=bool))
+        self._points = points
+        _points_array(np.where(self.missing[:, None], 0.0, points), "points")
         n = self._points.shape[0]
         if normals is not None:
-            normals = _points_array(normals, "normals")
+            normals = np.array(normals, dtype=np.float64, copy=True)
+            _points_array(np.where(self.missing[:, None], 0.0, normals) if normals.shape[:1] == (n,) else normals,
+                          "normals")
             if normals.shape[0] != n:
                 raise GeometryError(f"normals has {normals.shape[0]} rows, points has {n}")
         self.normals = normals
@@ -118,8 +133,37 @@ class PointCloud:
         return self._points.shape[0]
 
     def __repr__(self):
-        return (f"PointCloud({len(self)} points, normals={self.normals is not None}, "
+        missing = f", missing={int(self.missing.sum())}" if self.missing.any() else ""
+        return (f"PointCloud({len(self)} points{missing}, normals={self.normals is not None}, "
                 f"attributes={list(self.attributes)})")
+
+    def present_part(self):
+        """The cloud without its missing rows (points, normals and attributes of the others)."""
+        keep = ~self.missing
+        return PointCloud(self._points[keep], normals=None if self.normals is None else self.normals[keep],
+                          attributes={name: value[keep] for name, value in self.attributes.items()})
+
+    def with_present_part(self, part):
+        """This cloud with its present rows replaced by ``part`` (a :meth:`present_part`, moved): the
+        missing rows keep their NaN points and their values; attributes that ``part`` adds (e.g.
+        ``jacobian_det``) are NaN there (0 for integer ones)."""
+        keep = ~self.missing
+        points = self._points.copy()
+        points[keep] = part.points
+        normals = None
+        if part.normals is not None:
+            normals = np.full_like(points, np.nan) if self.normals is None else self.normals.copy()
+            normals[keep] = part.normals
+        attributes = {}
+        for name, value in part.attributes.items():
+            full = (self.attributes[name].copy() if name in self.attributes
+                    else np.zeros((len(points),) + value.shape[1:], dtype=value.dtype))
+            if name not in self.attributes and full.dtype.kind in "fc":
+                full[:] = np.nan
+            full[keep] = value
+            attributes[name] = full
+        return PointCloud(points, normals=normals, attributes=attributes, source=copy.deepcopy(self.source),
+                          allow_missing=True)
 
     def moved(self, new_points, *, normals=None):
         """A copy with the points replaced.
@@ -137,6 +181,14 @@ class PointCloud:
         -------
         PointCloud
         """
+        if self.missing.any():   # the present rows move; the missing ones stay as they are
+            keep = ~self.missing
+            new_points = np.asarray(new_points, dtype=np.float64)
+            if new_points.shape != self._points.shape:
+                raise GeometryError(f"new_points has shape {new_points.shape}, expected {self._points.shape}")
+            part = self.present_part().moved(new_points[keep],
+                                             normals=None if normals is None else np.asarray(normals)[keep])
+            return self.with_present_part(part)
         new_points = _new_points(new_points, len(self._points))
         if normals is None and self.normals is not None:
             normals = transported_normals(self._points, new_points, self.normals)

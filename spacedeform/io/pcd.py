@@ -7,7 +7,9 @@
 float ``rgb``/``rgba`` fields stay float32 arrays whose bits are the packed colour. Repeated field
 names (PCL's ``_`` padding) get a suffix ``_1``, ``_2``... The header (``VERSION``, ``VIEWPOINT``,
 ``WIDTH``/``HEIGHT``, field types) is kept in ``source`` and reused on writing, which always
-writes ``DATA binary``. Points with non-finite coordinates (organised clouds) are refused.
+writes ``DATA binary``. Points with a NaN coordinate are PCL's missing points (an organized
+cloud's pixels without a return, ``WIDTH`` x ``HEIGHT`` kept): they are read as
+``PointCloud.missing`` and pass through every deformation unchanged; infinities are refused.
 """
 import numpy as np
 
@@ -184,7 +186,7 @@ def _cloud(path, table, fields, names, header, width, height):
         "viewpoint": header.get("VIEWPOINT", (["0", "0", "0", "1", "0", "0", "0"], None))[0],
         "width": width, "height": height,
     }
-    return PointCloud(points, normals=normals, attributes=attributes, source=source)
+    return PointCloud(points, normals=normals, attributes=attributes, source=source, allow_missing=True)
 
 
 def _field_of(name, array):

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import read
+from ..notes import Note
 from .validation import (analyse, centre_scale, face_cross_products, listing, plural,
                          problems_message, report_text, signed_volume)
 
@@ -83,12 +84,15 @@ class Cage:
         Vertices used by no triangle: allowed, and reported in ``notes``.
     notes : list of str
         What was done or noticed while building the cage (triangulation, flips, unreferenced vertices).
+    faces : (F, k) ndarray or list of ndarray
+        The polygons as the cage file stored them (before fan triangulation); ``triangles`` otherwise.
+        A posed cage file matches when its polygons are these, in any order and from any corner.
     """
 
     def __init__(self, vertices, triangles):
         self._build(vertices, triangles, [], "")
 
-    def _build(self, vertices, triangles, notes, context):
+    def _build(self, vertices, triangles, notes, context, faces=None):
         a = analyse(vertices, triangles)
         if a.problems:
             raise CageError(problems_message(a.problems, context), a.problems)
@@ -96,6 +100,7 @@ class Cage:
         v.flags.writeable = False
         t.flags.writeable = False
         self._vertices, self._triangles = v, t
+        self.faces = t if faces is None else faces
         self._analysis = a
         unref = a.unreferenced.copy()
         unref.flags.writeable = False
@@ -108,16 +113,17 @@ class Cage:
         self._centre.flags.writeable = False
 
     @classmethod
-    def _make(cls, vertices, triangles, notes, context="", orient=False):
+    def _make(cls, vertices, triangles, notes, context="", orient=False, faces=None):
         if orient:
             a = analyse(vertices, triangles)
             if a.signed_volume is not None and a.signed_volume < 0 and (
                     not a.problems or all(p.startswith("inward orientation") for p in a.problems)):
                 triangles = _flip(a.triangles)
+                faces = None if faces is None else [np.asarray(face)[::-1] for face in faces]
                 notes = list(notes) + [
                     f"flipped all {len(triangles)} triangles (the signed volume was negative)"]
         cage = cls.__new__(cls)
-        cage._build(vertices, triangles, notes, context)
+        cage._build(vertices, triangles, notes, context, faces)
         return cage
 
     @classmethod
@@ -140,8 +146,8 @@ class Cage:
         """
         mesh, notes = _read_mesh(path)
         for note in notes:
-            warnings.warn(f"{path}: {note}", stacklevel=2)
-        return cls._make(mesh.vertices, mesh.triangles, notes, context=str(path), orient=orient)
+            warnings.warn(f"{path}: {note}", Note, stacklevel=2)
+        return cls._make(mesh.vertices, mesh.triangles, notes, context=str(path), orient=orient, faces=mesh.faces)
 
     # --- data ----------------------------------------------------------------------------------------
     @property
@@ -283,12 +289,39 @@ def as_cage(cage):
 
 
 def posed_positions(cage, posed):
-    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's faces."""
+    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's
+    faces (the same polygons, in any order, each from any corner)."""
     if isinstance(posed, (str, os.PathLike)):
         mesh = read(posed, kind="mesh")
-        if mesh.triangles.shape != cage.triangles.shape or np.any(mesh.triangles != cage.triangles):
-            raise CageError(f"{os.fspath(posed)}: the posed cage's triangles differ from the rest cage's "
-                            f"({len(mesh.vertices)} vertices / {len(mesh.triangles)} triangles against "
-                            f"{len(cage.vertices)} / {len(cage.triangles)})")
+        if len(mesh.vertices) != len(cage.vertices):
+            raise CageError(f"{os.fspath(posed)}: the posed cage has {len(mesh.vertices)} vertices, the rest cage "
+                            f"{len(cage.vertices)}")
+        difference = _first_different_face(mesh.faces, cage.faces)
+        if difference:
+            raise CageError(f"{os.fspath(posed)}: the posed cage's faces differ from the rest cage's: {difference}")
         posed = mesh.vertices
     return cage.posed_vertices(posed)
+
+
+def _canonical_face(face):
+    """A polygon as a tuple starting at its smallest index, its corners' order (orientation) kept."""
+    face = [int(i) for i in face]
+    start = face.index(min(face))
+    return tuple(face[start:] + face[:start])
+
+
+def _first_different_face(posed_faces, rest_faces):
+    """``None`` when both are the same polygons as sets (up to each one's starting corner), else what
+    differs first: a posed face that the rest cage lacks, or a rest face that the posed cage lacks."""
+    if len(posed_faces) != len(rest_faces):
+        return f"it has {len(posed_faces)} faces, the rest cage {len(rest_faces)}"
+    posed = [_canonical_face(face) for face in posed_faces]
+    rest = [_canonical_face(face) for face in rest_faces]
+    rest_set, posed_set = set(rest), set(posed)
+    for index, face in enumerate(posed):
+        if face not in rest_set:
+            return f"its face {index} {list(posed_faces[index])} is not a face of the rest cage"
+    for index, face in enumerate(rest):
+        if face not in posed_set:
+            return f"the rest cage's face {index} {list(rest_faces[index])} is missing"
+    return None
