@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 
+import spacedeform as sd
 from conftest import shared_data
 from spacedeform.mesh.cage import Cage, CageError, validate_cage_file
 
@@ -462,3 +463,43 @@ def test_klein_bottle_is_non_orientable():
     assert len(err.problems) == 1
     with pytest.raises(CageError, match="non-orientable"):
         Cage.oriented(v, grid_surface(6, 6, twist=True))
+
+
+def test_self_intersecting_cages_are_reported_and_each_method_says_what_it_does():
+    """A valid (closed, manifold, outward) cage whose top vertex is pushed through its bottom: the
+    cage and validate-cage note the intersecting pairs; MVC still reproduces every point (its linear
+    precision needs no inside test); Green's exterior rule, harmonic's grid and PMVC's inside test
+    are misled where the fold flips the winding number, and they warn."""
+    from spacedeform.datasets import icosphere
+    from spacedeform.mesh.cage import CageWarning
+    from spacedeform.mesh.queries import winding_numbers
+
+    vertices, triangles = icosphere(1, 1.0)
+    vertices = vertices.copy()
+    vertices[np.argmax(vertices[:, 2])] = [0.0, 0.0, -1.6]
+    cage = sd.Cage(vertices, triangles)
+    assert len(cage.self_intersections) > 0
+    assert any("self-intersecting triangle pairs" in note for note in cage.notes)
+    assert not len(sd.Cage(*icosphere(1, 1.0)).self_intersections)
+    points = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, -1.3]])
+    np.testing.assert_allclose(winding_numbers(points, cage), [1.0, 0.0, -1.0], atol=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CageWarning)
+        moved = sd.deform(points, cage, cage.vertices, method="mvc", dtype="float64", progress=False)
+    np.testing.assert_allclose(moved, points, atol=1e-12)
+    with pytest.warns(CageWarning, match="Green coordinates .*misleads"):
+        green = sd.deform(points, cage, cage.vertices, method="green", dtype="float64", progress=False)
+    np.testing.assert_allclose(green[:2], points[:2], atol=1e-12)
+    assert np.abs(green[2] - points[2]).max() > 0.1          # the fold's exterior rule is wrong there
+    for method in ("harmonic", "pmvc"):
+        with pytest.warns(CageWarning, match="misleads"), \
+                pytest.raises(ValueError, match=r"2 of 3 points lie outside the cage.*indices \[1, 2\]"):
+            sd.deform(points, cage, cage.vertices, method=method, resolution=8, progress=False)
+
+
+def test_validate_cage_notes_the_self_intersections_of_a_shared_cage():
+    """One of the shared bunny cages intersects itself: still a valid cage, with the pairs noted."""
+    path = shared_data("cages-tri-misc/bunny-cage-robust.obj")
+    ok, text = validate_cage_file(path)
+    assert ok and "valid: yes" in text
+    assert "self-intersecting triangle pairs: [(279, 280)" in text

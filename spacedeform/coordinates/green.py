@@ -36,6 +36,7 @@ from scipy import sparse
 from ..backend.engine import LANES, NUMPY, resolve_precision, storage_lanes
 from ..backend.kernel_host import KernelHost, KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
 from ..backend.progress import progress_bar
+from ..mesh.cage import warn_if_self_intersecting
 from ..mesh.queries import normalized_cage_frame, triangle_distances, triangle_edge_table
 from ..tolerances import ON_CAGE
 from .base import Coordinates, as_query_points
@@ -490,6 +491,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         (:func:`green_storage`), in ``dtype`` (float64 for ``device="numpy"``).
     """
     points = as_query_points(points)
+    warn_if_self_intersecting(cage, "Green coordinates (their exterior extension)")
     engine, used_dtype = resolve_precision(device, dtype)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     triangles = cage.triangles

@@ -41,6 +41,7 @@ import numpy as np
 from ..backend.engine import NUMPY, resolve_precision
 from ..backend.kernel_host import KernelHost
 from ..backend.progress import progress_bar
+from ..mesh.cage import warn_if_self_intersecting
 from ..mesh.queries import inside_cage, normalized_cage_frame
 from .base import as_query_points
 from .method import Method, Option
@@ -401,6 +402,7 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     """
     points = as_query_points(points)
     _check_options(resolution, quadrature, form, outside)
+    warn_if_self_intersecting(cage, "positive mean value coordinates")
     resolution = int(resolution)
     engine, used_dtype = resolve_precision(device, dtype)
     local_points, local_vertices = normalized_cage_frame(cage, points)

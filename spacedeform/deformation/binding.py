@@ -15,6 +15,7 @@ from scipy import sparse
 from ..coordinates.base import Coordinates
 from ..coordinates.outside import deformed_points, needs_rest_points
 from ..coordinates.registry import method_named
+from ..geometry.foreign import from_foreign
 from ..geometry.kinds import PointCloud
 from ..io.atomic import atomic_output
 from ..mesh.cage import Cage, as_cage, posed_positions
@@ -62,6 +63,7 @@ class Binding:
 
     def __init__(self, coordinates, geometry=None, *, source=None, points_sha256=None):
         self.coordinates = coordinates
+        geometry, self._back = from_foreign(geometry)
         self.geometry = geometry
         self.source = source
         self.points_sha256 = points_sha256 or points_hash(points_of(bound_part(geometry)))
@@ -82,6 +84,7 @@ class Binding:
 
     def attach(self, geometry):
         """Attach the geometry this binding was made for, refusing any other."""
+        geometry, back = from_foreign(geometry)
         points = points_of(bound_part(geometry))
         if points.ndim != 2 or len(points) != len(self):
             raise BindingError(f"the binding is for {len(self)} points, the geometry has "
@@ -89,7 +92,7 @@ class Binding:
         if points_hash(points) != self.points_sha256:
             raise BindingError("the geometry's points differ from those the binding was made for "
                                "(same count, other coordinates)")
-        self.geometry = geometry
+        self.geometry, self._back = geometry, back
         return self
 
     def apply(self, posed_cage, *, vectors=(), distortion=False):
@@ -111,7 +114,8 @@ class Binding:
         if derived.needed and exact:
             derived.add(slice(None), self.coordinates.jacobians(posed))
         moved = derived.moved(part, deformed_points(self.coordinates, posed, points_of(part)), exact_normals=exact)
-        return moved if part is self.geometry else self.geometry.with_present_part(moved)
+        moved = moved if part is self.geometry else self.geometry.with_present_part(moved)
+        return moved if self._back is None else self._back(moved)
 
     def fit(self, targets, *, indices=None, smoothness=1e-3, rigid=False):
         """Posed cage vertices ``(V, 3)`` whose deformation best matches ``targets`` ``(m, 3)``: where
@@ -226,7 +230,8 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
 
     Parameters
     ----------
-    geometry : PointCloud, TriangleMesh, PolygonSoup or (n, 3) array_like
+    geometry : PointCloud, TriangleMesh, PolygonSoup, (n, 3) array_like, or an Open3D or pymeshlab object
+        (:mod:`spacedeform.geometry.foreign`: :meth:`Binding.apply` gives the same type back).
         A point cloud's missing points (``PointCloud.missing``) are not bound: the binding counts
         the others, and :meth:`Binding.apply` passes the missing ones through unchanged.
     cage : Cage or path
@@ -241,6 +246,7 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     """
     spec = method_named(method)
     cage = as_cage(cage)
-    coordinates = spec.coordinates(points_of(bound_part(geometry)), cage, dtype=dtype, device=device, progress=progress,
+    native, _ = from_foreign(geometry)
+    coordinates = spec.coordinates(points_of(bound_part(native)), cage, dtype=dtype, device=device, progress=progress,
                                    **spec.check_options(options))
     return Binding(coordinates, geometry, source=source)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..coordinates.base import apply_weights, jacobians_from_gradients
 from ..coordinates.registry import method_named
+from ..geometry.foreign import from_foreign
 from ..geometry.kinds import PointCloud
 from ..geometry.volume import Volume
 from ..mesh.cage import as_cage, posed_positions
@@ -27,11 +28,16 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
     Jacobian where the method has gradients; mesh normals are recomputed from the faces.
 
+    Open3D and pymeshlab objects are taken and given back (:mod:`spacedeform.geometry.foreign`).
     A point cloud's missing points (``PointCloud.missing``) pass through unchanged, never evaluated.
     A :class:`~spacedeform.geometry.Volume` is deformed by inverse mapping instead
     (:func:`spacedeform.deformation.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
     ``tolerance=`` and ``max_iterations=`` in ``options``).
     """
+    geometry, back = from_foreign(geometry)
+    if back is not None:
+        return back(deform(geometry, cage, posed_cage, method, dtype=dtype, device=device, progress=progress,
+                           vectors=vectors, distortion=distortion, **options))
     if isinstance(geometry, Volume):
         return deform_volume(geometry, cage, posed_cage, method, dtype=dtype, device=device,
                              progress=progress, **options)

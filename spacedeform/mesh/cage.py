@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry.foreign import foreign_kind, from_foreign
+from ..geometry.kinds import TriangleMesh
 from ..io import read
 from ..notes import Note
 from .validation import (analyse, centre_scale, face_cross_products, listing, plural,
@@ -29,6 +31,40 @@ class CageError(ValueError):
     def __init__(self, message, problems=None):
         super().__init__(message)
         self.problems = list(problems) if problems is not None else [message]
+
+
+class CageWarning(UserWarning):
+    """A valid cage that can still mislead a method: its triangles intersect one another."""
+
+
+def self_intersecting_pairs(vertices, triangles):
+    """``(k, 2)`` int64: the pairs of triangles that intersect other than at a shared vertex or edge
+    (libigl's ``find_self_intersections``: an AABB tree and exact predicates)."""
+    import igl.predicates
+
+    _, pairs, _ = igl.predicates.find_self_intersections(np.ascontiguousarray(vertices, dtype=np.float64),
+                                                        np.ascontiguousarray(triangles, dtype=np.int64))
+    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def warn_if_self_intersecting(cage, methods):
+    """A :class:`CageWarning` when ``cage``'s triangles intersect: ``methods`` (e.g. "harmonic
+    coordinates") tell inside from outside by winding numbers, which such a cage misleads."""
+    pairs = cage.self_intersections
+    if len(pairs):
+        warnings.warn(f"the cage has {plural(len(pairs), 'self-intersecting triangle pair')} "
+                      f"({listing(_pair_text(pairs))}): {methods} tell inside from outside by winding numbers, "
+                      f"which such a cage misleads (parts of the shape can read as outside); mean value "
+                      f"coordinates are not affected", CageWarning, stacklevel=3)
+
+
+def _pair_text(pairs):
+    return [f"({int(a)}, {int(b)})" for a, b in pairs]
+
+
+def _self_intersection_note(pairs):
+    return (f"{plural(len(pairs), 'self-intersecting triangle pair')}: [{listing(_pair_text(pairs))}] "
+            f"(harmonic, positive mean value and Green coordinates and volume deformation can be misled by them)")
 
 
 def _read_mesh(path):
@@ -84,12 +120,17 @@ class Cage:
         Vertices used by no triangle: allowed, and reported in ``notes``.
     notes : list of str
         What was done or noticed while building the cage (triangulation, flips, unreferenced vertices).
+    self_intersections : (k, 2) ndarray of int64
+        Pairs of triangles that intersect (other than at shared vertices and edges): allowed, reported
+        in ``notes``, and warned about by the methods that an intersecting cage can mislead.
     faces : (F, k) ndarray or list of ndarray
         The polygons as the cage file stored them (before fan triangulation); ``triangles`` otherwise.
         A posed cage file matches when its polygons are these, in any order and from any corner.
     """
 
-    def __init__(self, vertices, triangles):
+    def __init__(self, vertices, triangles=None):
+        if triangles is None:        # a mesh object: an Open3D TriangleMesh, a pymeshlab Mesh, a TriangleMesh
+            vertices, triangles = _mesh_of(vertices)
         self._build(vertices, triangles, [], "")
 
     def _build(self, vertices, triangles, notes, context, faces=None):
@@ -101,11 +142,14 @@ class Cage:
         t.flags.writeable = False
         self._vertices, self._triangles = v, t
         self.faces = t if faces is None else faces
+        self.self_intersections = self_intersecting_pairs(v, t)
         self._analysis = a
         unref = a.unreferenced.copy()
         unref.flags.writeable = False
         self._unreferenced = unref
         self.notes = list(notes)
+        if len(self.self_intersections):
+            self.notes.append(_self_intersection_note(self.self_intersections))
         if unref.size:
             self.notes.append(f"{plural(unref.size, 'unreferenced vertex', 'unreferenced vertices')}: "
                               f"[{listing(unref)}]")
@@ -276,21 +320,39 @@ def validate_cage_file(path):
     if a.unreferenced.size:
         notes.append(f"{plural(a.unreferenced.size, 'unreferenced vertex', 'unreferenced vertices')} "
                      f"(allowed): [{listing(a.unreferenced)}]")
+    if not a.problems:
+        pairs = self_intersecting_pairs(a.vertices, a.triangles)
+        if len(pairs):
+            notes.append(_self_intersection_note(pairs))
     return not a.problems, report_text(a, notes, title=str(Path(path)))
 
 
+def _mesh_of(mesh):
+    """``(vertices, triangles)`` of a TriangleMesh or an Open3D / pymeshlab triangle mesh."""
+    native = from_foreign(mesh)[0] if foreign_kind(mesh) in (None, "open3d.geometry.TriangleMesh",
+                                                            "pymeshlab.Mesh") else None
+    if not isinstance(native, TriangleMesh):
+        raise TypeError(f"a cage is built from vertices and triangles or a triangle mesh, not "
+                        f"{type(mesh).__module__}.{type(mesh).__name__}")
+    return native.vertices, native.triangles
+
+
 def as_cage(cage):
-    """A :class:`Cage` from a Cage or a cage file path."""
+    """A :class:`Cage` from a Cage, a cage file path or a triangle mesh object (TriangleMesh, Open3D,
+    pymeshlab)."""
     if isinstance(cage, Cage):
         return cage
     if isinstance(cage, (str, os.PathLike)):
         return Cage.load(cage)
-    raise TypeError(f"cage must be a Cage or a path to a cage file, not {type(cage).__name__}")
+    if isinstance(cage, TriangleMesh) or foreign_kind(cage) is not None:
+        return Cage(cage)
+    raise TypeError(f"cage must be a Cage, a path to a cage file or a triangle mesh, not {type(cage).__name__}")
 
 
 def posed_positions(cage, posed):
-    """Posed vertex positions ``(V, 3)`` from a Cage, an array or a mesh file with the rest cage's
-    faces (the same polygons, in any order, each from any corner)."""
+    """Posed vertex positions ``(V, 3)`` from a Cage, an array, or a mesh file or mesh object (Open3D,
+    pymeshlab, TriangleMesh) with the rest cage's faces (the same polygons, in any order, each from
+    any corner)."""
     if isinstance(posed, (str, os.PathLike)):
         mesh = read(posed, kind="mesh")
         if len(mesh.vertices) != len(cage.vertices):
@@ -300,6 +362,11 @@ def posed_positions(cage, posed):
         if difference:
             raise CageError(f"{os.fspath(posed)}: the posed cage's faces differ from the rest cage's: {difference}")
         posed = mesh.vertices
+    elif isinstance(posed, TriangleMesh) or foreign_kind(posed) is not None:
+        posed, posed_triangles = _mesh_of(posed)
+        difference = _first_different_face(posed_triangles, cage.triangles)
+        if difference:
+            raise CageError(f"the posed cage's faces differ from the rest cage's: {difference}")
     return cage.posed_vertices(posed)
 
 

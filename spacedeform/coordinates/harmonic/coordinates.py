@@ -13,6 +13,7 @@ from scipy import sparse
 
 from ...backend.engine import resolve_precision
 from ...backend.progress import progress_bar
+from ...mesh.cage import warn_if_self_intersecting
 from ...mesh.queries import normalized_cage_frame
 from ..base import Coordinates, as_query_points
 from ..mvc import mean_value_coordinates, mean_value_weights_numpy
@@ -361,6 +362,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         ``grid`` is the :class:`HarmonicGrid` when ``keep_grid``, else None.
     """
     points = as_query_points(points)
+    warn_if_self_intersecting(cage, "harmonic coordinates (their grid's inside cells)")
     check_outside_policy(outside)
     if not (isinstance(tolerance, (float, int)) and 0 < tolerance < 1):
         raise ValueError(f"tolerance must be a number in (0, 1), not {tolerance!r}")

@@ -50,7 +50,7 @@ Names, grid classes, vector types, transforms, per-grid and file metadata surviv
 import numpy as np
 
 from ...geometry.volume import Volume, grid_kind
-from ...mesh.cage import as_cage, posed_positions
+from ...mesh.cage import as_cage, posed_positions, warn_if_self_intersecting
 from .cage_map import CageMap
 from .grid import deform_grid
 from .report import GridReport, OutsideCageWarning
@@ -90,6 +90,7 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
     if not (np.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be a positive number of voxels, got {tolerance}")
     cage = as_cage(cage)
+    warn_if_self_intersecting(cage, "the volume deformation's active region and content masks")
     posed = posed_positions(cage, posed_cage)
     names = volume.names
     selected = names if grids is None else list(grids)
