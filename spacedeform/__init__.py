@@ -11,13 +11,14 @@ from .deformation.posing import CagePoser
 from .geometry import GeometryError, PointCloud, PolygonSoup, TetMesh, TriangleMesh, Volume
 from .io import GeometryFileError, read, write
 from .mesh import Cage, CageError
+from .mesh.make_cage import make_cage
 from .mesh.tetrahedralize import tetrahedralize
 from .version import __version__
 
 __all__ = [
     "ARAP", "CagePoser", "LaplacianEditor", "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
     "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "TetMesh", "TriangleMesh", "Volume", "bind",
-    "deform", "tetrahedralize",
+    "deform", "make_cage", "tetrahedralize",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates",
     "read", "write", "__version__",
 ]

@@ -19,7 +19,7 @@ from spacedeform.mesh.queries import normalized_cage_frame
 
 #: Everything ``import spacedeform as sd`` exported before the restructure (issue 12), and more.
 PUBLIC_NAMES = ["Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
-                "GeometryFileError", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "bind", "deform",
+                "GeometryFileError", "PointCloud", "PolygonSoup", "TriangleMesh", "Volume", "bind", "deform", "make_cage",
                 "green_coordinates", "harmonic_coordinates", "mean_value_coordinates",
                 "positive_mean_value_coordinates", "read", "write", "__version__"]
 

@@ -1,6 +1,8 @@
 """OpenVDB volumes as geometry: the grids of a .vdb file and its metadata (float and vec3s grids)."""
 
-__all__ = ["Volume", "VolumeError", "grid_kind", "import_openvdb"]
+import numpy as np
+
+__all__ = ["Volume", "VolumeError", "affine_of", "grid_kind", "import_openvdb"]
 
 
 def import_openvdb():
@@ -71,3 +73,17 @@ class Volume:
         parts = [f"{g.name!r}: {type(g).__name__} {g.gridClass}, {g.activeVoxelCount()} active"
                  for g in self.grids]
         return f"Volume({'; '.join(parts)})"
+
+
+def affine_of(grid):
+    """``(A, b)``: world = A @ index + b, for the grid's (linear) transform."""
+    transform = grid.transform
+    if not transform.isLinear:
+        raise VolumeError(f"grid {grid.name!r} has a non-linear transform ({transform.typeName}); "
+                          f"spacedeform handles linear (affine) transforms only")
+    origin = np.array(transform.indexToWorld((0.0, 0.0, 0.0)), dtype=np.float64)
+    columns = [np.array(transform.indexToWorld(tuple(e)), dtype=np.float64) - origin for e in np.eye(3)]
+    matrix = np.stack(columns, axis=1)
+    if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix)) < 1e-300:
+        raise VolumeError(f"grid {grid.name!r} has a singular transform")
+    return matrix, origin

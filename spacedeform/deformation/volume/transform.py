@@ -1,21 +1,7 @@
 """A grid's linear transform between index and world space."""
 import numpy as np
 
-from ...geometry.volume import VolumeError
-
-
-def affine_of(grid):
-    """``(A, b)``: world = A @ index + b, for the grid's (linear) transform."""
-    transform = grid.transform
-    if not transform.isLinear:
-        raise VolumeError(f"grid {grid.name!r} has a non-linear transform ({transform.typeName}); "
-                          f"spacedeform handles linear (affine) transforms only")
-    origin = np.array(transform.indexToWorld((0.0, 0.0, 0.0)), dtype=np.float64)
-    columns = [np.array(transform.indexToWorld(tuple(e)), dtype=np.float64) - origin for e in np.eye(3)]
-    matrix = np.stack(columns, axis=1)
-    if not np.isfinite(matrix).all() or abs(np.linalg.det(matrix)) < 1e-300:
-        raise VolumeError(f"grid {grid.name!r} has a singular transform")
-    return matrix, origin
+from ...geometry.volume import affine_of
 
 
 class IndexTransform:
