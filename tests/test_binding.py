@@ -80,7 +80,8 @@ def test_binding_file_round_trip(tmp_path, cage, scan):
     path = tmp_path / "scan.binding.npz"
     binding.save(path)
     loaded = sd.Binding.load(path, geometry=scan, cage=cage)
-    assert loaded.method == "mvc" and loaded.coordinates.parameters == {"dtype": "float32", "gradients": False}
+    assert loaded.method == "mvc" and loaded.coordinates.parameters == binding.coordinates.parameters
+    assert set(loaded.coordinates.parameters) == {"dtype", "gradients", "reevaluated"}
     assert np.array_equal(loaded.coordinates.weights, binding.coordinates.weights)
     assert loaded.source.endswith("scan.ply")
     posed = posed_cage(cage.vertices)

@@ -37,7 +37,7 @@ from ..backend.engine import LANES, NUMPY, resolve_precision, storage_lanes
 from ..backend.kernel_host import KernelHost, KernelOutput, aligned_empty, lane_padded, points_soa, touch_in_background
 from ..backend.progress import progress_bar
 from ..mesh.cage import warn_if_self_intersecting
-from ..mesh.queries import normalized_cage_frame, triangle_distances, triangle_edge_table
+from ..mesh.queries import candidate_triangles, normalized_cage_frame, pair_distances, triangle_edge_table
 from ..tolerances import ON_CAGE
 from .base import Coordinates, as_query_points
 from .method import Method
@@ -50,6 +50,8 @@ TWIN_BLOCK = 1 << 17
 #: slower, the transposes costing more than the row stores they replace).
 POINT_MAJOR_ROWS = 4096
 FOUR_PI = 4.0 * np.pi
+#: Faces whose distances are within this relative difference are tied for the exterior rule.
+TIE = 1e-9
 
 
 def _dot(a, b):
@@ -177,15 +179,20 @@ def interior_numpy(points, k, gradients):
 def nearest_faces(points, k):
     """Per point, the face of the exterior rule (module docstring): the nearest (distance to the
     triangle), then among those equally near the one whose plane the point lies farthest in front
-    of, then the lowest index."""
-    face = np.empty(len(points), dtype=np.int64)
-    block = max(1, TWIN_BLOCK // max(len(k["triangles"]), 1))
-    for start in range(0, len(points), block):
-        distance, height = triangle_distances(points[start:start + block], k["corners"])
-        nearest = distance.min(axis=1, keepdims=True)
-        tied = distance <= nearest * (1 + 1e-9) + 1e-300
-        face[start:start + block] = np.argmax(np.where(tied, height, -np.inf), axis=1)
-    return face
+    of, then the lowest index. Only the few triangles that can be nearest are measured
+    (:func:`~spacedeform.mesh.queries.candidate_triangles`)."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = candidate_triangles(points, k["corners"], slack=TIE)
+    distance, height = pair_distances(points, k["corners"], pairs)
+    point, triangle = pairs
+    starts = np.flatnonzero(np.r_[True, point[1:] != point[:-1]])
+    nearest = np.minimum.reduceat(distance, starts)[np.cumsum(np.r_[False, point[1:] != point[:-1]])]
+    key = np.where(distance <= nearest * (1 + TIE) + 1e-300, height, -np.inf)
+    first = np.lexsort((triangle, -key, point))              # per point: the highest key, then the lowest index
+    chosen = first[np.r_[True, point[first][1:] != point[first][:-1]]]
+    return triangle[chosen]
 
 
 def _face_frame(points, k, face):

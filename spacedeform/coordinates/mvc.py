@@ -50,7 +50,7 @@ _ASIN_RATIO_TAYLOR = np.array([
 
 #: One chunk of coordinates: points ``start:stop``, their ``(m, V)`` weights and, when asked
 #: for, their gradients (three ``(m, V)`` matrices, d/dx, d/dy, d/dz), else None.
-Chunk = namedtuple("Chunk", "start stop weights gradients")
+Chunk = namedtuple("Chunk", "start stop weights gradients reevaluated", defaults=(0,))
 
 
 def mean_value_weights_numpy(points, vertices, triangles, *, gradients=False):
@@ -244,7 +244,8 @@ def _chunk_views(storage, column, count):
 
 def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, progress=True, out=None,
                              gradients=False):
-    """Mean value coordinates chunk by chunk: yields :data:`Chunk` ``(start, stop, weights, gradients)``.
+    """Mean value coordinates chunk by chunk: yields :data:`Chunk` ``(start, stop, weights, gradients,
+    reevaluated)``, the last how many of its points the kernel handed to float64.
 
     ``weights`` is ``(stop - start, V)`` in ``dtype`` (float64 for ``device="numpy"``), a view of
     vertex-major storage; ``gradients`` three such views (or None without ``gradients=True``).
@@ -276,13 +277,13 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
             stop = min(start + chunk, len(points))
             count = stop - start
             column = start if direct else 0
-            host.evaluate(local_points[start:stop], work, column)
+            reevaluated = host.evaluate(local_points[start:stop], work, column)
             weights, derivatives = _chunk_views(work, column, count)
             if out is not None and not direct:
                 out[..., start:stop] = work[..., :count]
                 weights, derivatives = _chunk_views(out, start, count)
             bar.update(count)
-            yield Chunk(start, stop, weights, derivatives)
+            yield Chunk(start, stop, weights, derivatives, reevaluated)
 
 
 def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False):
@@ -307,15 +308,15 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     -------
     Coordinates
         ``weights`` is ``(n, V)`` (a transposed view of vertex-major storage); rows sum to one.
+        ``parameters["reevaluated"]`` counts the points the kernel handed to float64.
     """
     points = as_query_points(points)
     engine, used_dtype = resolve_precision(device, dtype)
     storage = weight_storage(len(points), len(cage.vertices), used_dtype, engine, gradients=gradients)
-    for _ in mean_value_weight_chunks(points, cage, dtype=used_dtype, device=engine, progress=progress,
-                                      out=storage, gradients=gradients):
-        pass
+    reevaluated = sum(chunk.reevaluated for chunk in mean_value_weight_chunks(
+        points, cage, dtype=used_dtype, device=engine, progress=progress, out=storage, gradients=gradients))
     weights, derivatives = _chunk_views(storage, 0, len(points))
-    parameters = {"dtype": used_dtype, "gradients": bool(gradients)}
+    parameters = {"dtype": used_dtype, "gradients": bool(gradients), "reevaluated": int(reevaluated)}
     return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
 

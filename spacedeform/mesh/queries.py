@@ -111,6 +111,36 @@ def triangle_distances(points, corners):
     return distance, height
 
 
+def candidate_triangles(points, corners, slack=1e-9):
+    """``(point, triangle)`` index pairs ``(2, k)``, sorted by point then triangle, holding for each
+    point every triangle (corners ``(T, 3, 3)``) whose distance can be within a factor ``1 + slack``
+    of its nearest: those whose bounding sphere comes no farther than the nearest corner. A few
+    per point near a cage, where :func:`triangle_distances` computes them all."""
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    nearest_corner = cKDTree(corners.reshape(-1, 3)).query(points)[0]           # >= the nearest distance
+    centre = corners.mean(axis=1)
+    radius = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+    pairs = []
+    for rows in _blocks(len(points), len(corners)):
+        lower = np.linalg.norm(points[rows, None, :] - centre, axis=2) - radius     # <= each distance
+        point, triangle = np.nonzero(lower <= nearest_corner[rows, None] * (1 + slack) + 1e-300)
+        pairs.append(np.stack([point + rows.start, triangle]))
+    return np.concatenate(pairs, axis=1) if pairs else np.zeros((2, 0), dtype=np.int64)
+
+
+def pair_distances(points, corners, pairs):
+    """Distance ``(k,)`` of each ``(point, triangle)`` pair (:func:`candidate_triangles`) and the
+    point's signed height above the triangle's plane ``(k,)``: the values of :func:`triangle_distances`."""
+    point, triangle = pairs
+    found = corners[triangle][:, :, None, :]                                      # (k, 3, 1, 3)
+    normal = _unit_normals(corners)[triangle][:, None, :]
+    _, lengths, height = _closest_candidates(np.asarray(points, dtype=np.float64)[point][:, None, :],
+                                             found[:, 0], found[:, 1], found[:, 2], normal)
+    return lengths.min(axis=0)[:, 0], height[:, 0]
+
+
 def closest_cage_points(points, cage):
     """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``."""
     points = np.asarray(points, dtype=np.float64)
