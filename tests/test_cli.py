@@ -96,8 +96,11 @@ def test_info(capsys):
 
 def test_demo_command(tmp_path):
     assert main(["demo", str(tmp_path / "demo"), "--points", "5000", "--quiet"]) == 0
-    for name in ("scan_rest.ply", "scan_deformed.ply", "cage_rest.ply", "cage_posed.ply", "before_after.png"):
+    for name in ("scan_rest.ply", "scan_deformed.ply", "cage_rest.ply", "cage_posed.ply", "before_after.png",
+                 "scan_handles.ply", "cage_handles.ply", "handles_before_after.png", "cage_auto.ply",
+                 "scan_auto_cage.ply", "auto_cage_before_after.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0, name
+    sd.Cage.load(tmp_path / "demo" / "cage_auto.ply")        # a valid cage
     assert (tmp_path / "demo" / "before_after.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

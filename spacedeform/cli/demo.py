@@ -17,6 +17,7 @@ from ..geometry import TriangleMesh, Volume
 from ..io import write
 from ..io.atomic import atomic_output
 from ..mesh.cage import Cage
+from ..mesh.make_cage import make_cage
 
 __all__ = ["run_demo", "before_after_picture", "handles_demo", "volume_demo"]
 
@@ -163,7 +164,8 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
     outdir : str or os.PathLike
         Output folder, created if needed. Receives ``scan_rest.ply``, ``scan_deformed.ply``,
         ``cage_rest.ply``, ``cage_posed.ply`` and ``before_after.png``; ``scan_handles.ply``,
-        ``cage_handles.ply`` and ``handles_before_after.png`` (:func:`handles_demo`); and the volume's.
+        ``cage_handles.ply`` and ``handles_before_after.png`` (:func:`handles_demo`); ``cage_auto.ply``,
+        ``scan_auto_cage.ply`` and ``auto_cage_before_after.png`` (:func:`auto_cage_demo`); and the volume's.
     n_points : int
         Number of points of the synthetic scan.
     device : str, optional
@@ -231,6 +233,17 @@ def run_demo(outdir, *, n_points=300_000, device=None, dtype="float32", progress
           flush=True)
 
     try:
+        import pymeshlab  # noqa: F401
+    except ImportError:
+        print("automatic cage: skipped (pymeshlab is not installed: pip install pymeshlab)", flush=True)
+    else:
+        paths.update(auto_cage_demo(outdir, scan, device=device, dtype=dtype, progress=progress))
+        t0 = step("auto_cage", t0)
+        print(f"automatic cage: a 150-vertex cage wrapped around the scan (sd.make_cage), bent and deformed; "
+              f"cage_auto.ply, scan_auto_cage.ply, auto_cage_before_after.png ... {timings['auto_cage']:.2f} s",
+              flush=True)
+
+    try:
         import pyopenvdb  # noqa: F401
     except ImportError:
         print("volume: skipped (OpenVDB's Python module is not installed)", flush=True)
@@ -272,6 +285,28 @@ def handles_demo(outdir, scan, cage, *, device=None, dtype="float32", progress=T
         outdir / "handles_before_after.png", scan, moved, cage.vertices, posed, cage.triangles,
         titles=("rest, three handles (red)", "posed by moving one handle"), markers=(handles, targets),
         suptitle="its cage posed by three handles (ARAP)")
+    return paths
+
+
+def auto_cage_demo(outdir, scan, *, device=None, dtype="float32", progress=True):
+    """The scan caged automatically (:func:`~spacedeform.make_cage`, about 150 vertices) with no cage
+    given, the cage bent by the demo's pose and the scan deformed through it. Writes ``cage_auto.ply``,
+    ``scan_auto_cage.ply`` and ``auto_cage_before_after.png``; returns the paths."""
+    from spacedeform.datasets import posed_cage
+
+    outdir = Path(outdir)
+    cage = make_cage(scan, vertices=150)
+    for note in cage.notes:
+        print(f"  {note}", flush=True)
+    posed = posed_cage(cage.vertices)
+    moved = deform(scan, cage, posed, method="mvc", device=device, dtype=dtype, progress=progress)
+    paths = {"cage_auto": outdir / "cage_auto.ply", "scan_auto_cage": outdir / "scan_auto_cage.ply"}
+    write(paths["cage_auto"], TriangleMesh(cage.vertices, cage.triangles))
+    write(paths["scan_auto_cage"], moved)
+    paths["auto_cage_before_after"] = before_after_picture(
+        outdir / "auto_cage_before_after.png", scan, moved, cage.vertices, posed, cage.triangles,
+        titles=(f"rest, its automatic cage ({len(cage.vertices)} vertices)", "deformed"),
+        suptitle="an automatic cage (alpha wrap), bent and twisted")
     return paths
 
 
