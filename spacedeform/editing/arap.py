@@ -213,15 +213,16 @@ class RigidityEnergy:
     def start(self, rotation):
         """Before a solve: the smooth-rotation term's rotations all set to ``rotation`` (the start's)."""
         if self.coupling is not None:
-            self.previous = np.broadcast_to(rotation, self.previous.shape).copy()
+            self.previous = np.broadcast_to(rotation.T, self.previous.shape).copy()
 
     def rotations(self, positions):
         """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
         smooth-rotation term, one colour class after another from the last rotations)."""
-        return self.rotations_for(self.covariances(positions))
+        return self.rotations_for(self.covariances(positions)).transpose(0, 2, 1)
 
     def rotations_for(self, covariance):
-        """The local step from the covariances ``(R, 3, 3)`` of :meth:`covariances`."""
+        """The local step from the transposed covariances of :meth:`covariances`: the transposed
+        rotations ``R_r^T`` (the rotation closest to ``S^T`` is ``R^T``), as :meth:`rhs` takes them."""
         if self.coupling is None:
             return self.local_step(covariance)
         rotations = self.previous.copy()
@@ -232,16 +233,19 @@ class RigidityEnergy:
         return rotations
 
     def covariances(self, positions):
-        """``(R, 3, 3)``: ``S_r = sum w (p_a - p_b) (rest_a - rest_b)^T`` over each rotation's terms."""
-        return (self.edges_to_rotations.T @ positions).reshape(-1, 3, 3).transpose(0, 2, 1)
+        """``(R, 3, 3)`` contiguous, the transposes ``S_r^T`` of the covariances ``S_r = sum w (p_a -
+        p_b) (rest_a - rest_b)^T`` over each rotation's terms: in this layout the local step and the
+        right-hand side need no transposed copies (2-3 MB each an iteration at 41k vertices)."""
+        return (self.edges_to_rotations.T @ positions).reshape(-1, 3, 3)
 
     def rhs(self, rotations):
-        """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for ``rotations``."""
-        return self.edges_to_rotations @ rotations.transpose(0, 2, 1).reshape(-1, 3)
+        """The global step's right-hand side ``D^T W (R e)`` ``(V, 3)`` for the transposed rotations
+        ``R_r^T`` of :meth:`rotations_for`."""
+        return self.edges_to_rotations @ rotations.reshape(-1, 3)
 
     def total(self, positions, rotations, covariance):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` (their covariances
-        ``covariance``) and ``rotations``, as ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a -
+        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` (their transposed
+        covariances ``covariance``) and the transposed ``rotations``, as ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a -
         rest_b||^2``, plus the smooth-rotation term where there is one."""
         stretched = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
         turned = float(np.einsum("rij,rij->", rotations, covariance))
