@@ -122,10 +122,15 @@ def candidate_triangles(points, corners, slack=1e-9):
     nearest_corner = cKDTree(corners.reshape(-1, 3)).query(points)[0]           # >= the nearest distance
     centre = corners.mean(axis=1)
     radius = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+    centre_squared = np.einsum("ij,ij->i", centre, centre)
     pairs = []
     for rows in _blocks(len(points), len(corners)):
-        lower = np.linalg.norm(points[rows, None, :] - centre, axis=2) - radius     # <= each distance
-        point, triangle = np.nonzero(lower <= nearest_corner[rows, None] * (1 + slack) + 1e-300)
+        # |x - centre| - radius <= each distance: kept where |x - centre|^2 <= (bound + radius)^2
+        p = points[rows]
+        magnitude = np.einsum("ij,ij->i", p, p)[:, None] + centre_squared        # bounds the rounding
+        squared = magnitude - 2.0 * (p @ centre.T)
+        reach = nearest_corner[rows, None] * (1 + slack) + 1e-300 + radius
+        point, triangle = np.nonzero(squared <= reach * reach + 1e-12 * magnitude)
         pairs.append(np.stack([point + rows.start, triangle]))
     return np.concatenate(pairs, axis=1) if pairs else np.zeros((2, 0), dtype=np.int64)
 
