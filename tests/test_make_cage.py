@@ -263,3 +263,25 @@ def test_the_shared_bunny_scan_binds_with_every_method(engine):
         moved = binding.apply(cage.vertices).points
         assert np.isfinite(moved).all(), name
         np.testing.assert_allclose(moved, sample, atol=0.02 * cage.scale, err_msg=name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("relative", ["scans/armadillo.obj", "pointclouds/autzen_trim.laz", "pointclouds/bunny.pcd",
+                                      "vdb/smoke.vdb", "vdb/sphere.vdb"])
+def test_every_shared_input_gets_a_valid_enclosing_cage(relative, tmp_path, engine):
+    """The issue's inputs beside the bunny: each cage passes validate-cage, encloses every input point
+    with the margin (checked here by winding numbers and distances) and binds (MVC, on the device)."""
+    from spacedeform.mesh.cage import validate_cage_file
+    from spacedeform.mesh.make_cage import _input_of
+
+    geometry = sd.read(shared_data(relative))
+    cage = sd.make_cage(geometry, vertices=100)
+    sd.write(tmp_path / "cage.obj", sd.TriangleMesh(cage.vertices, cage.triangles))
+    ok, text = validate_cage_file(tmp_path / "cage.obj")
+    assert ok, text
+    assert "self-intersecting" not in text
+    points = _input_of(geometry)[0]
+    assert_encloses(cage, points, default_margin(points))
+    sample = points[np.random.default_rng(1).choice(len(points), min(500, len(points)), replace=False)]
+    np.testing.assert_allclose(sd.bind(sample, cage, device=engine, progress=False).apply(cage.vertices), sample,
+                               atol=1e-4 * cage.scale)
