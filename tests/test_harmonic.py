@@ -427,3 +427,36 @@ def test_interpolation_partition():
     np.testing.assert_allclose(np.asarray(T.sum(axis=1)).ravel(), 1)
     for d in dT:
         np.testing.assert_allclose(np.asarray(d.sum(axis=1)).ravel(), 0, atol=1e-12)
+
+
+def test_correction_kernel_matches_its_twin(engine):
+    """kernels/correction.cl (one work-item per row) against the NumPy twin, on a harmonic bind's raw
+    rows: the same corrected weights and the same reproduction errors, to the solver's tolerance."""
+    import spacedeform.coordinates.harmonic.coordinates as harmonic
+
+    if not engine.has_float64:
+        pytest.skip("the correction kernel is float64: the twin runs on devices without it")
+    cage = ico_cage(2)
+    points = inside_points(cage, 2000, np.random.default_rng(5))
+    captured = {}
+    original = harmonic.positive_correction
+
+    def capture(w, d, row, indptr, n, engine=None):
+        captured.update(w=w, d=d, row=row, indptr=indptr, n=n)
+        return original(w, d, row, indptr, n, engine)
+
+    harmonic.positive_correction = capture
+    try:
+        sd.harmonic_coordinates(points, cage, resolution=16, progress=False, device=engine)
+    finally:
+        harmonic.positive_correction = original
+    arguments = (captured["w"], captured["d"], captured["row"], captured["indptr"], captured["n"])
+    twin, twin_error = harmonic._positive_correction(*arguments)
+    kernel, kernel_error = harmonic.positive_correction(*arguments, engine)
+    np.testing.assert_allclose(kernel, twin, atol=1e-9)
+    assert np.all(kernel >= 0)
+    rows = np.repeat(np.arange(captured["n"]), np.diff(captured["indptr"]))
+    np.testing.assert_allclose(np.bincount(rows, weights=kernel), 1.0, atol=1e-12)
+    converged = twin_error <= harmonic.CORRECTION_TOLERANCE
+    assert converged.any() and np.all(kernel_error[converged] <= 1e-11)
+    assert kernel_error.max() <= 10 * twin_error.max() + 1e-12

@@ -11,7 +11,7 @@ dropped and the rows corrected.
 import numpy as np
 from scipy import sparse
 
-from ...backend.engine import resolve_precision
+from ...backend.engine import NUMPY, resolve_device, resolve_precision
 from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
 from ...mesh.queries import normalized_cage_frame
@@ -29,6 +29,10 @@ CORRECTION_FLOOR = 1e-3
 CORRECTION_ITERATIONS = 60
 #: The row correction stops when the point is reproduced to this (cage sizes).
 CORRECTION_TOLERANCE = 1e-13
+#: Halvings of the correction's line search at most.
+CORRECTION_SEARCH_STEPS = 30
+#: Stored weights per pass of the correction kernel (its buffers: about 40 bytes each).
+CORRECTION_CHUNK = 1 << 23
 #: Step of the finite differences giving MVC gradients outside the cage (cage sizes).
 MVC_GRADIENT_STEP = 1e-5
 
@@ -70,7 +74,7 @@ class HarmonicGrid:
         label = self.cell_labels[cell[:, 2], cell[:, 1], cell[:, 0]]
         return on_grid & (label != 0)
 
-    def coordinates(self, points, *, gradients=False, threshold=None):
+    def coordinates(self, points, *, gradients=False, threshold=None, device=None):
         """Coordinates of any points by trilinear look-up in the solved grid.
 
         Parameters
@@ -81,6 +85,8 @@ class HarmonicGrid:
         threshold : float, optional
             Weights below it are dropped and rows corrected as at bind (default: the bind's);
             0 keeps the raw interpolated values.
+        device : optional
+            Where the row correction runs (as for :func:`harmonic_coordinates`).
 
         Returns
         -------
@@ -95,7 +101,8 @@ class HarmonicGrid:
         T, dT = interpolation_matrices(self.grid, points[rows], gradients=gradients)
         weights = (T @ self.values).tocsr()
         grads = [(d @ self.values).tocsr() for d in dT] if gradients else None
-        weights, grads = sparse_weights(weights, grads, points[rows], self.cage, threshold)
+        weights, grads = sparse_weights(weights, grads, points[rows], self.cage, threshold,
+                                        engine=resolve_device(device))
         weights = _scatter_rows(weights, rows, len(points))
         grads = None if grads is None else [_scatter_rows(g, rows, len(points)) for g in grads]
         return Coordinates(weights, self.cage, "harmonic", {"threshold": threshold}, gradients=grads,
@@ -108,14 +115,15 @@ def _scatter_rows(matrix, rows, n):
     return sparse.csr_matrix((matrix.data, (rows[matrix.row], matrix.col)), shape=(n, matrix.shape[1]))
 
 
-def sparse_weights(weights, gradients, points, cage, threshold, report=None):
+def sparse_weights(weights, gradients, points, cage, threshold, report=None, engine=None):
     """Drop weights below ``threshold`` and correct each row (module doc of :func:`harmonic_coordinates`).
 
     ``weights`` is a sparse (n, V) matrix of raw interpolated values; ``gradients`` three such
     matrices or None. Returns CSR matrices (the gradients on the weights' pattern). ``report``
     (a dict), if given, receives ``unreproduced`` (rows whose point the correction could not
     reproduce to CORRECTION_TOLERANCE) and ``reproduction_deviation`` (their largest error, in
-    cage sizes).
+    cage sizes). The correction runs in ``kernels/correction.cl`` on ``engine`` where it has float64,
+    else in its NumPy twin.
     """
     weights = sparse.csr_matrix(weights)
     if report is not None:
@@ -129,7 +137,7 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None):
     row = np.repeat(np.arange(n), np.diff(weights.indptr))
     local_points, local_vertices = normalized_cage_frame(cage, points)
     d = local_vertices[weights.indices] - local_points[row]                   # (nnz, 3)
-    corrected, deviation = _positive_correction(weights.data.astype(np.float64), d, row, weights.indptr, n)
+    corrected, deviation = positive_correction(weights.data.astype(np.float64), d, row, weights.indptr, n, engine)
     if report is not None:
         bad = deviation > CORRECTION_TOLERANCE
         report.update(unreproduced=int(bad.sum()),
@@ -155,6 +163,39 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None):
         out.append(sparse.csr_matrix((values.astype(weights.dtype), weights.indices, weights.indptr),
                                      shape=weights.shape))
     return weights, out
+
+
+def positive_correction(w, d, row, indptr, n, engine=None):
+    """The row correction of :func:`_positive_correction` (its twin) in the OpenCL kernel
+    ``kernels/correction.cl``, one work-item per row, on ``engine`` when it has float64; else the
+    twin. Returns the corrected weights and each row's remaining reproduction error."""
+    if engine is None or engine == NUMPY or not engine.has_float64:
+        return _positive_correction(w, d, row, indptr, n)
+    import pyopencl as cl
+
+    program = engine.program("correction", "float64", ITERATIONS=CORRECTION_ITERATIONS,
+                             CORRECTION_TOL=repr(CORRECTION_TOLERANCE), SEARCH_STEPS=CORRECTION_SEARCH_STEPS)
+    kernel = cl.Kernel(program, "positive_correction")
+    context, queue, flags = engine.context, engine.queue, cl.mem_flags
+    indptr = np.asarray(indptr, dtype=np.int64)
+    out, deviation = np.empty_like(w), np.zeros(n)
+    first = 0
+    while first < n:           # rows in passes of about CORRECTION_CHUNK stored weights
+        last = max(int(np.searchsorted(indptr, indptr[first] + CORRECTION_CHUNK, side="right")) - 1, first + 1)
+        last = min(last, n)
+        begin, end = int(indptr[first]), int(indptr[last])
+        local_indptr = indptr[first:last + 1] - begin
+        buffers = [cl.Buffer(context, flags.READ_ONLY | flags.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
+                   for a in (w[begin:end], d[begin:end], local_indptr)]
+        weights_out = cl.Buffer(context, flags.WRITE_ONLY, max(end - begin, 1) * 8)
+        deviation_out = cl.Buffer(context, flags.WRITE_ONLY, (last - first) * 8)
+        kernel(queue, (last - first,), None, *buffers, weights_out, deviation_out, np.int32(last - first))
+        if end > begin:
+            cl.enqueue_copy(queue, out[begin:end], weights_out)
+        cl.enqueue_copy(queue, deviation[first:last], deviation_out)
+        first = last
+    queue.finish()
+    return out, deviation
 
 
 def _positive_correction(w, d, row, indptr, n):
@@ -223,7 +264,8 @@ def _positive_correction(w, d, row, indptr, n):
             trial = base[trying] + t * step[trying]
             sub = entries(active[trying])
             F_trial = evaluate(trial, *sub)[2]
-            ok = F_trial <= F[trying] + 1e-4 * t * slope[trying]
+            # Armijo's decrease, or one below F's rounding (near the optimum: Newton's full step)
+            ok = (F_trial <= F[trying] + 1e-4 * t * slope[trying]) | (-slope[trying] <= 1e-15 * (np.abs(F[trying]) + 1))
             new[trying[ok]] = trial[ok]
             trying = trying[~ok]
             if trying.size == 0:
@@ -410,7 +452,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     grads = ([sparse.hstack(g, format="csr") + d @ known for g, d in zip(raw_gradients, dT)]
              if gradients else None)
     report = {}
-    weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold, report)
+    weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold, report, engine=engine)
     weights = _scatter_rows(weights, rows, len(points))
     grads = None if grads is None else [_scatter_rows(g, rows, len(points)) for g in grads]
 
