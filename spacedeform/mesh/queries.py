@@ -5,10 +5,13 @@ Every method and stage asks these questions through this module, so that each ha
 """
 import numpy as np
 
+from ..backend.engine import NUMPY, resolve_device
 from ..tolerances import AMBIGUOUS_WINDING
 
 #: Point x triangle pairs per NumPy block.
 BLOCK = 1 << 20
+#: Winding numbers of at least this many point x triangle pairs are computed by the kernel.
+KERNEL_PAIRS = 1 << 20
 
 
 def normalized_cage_frame(cage, points):
@@ -31,16 +34,44 @@ def _blocks(n, triangles):
     return (slice(start, min(start + step, n)) for start in range(0, n, step))
 
 
-def winding_numbers(points, cage):
+def winding_numbers(points, cage, *, device=None):
     """Generalized winding numbers ``(n,)`` float64 of ``points`` with respect to ``cage``: the sum
     of the signed solid angles of its triangles over 4 pi (1 inside, 0 outside, 1/2 on the
-    surface; Van Oosterom & Strackee's formula, Jacobson et al. 2013), in the cage's normalized frame."""
+    surface; Van Oosterom & Strackee's formula, Jacobson et al. 2013), in the cage's normalized frame.
+    In the float64 OpenCL kernel ``kernels/winding.cl`` on ``device`` (as the coordinates take it;
+    the default device when None) for more than KERNEL_PAIRS point-triangle pairs, else, or where
+    the device has no float64, in NumPy (:func:`winding_numbers_numpy`)."""
     local, vertices = normalized_cage_frame(cage, np.asarray(points, dtype=np.float64))
-    corners = [vertices[cage.triangles[:, k]] for k in range(3)]
+    corners = vertices[cage.triangles]
+    engine = None if len(local) * len(corners) < KERNEL_PAIRS else resolve_device(device)
+    if engine is None or engine == NUMPY or not engine.has_float64:
+        return winding_numbers_numpy(local, corners)
+    import pyopencl as cl
+
+    kernel = cl.Kernel(engine.program("winding", "float64"), "winding_numbers")
+    flags = cl.mem_flags
     out = np.empty(len(local))
-    for rows in _blocks(len(local), len(cage.triangles)):
+    step = max(1, min(len(local), int(engine.device.max_mem_alloc_size) // 24))
+    corner_buffer = cl.Buffer(engine.context, flags.READ_ONLY | flags.COPY_HOST_PTR,
+                              hostbuf=np.ascontiguousarray(corners))
+    for start in range(0, len(local), step):
+        part = np.ascontiguousarray(local[start:start + step])
+        point_buffer = cl.Buffer(engine.context, flags.READ_ONLY | flags.COPY_HOST_PTR, hostbuf=part)
+        out_buffer = cl.Buffer(engine.context, flags.WRITE_ONLY, part.nbytes // 3)
+        kernel(engine.queue, (len(part),), None, point_buffer, corner_buffer, np.int32(len(part)),
+               np.int32(len(corners)), out_buffer)
+        cl.enqueue_copy(engine.queue, out[start:start + len(part)], out_buffer)
+    engine.queue.finish()
+    return out
+
+
+def winding_numbers_numpy(local, corners):
+    """The NumPy twin of ``kernels/winding.cl``: winding numbers of normalized points ``local``
+    ``(n, 3)`` for the triangles ``corners`` ``(T, 3, 3)`` of the same frame."""
+    out = np.empty(len(local))
+    for rows in _blocks(len(local), len(corners)):
         p = local[rows, None, :]
-        a, b, c = (corner[None] - p for corner in corners)
+        a, b, c = (corners[None, :, k] - p for k in range(3))
         la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
         det = _dot(a, np.cross(b, c))
         denominator = la * lb * lc + _dot(a, b) * lc + _dot(a, c) * lb + _dot(b, c) * la
