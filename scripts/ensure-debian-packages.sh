@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install the Debian packages of DESIGN.md's recipe when any is missing (as root), or say what to run.
 set -euo pipefail
-packages="pocl-opencl-icd ocl-icd-libopencl1 python3-openvdb python3-venv libusb-1.0-0 libopenvdb-tools"
+packages="pocl-opencl-icd ocl-icd-libopencl1 python3-openvdb python3-venv libusb-1.0-0 libopenvdb-tools libgl1 libegl1"
 missing=""
 for p in $packages; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"
