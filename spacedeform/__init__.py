@@ -1,6 +1,7 @@
 """spacedeform: cage-based space deformation of meshes, polygon soups, point clouds and volumes,
 with cage coordinates computed by OpenCL kernels (on CPUs through PoCL, and on GPUs)."""
 from .backend.engine import DeviceError
+from .backend.memory import ResourceError
 from .coordinates import (METHODS, Coordinates, green_coordinates, harmonic_coordinates, mean_value_coordinates,
                           positive_mean_value_coordinates)
 from .deformation.binding import Binding, BindingError, bind
@@ -17,8 +18,8 @@ from .version import __version__
 
 __all__ = [
     "ARAP", "CagePoser", "LaplacianEditor", "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
-    "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "TetMesh", "TriangleMesh", "Volume", "bind",
-    "deform", "make_cage", "tetrahedralize",
+    "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "ResourceError", "TetMesh", "TriangleMesh", "Volume",
+    "bind", "deform", "make_cage", "tetrahedralize",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates",
     "read", "write", "__version__",
 ]

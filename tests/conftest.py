@@ -112,3 +112,8 @@ def pytest_report_header(config):
     default = "none" if engine is None else ("numpy (the NumPy twin)" if engine == "numpy" else engine.name)
     listing = "; ".join(f"{p}:{d} {device.name.strip()}" for p, d, device in opencl_devices()) or "none"
     return [f"spacedeform default device: {default}", f"OpenCL devices: {listing}"]
+
+
+def pytest_addoption(parser):
+    parser.addoption("--fuzz-cases", type=int, default=16,
+                     help="damaged variants of each file in tests/test_fuzz.py (default 16; a long run: 200)")

@@ -118,6 +118,8 @@ def check_corrected(coords, points, cage, rng):
     assert np.abs(np.asarray(W.sum(axis=1)).ravel() - 1).max() < 1e-6
     check_affine(coords, points, cage, rng, tol=1e-6)
     assert coords.parameters["reproduction_deviation"] < 1e-7
+    stages = coords.parameters["stage_seconds"]
+    assert set(stages) == {"classify", "boundary", "solve", "weights"} and min(stages.values()) >= 0
 
 
 # --- invariants --------------------------------------------------------------------------------

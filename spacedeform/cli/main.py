@@ -4,9 +4,11 @@ Every command exits 0 on success; on failure it prints one line ``spacedeform: e
 stderr, exits 1 and leaves no output file (all writes are atomic).
 """
 import argparse
+import os
 import sys
 import time
 import warnings
+from contextlib import contextmanager
 
 import numpy
 
@@ -26,10 +28,13 @@ from ..mesh.make_cage import make_cage
 from ..mesh.operators import WEIGHTS
 from ..notes import Note
 from ..backend.engine import device_report
+from ..backend.memory import ENVIRONMENT_VARIABLE, format_bytes, memory_budget, parse_size
 from ..version import __version__
 from .demo import run_demo
 
-_FAILURES = (ValueError, TypeError, OSError, RuntimeError)
+_FAILURES = (ValueError, TypeError, OSError, RuntimeError, MemoryError)
+#: The commands that allocate in proportion to their input: they take --memory-limit.
+ALLOCATING = ("deform", "bind", "apply", "pose", "edit", "fit", "cage", "demo")
 
 
 def _flagged_options():
@@ -240,6 +245,8 @@ def _info(args):
     print(f"spacedeform {__version__}, numpy {numpy.__version__}, python {sys.version.split()[0]}")
     for line in device_report():
         print(line)
+    budget, source = memory_budget()
+    print(f"memory budget: {format_bytes(budget)} ({source}; ${ENVIRONMENT_VARIABLE} or --memory-limit lowers it)")
 
 
 def _demo(args):
@@ -343,7 +350,36 @@ def build_parser():
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
     _add_quiet(p)
     p.set_defaults(run=_demo)
+    for name in ALLOCATING:
+        commands.choices[name].add_argument(
+            "--memory-limit", type=_memory_size, default=None, metavar="SIZE",
+            help=f"memory budget: bytes or a size such as 8G (default: ${ENVIRONMENT_VARIABLE}, else the memory "
+                 f"available); work that would need more is refused before it starts")
     return parser
+
+
+def _memory_size(text):
+    """argparse type of --memory-limit: ``text``, once it reads as a size."""
+    try:
+        parse_size(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
+
+
+@contextmanager
+def _memory_limit(limit):
+    """``$SPACEDEFORM_MEMORY_LIMIT`` set to ``limit`` (when given) for the block, then restored."""
+    previous = os.environ.get(ENVIRONMENT_VARIABLE)
+    if limit:
+        os.environ[ENVIRONMENT_VARIABLE] = limit
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop(ENVIRONMENT_VARIABLE, None)
+        else:
+            os.environ[ENVIRONMENT_VARIABLE] = previous
 
 
 def _print_warning(message, category, filename, lineno, file=None, line=None):
@@ -355,7 +391,7 @@ def _print_warning(message, category, filename, lineno, file=None, line=None):
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _memory_limit(getattr(args, "memory_limit", None)):
             warnings.showwarning = _print_warning
             warnings.simplefilter("ignore" if getattr(args, "quiet", False) else "always", Note)
             warnings.filterwarnings("ignore", message="Non-empty compiler output")   # pyopencl's build log

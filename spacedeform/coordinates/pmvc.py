@@ -44,6 +44,7 @@ from ..backend.progress import progress_bar
 from ..mesh.cage import warn_if_self_intersecting
 from ..mesh.queries import inside_cage, normalized_cage_frame
 from .base import as_query_points
+from .footprint import check_pmvc_memory
 from .method import Method, Option
 from .outside import FORMS, OUTSIDE_POLICIES, AnchoredCoordinates, apply_outside_policy, check_outside_policy
 
@@ -405,6 +406,7 @@ def positive_mean_value_coordinates(points, cage, *, resolution=32, dtype="float
     warn_if_self_intersecting(cage, "positive mean value coordinates")
     resolution = int(resolution)
     engine, used_dtype = resolve_precision(device, dtype)
+    check_pmvc_memory(len(points), cage, resolution, used_dtype, engine)
     local_points, local_vertices = normalized_cage_frame(cage, points)
     n = len(points)
     if engine == NUMPY:

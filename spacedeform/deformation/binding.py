@@ -13,11 +13,14 @@ import numpy as np
 from scipy import sparse
 
 from ..coordinates.base import Coordinates
+from ..coordinates.footprint import check_dense_weights
 from ..coordinates.outside import deformed_points, needs_rest_points
+from ..backend.memory import ResourceError, check_memory
 from ..coordinates.registry import method_named
 from ..geometry.foreign import from_foreign
 from ..geometry.kinds import PointCloud
 from ..io.atomic import atomic_output
+from ..io.errors import irregular_file
 from ..mesh.cage import Cage, as_cage, posed_positions
 from ..version import __version__
 from .fitting import fitted_pose
@@ -159,49 +162,108 @@ class Binding:
 
     @classmethod
     def load(cls, path, *, geometry=None, cage=None):
-        """Read a binding file; refuses a mismatched ``cage`` or ``geometry`` when given."""
+        """Read a binding file; refuses a mismatched ``cage`` or ``geometry`` when given, and a damaged
+        file (a BindingError naming what is wrong)."""
         name = os.fspath(path)
+        kind = irregular_file(name)
+        if kind:
+            raise BindingError(f"{name}: is {kind}, not a binding file")
+        arrays = _read_arrays(name)
+        missing = {"header", "cage_vertices", "cage_triangles"} - set(arrays)
+        if missing or not {"weights", "weights.data"} & set(arrays):
+            raise BindingError(f"{name}: not a spacedeform binding (missing {sorted(missing) or ['weights']})")
+        header = _read_header(name, arrays["header"])
         try:
-            with np.load(name, allow_pickle=False) as archive:
-                files = set(archive.files)
-                missing = {"header", "cage_vertices", "cage_triangles"} - files
-                if missing or not {"weights", "weights.data"} & files:
-                    raise BindingError(f"{name}: not a spacedeform binding (missing "
-                                       f"{sorted(missing) or ['weights']})")
-                header = json.loads(archive["header"].tobytes().decode())
-                vertices, triangles = archive["cage_vertices"], archive["cage_triangles"]
-                matrices = {key: _load_matrix(archive, key) for key in
-                            ["weights", "face_weights"] + [f"{p}_{a}" for p in ("gradients", "face_gradients")
-                                                           for a in "xyz"]}
-                inside = archive["inside"] if "inside" in files else None
-                weights = matrices["weights"]
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
-            if isinstance(error, (BindingError, FileNotFoundError)):
-                raise
-            raise BindingError(f"{name}: unreadable binding file, truncated or not a binding ({error})") from None
-        if header.get("format") != FORMAT:
-            raise BindingError(f"{name}: not a spacedeform binding file")
-        if header.get("version") != FORMAT_VERSION:
-            raise BindingError(f"{name}: binding format version {header.get('version')}, this spacedeform "
-                               f"reads version {FORMAT_VERSION}")
-        rest = Cage(vertices, triangles)
+            rest = Cage(arrays["cage_vertices"], arrays["cage_triangles"])
+        except (ValueError, TypeError) as error:
+            raise BindingError(f"{name}: the stored cage is not valid ({error})") from None
         if rest.hash() != header["cage_sha256"]:
             raise BindingError(f"{name}: the stored cage does not match its recorded hash (corrupt file)")
         if cage is not None and as_cage(cage).hash() != rest.hash():
             raise BindingError(f"{name}: the binding was made for another rest cage "
                                f"({len(rest.vertices)} vertices, hash {rest.hash()[:12]})")
-        if weights.shape != (header["point_count"], len(rest.vertices)):
-            raise BindingError(f"{name}: weights have shape {weights.shape}, expected "
-                               f"({header['point_count']}, {len(rest.vertices)})")
+        n = header["point_count"]
+        matrices = {}
+        for prefix, columns in (("weights", len(rest.vertices)), ("face_weights", len(rest.triangles)),
+                                ("gradients", len(rest.vertices)), ("face_gradients", len(rest.triangles))):
+            for key in ([prefix] if prefix.endswith("weights") else [f"{prefix}_{a}" for a in "xyz"]):
+                matrices[key] = _load_matrix(name, arrays, key, (n, columns))
+        if matrices["weights"] is None:
+            raise BindingError(f"{name}: the weights are missing")
+        inside = arrays.get("inside")
+        if inside is not None and (inside.dtype != bool or inside.shape != (n,)):
+            raise BindingError(f"{name}: 'inside' must be ({n},) booleans, it is {inside.dtype} {inside.shape}")
         gradients, face_gradients = ([matrices[f"{p}_{a}"] for a in "xyz"] for p in ("gradients", "face_gradients"))
-        coordinates = Coordinates(weights, rest, header["method"], header["parameters"],
-                                  gradients=None if gradients[0] is None else gradients,
-                                  face_weights=matrices["face_weights"],
-                                  face_gradients=None if face_gradients[0] is None else face_gradients,
-                                  inside=inside)
-        binding = cls(coordinates, None, source=header.get("source"),
-                      points_sha256=header["points_sha256"])
+        for what, parts in (("gradients", gradients), ("face_gradients", face_gradients)):
+            if any(part is None for part in parts) and any(part is not None for part in parts):
+                raise BindingError(f"{name}: {what} are missing some of their x, y, z matrices")
+        try:
+            coordinates = Coordinates(matrices["weights"], rest, header["method"], header["parameters"],
+                                      gradients=None if gradients[0] is None else gradients,
+                                      face_weights=matrices["face_weights"],
+                                      face_gradients=None if face_gradients[0] is None else face_gradients,
+                                      inside=inside)
+        except ValueError as error:
+            raise BindingError(f"{name}: {error}") from None
+        binding = cls(coordinates, None, source=header.get("source"), points_sha256=header["points_sha256"])
         return binding.attach(geometry) if geometry is not None else binding
+
+
+#: Header keys of a binding file and their types.
+_HEADER_TYPES = {"format": str, "version": int, "method": str, "parameters": dict, "cage_sha256": str,
+                 "point_count": int, "points_sha256": str}
+
+
+def _read_arrays(name):
+    """Every array of a binding file (an .npz: a zip of .npy members) by name. Each member's .npy header
+    is checked against the member's size before NumPy reads it, so that no member allocates more than it
+    holds, and their total against the memory budget; a damaged archive is a BindingError."""
+    try:
+        with zipfile.ZipFile(name) as archive:
+            total = 0
+            for info in archive.infolist():
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    if version not in ((1, 0), (2, 0)):
+                        raise ValueError(f"member {info.filename!r} has .npy format version {version}")
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(member)
+                    data = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                    if dtype.hasobject or member.tell() + data != info.file_size:
+                        raise ValueError(f"member {info.filename!r}: a {dtype} array of shape {shape} in "
+                                         f"{info.file_size} bytes")
+                total += info.file_size
+        check_memory(total, f"reading the binding {name}", "free memory or raise the memory limit")
+        with np.load(name, allow_pickle=False) as archive:
+            return {key: archive[key] for key in archive.files}
+    except (BindingError, ResourceError):
+        raise
+    except Exception as error:     # noqa: B902 - zipfile, zlib and NumPy's header parser raise many kinds
+        raise BindingError(f"{name}: unreadable binding file, truncated or not a binding ({type(error).__name__}: "
+                           f"{error})") from None
+
+
+def _read_header(name, raw):
+    """The JSON header of a binding file, its keys and their types checked."""
+    try:
+        header = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, ValueError) as error:
+        raise BindingError(f"{name}: the binding header is not JSON ({error})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise BindingError(f"{name}: not a spacedeform binding file")
+    if header.get("version") != FORMAT_VERSION:
+        raise BindingError(f"{name}: binding format version {header.get('version')}, this spacedeform "
+                           f"reads version {FORMAT_VERSION}")
+    for key, kind in _HEADER_TYPES.items():
+        value = header.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise BindingError(f"{name}: the binding header's {key!r} is {value!r}, not a {kind.__name__}")
+    try:
+        method_named(header["method"])
+    except ValueError as error:
+        raise BindingError(f"{name}: {error}") from None
+    return header
 
 
 def _store_matrix(arrays, name, matrix):
@@ -214,14 +276,28 @@ def _store_matrix(arrays, name, matrix):
         arrays[name] = matrix
 
 
-def _load_matrix(archive, name):
-    """A matrix stored by :func:`_store_matrix`, or None when absent."""
-    if name in archive.files:
-        return archive[name]
-    if f"{name}.data" in archive.files:
-        parts = [archive[f"{name}.{part}"] for part in ("data", "indices", "indptr", "shape")]
-        return sparse.csr_matrix(tuple(parts[:3]), shape=tuple(parts[3]))
-    return None
+def _load_matrix(name, arrays, key, shape):
+    """The matrix ``key`` stored by :func:`_store_matrix`, or None when absent; a BindingError when it is
+    not a finite float matrix of ``shape`` (a valid CSR matrix, if sparse)."""
+    if key in arrays:
+        matrix = values = arrays[key]
+    elif f"{key}.data" in arrays:
+        parts = [arrays.get(f"{key}.{part}") for part in ("data", "indices", "indptr", "shape")]
+        if any(part is None for part in parts) or tuple(parts[3].tolist()) != shape:
+            raise BindingError(f"{name}: sparse {key!r} is incomplete or not of shape {shape}")
+        try:
+            matrix = sparse.csr_matrix(tuple(parts[:3]), shape=shape)
+            matrix.check_format(full_check=True)
+        except (ValueError, TypeError, IndexError) as error:
+            raise BindingError(f"{name}: sparse {key!r} is damaged ({error})") from None
+        values = matrix.data
+    else:
+        return None
+    if values.dtype.kind != "f" or matrix.shape != shape:
+        raise BindingError(f"{name}: {key!r} is {values.dtype} of shape {matrix.shape}, not float of shape {shape}")
+    if not np.isfinite(values).all():
+        raise BindingError(f"{name}: {key!r} has {int((~np.isfinite(values)).sum())} non-finite values")
+    return matrix
 
 
 def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress=True, source=None,
@@ -247,6 +323,9 @@ def bind(geometry, cage, method="mvc", *, dtype="float32", device=None, progress
     spec = method_named(method)
     cage = as_cage(cage)
     native, _ = from_foreign(geometry)
-    coordinates = spec.coordinates(points_of(bound_part(native)), cage, dtype=dtype, device=device, progress=progress,
+    points = points_of(bound_part(native))
+    check_dense_weights(len(points), cage, spec, dtype=dtype, device=device, gradients=options.get("gradients", False),
+                        operation="bind")
+    coordinates = spec.coordinates(points, cage, dtype=dtype, device=device, progress=progress,
                                    **spec.check_options(options))
     return Binding(coordinates, geometry, source=source)

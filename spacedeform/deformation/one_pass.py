@@ -7,6 +7,7 @@ deformed by inverse mapping (:mod:`spacedeform.deformation.volume`).
 import numpy as np
 
 from ..coordinates.base import apply_weights, jacobians_from_gradients
+from ..coordinates.footprint import check_dense_weights
 from ..coordinates.registry import method_named
 from ..geometry.foreign import from_foreign
 from ..geometry.kinds import PointCloud
@@ -57,6 +58,8 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     if with_gradients:
         options = dict(options, gradients=True)
     if spec.weight_chunks is None:
+        check_dense_weights(len(points), cage, spec, dtype=dtype, device=device, gradients=with_gradients,
+                            operation="deform")
         coordinates = spec.coordinates(points, cage, dtype=dtype, device=device, progress=progress, **options)
         if with_gradients:
             derived.add(slice(None), coordinates.jacobians(posed))

@@ -41,7 +41,7 @@ def check_finite(points, name="points"):
         return points
     bad = ~np.isfinite(arr)
     if bad.ndim > 1:
-        bad = bad.reshape(bad.shape[0], -1).any(axis=1)
+        bad = bad.any(axis=tuple(range(1, bad.ndim)))
     if bad.any():
         idx = np.flatnonzero(bad)
         first = ", ".join(str(int(i)) for i in idx[:10])

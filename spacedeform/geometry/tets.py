@@ -40,7 +40,8 @@ class TetMesh:
         volume = signed_volumes(vertices, tets)
         used = vertices[np.unique(tets)]
         size = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
-        flat = np.flatnonzero(np.abs(volume) <= DEGENERATE_VOLUME * max(size, np.finfo(float).tiny) ** 3)
+        with np.errstate(over="ignore"):            # a huge mesh: every tetrahedron is then below inf
+            flat = np.flatnonzero(np.abs(volume) <= DEGENERATE_VOLUME * np.float64(max(size, np.finfo(float).tiny)) ** 3)
         if flat.size:
             raise GeometryError(f"{flat.size} degenerate tetrahedra (no volume or a repeated vertex): "
                                 f"{flat[:10].tolist()}")

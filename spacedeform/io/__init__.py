@@ -32,7 +32,7 @@ import numpy as np
 
 from ..geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh
 from .atomic import atomic_output
-from .errors import GeometryFileError
+from .errors import GeometryFileError, irregular_file
 
 __all__ = ["read", "write", "GeometryFileError", "atomic_output", "SUPPORTED_EXTENSIONS"]
 
@@ -87,13 +87,20 @@ def read(path, *, kind=None):
     Raises
     ------
     GeometryFileError
-        For an unknown extension or a malformed file (the message names the file).
+        For an unknown extension, a path that is not a regular file (a directory, a FIFO) or
+        a malformed file (the message names the file and what is wrong).
+    FileNotFoundError
+        For a missing file.
     """
     if kind not in _KINDS:
         raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}")
     module = _module_for(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{os.fspath(path)}: no such file")
+    try:
+        irregular = irregular_file(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{os.fspath(path)}: no such file") from None
+    if irregular:
+        raise GeometryFileError(path, f"is {irregular}, not a file")
     try:
         geometry = module.read(path)
     except GeometryError as exc:  # bad geometry inside a well-formed file

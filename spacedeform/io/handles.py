@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import GeometryFileError
+from .errors import GeometryFileError, irregular_file
 
 CSV_HEADERS = (("vertex", "tx", "ty", "tz"), ("x", "y", "z", "tx", "ty", "tz"))
 
@@ -72,16 +72,17 @@ def _vector(source, row, value, what):
 def _vertex(source, row, value):
     whole = (isinstance(value, int) and not isinstance(value, bool) and value >= 0) or (
         isinstance(value, str) and value.strip().isdigit())
-    if not whole:
-        raise GeometryFileError(source, f"handle row {row}: vertex must be a non-negative integer, got {value!r}")
+    if not whole or int(value) >= 1 << 62:
+        raise GeometryFileError(source, f"handle row {row}: vertex must be a non-negative integer (below 2^62), "
+                                        f"got {value!r}")
     return int(value)
 
 
 def _rows_from_json(source, text):
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise GeometryFileError(source, f"not valid JSON ({error})") from None
+    except (ValueError, RecursionError) as error:     # malformed, numbers too long, nested too deep
+        raise GeometryFileError(source, f"not valid JSON ({type(error).__name__}: {error})") from None
     if not isinstance(data, dict) or not isinstance(data.get("handles"), list):
         raise GeometryFileError(source, 'expected an object {"handles": [...]}')
     rows = []
@@ -123,6 +124,9 @@ def _rows_from_csv(source, text):
 def read_handles(path):
     """The :class:`Handles` of a JSON (``.json``) or CSV file."""
     source = os.fspath(path)
+    kind = irregular_file(source)
+    if kind:
+        raise GeometryFileError(source, f"is {kind}, not a handle file")
     try:
         with open(source, encoding="utf-8") as handle:
             text = handle.read()

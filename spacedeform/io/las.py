@@ -15,10 +15,12 @@ standard dimensions fill them, the others (and normals, as ``normal_x/y/z``) bec
 """
 import copy
 import os
+import struct
 
 import laspy
 import numpy as np
 
+from ..backend.memory import check_memory
 from ..geometry import GeometryError, PointCloud
 from .atomic import atomic_output
 from .errors import GeometryFileError
@@ -27,7 +29,54 @@ WRITES = (PointCloud,)
 _XYZ = ("X", "Y", "Z")
 
 
+#: Bytes of a point record of each LAS point format (without extra bytes).
+POINT_SIZES = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)
+#: Smallest public header by minor version (1.0 to 1.4), and a VLR header.
+HEADER_SIZES = (227, 227, 227, 235, 375)
+VLR_HEADER = 54
+
+
+def check_header(path):
+    """Check the public header block and the VLR headers of a LAS/LAZ file against its size before laspy
+    reads it (laspy trusts the counts: a damaged VLR count loops for hours, a damaged point count
+    allocates that much); returns the point count and record length."""
+    with open(path, "rb") as handle:
+        head = handle.read(375)
+        size = os.fstat(handle.fileno()).st_size
+        if len(head) < 227 or head[:4] != b"LASF":
+            raise GeometryFileError(path, "not a LAS file (no LASF signature and 227-byte header)")
+        major, minor = head[24], head[25]
+        header_size, offset, vlrs = struct.unpack_from("<HII", head, 94)
+        point_format, record = head[104] & 0x3F, struct.unpack_from("<H", head, 105)[0]
+        count = struct.unpack_from("<I", head, 107)[0]
+        if major != 1 or minor > 4:
+            raise GeometryFileError(path, f"LAS version {major}.{minor} (spacedeform reads 1.0 to 1.4)")
+        if not HEADER_SIZES[minor] <= header_size <= offset <= size:
+            raise GeometryFileError(path, f"header of {header_size} bytes and points at byte {offset} do not fit "
+                                          f"a LAS {major}.{minor} file of {size} bytes (truncated or damaged)")
+        if minor == 4:
+            count = max(count, struct.unpack_from("<Q", head, 247)[0])
+        if point_format >= len(POINT_SIZES) or record < POINT_SIZES[point_format]:
+            raise GeometryFileError(path, f"point format {point_format} with {record}-byte records")
+        position = header_size
+        for index in range(vlrs):
+            handle.seek(position)
+            vlr = handle.read(VLR_HEADER)
+            if len(vlr) < VLR_HEADER or position + VLR_HEADER + struct.unpack_from("<H", vlr, 20)[0] > offset:
+                raise GeometryFileError(path, f"VLR {index} of {vlrs} runs past the point data at byte {offset} "
+                                              f"(a damaged VLR count or length)")
+            position += VLR_HEADER + struct.unpack_from("<H", vlr, 20)[0]
+    compressed = head[104] & 0x80 or os.fspath(path).lower().endswith(".laz")
+    if not compressed and count * record > size - offset:
+        raise GeometryFileError(path, f"{count} points of {record} bytes do not fit in the {size - offset} bytes "
+                                      f"after the header (truncated or damaged)")
+    return count, record
+
+
 def read(path):
+    count, record = check_header(path)
+    check_memory(count * (3 * record + 56), f"reading {os.fspath(path)} ({count} points)",
+                 "free memory or raise the memory limit (or a damaged point count)")
     try:
         las = laspy.read(os.fspath(path))
     except Exception as exc:  # laspy / lazrs raise several kinds for corrupt or short files
@@ -39,8 +88,9 @@ def read(path):
         raise GeometryFileError(path, f"header announces {header.point_count} points, "
                                       f"the file holds {n}")
     scales, offsets = header.scales, header.offsets
-    points = np.column_stack([raw[a].astype(np.float64) * scales[i] + offsets[i]
-                              for i, a in enumerate(_XYZ)])
+    with np.errstate(over="ignore", invalid="ignore"):      # non-finite results are refused below
+        points = np.column_stack([raw[a].astype(np.float64) * scales[i] + offsets[i]
+                                  for i, a in enumerate(_XYZ)])
     attributes = {}
     for name in las.point_format.dimension_names:
         if name in _XYZ:

@@ -16,15 +16,16 @@ from .errors import GeometryFileError
 WRITES = (TriangleMesh,)
 
 
-def _content(path):
-    for number, raw in enumerate(read_lines(path), start=1):
+def _content(lines):
+    for number, raw in enumerate(lines, start=1):
         line = raw.split("#", 1)[0].strip()
         if line:
             yield number, line.split()
 
 
 def read(path):
-    lines = _content(path)
+    text = read_lines(path)
+    lines = _content(text)
     try:
         number, tokens = next(lines)
     except StopIteration:
@@ -47,6 +48,9 @@ def read(path):
         nv, nf = int(counts[0]), int(counts[1])
     except (ValueError, IndexError):
         raise GeometryFileError(path, f"bad counts {' '.join(counts)!r}", line=number) from None
+    if nv < 0 or nf < 0 or nv + nf > len(text):     # a line each: the allocations are bounded by the file
+        raise GeometryFileError(path, f"header announces {nv} vertices and {nf} faces, the file has "
+                                      f"{len(text)} lines", line=number)
     need = 3 + 3 * has_nrm + 2 * has_tex
     verts = np.empty((nv, 3))
     normals = np.empty((nv, 3)) if has_nrm else None

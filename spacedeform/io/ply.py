@@ -12,6 +12,8 @@ properties, types and comments. Coordinates keep the file's type (a float32 file
 new geometry is written as float64. A 2-D attribute ``a`` of shape ``(n, k)`` is written as
 the properties ``a_0 .. a_{k-1}``.
 """
+import io
+
 import numpy as np
 import plyfile
 
@@ -31,10 +33,45 @@ def _describe(prop):
     return prop.name, np.dtype(prop.val_dtype).str, None
 
 
+#: Bytes of each PLY scalar type.
+_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+          "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def check_counts(path, data):
+    """Refuse element counts that the file cannot hold before plyfile allocates them: in an ascii file a
+    line per row, in a binary one at least the row's fixed-size properties and list lengths."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        return          # plyfile says what is wrong
+    body = data[data.find(b"\n", end) + 1:]
+    text, counts, rows = True, [], {}
+    for line in data[:end].decode("ascii", errors="replace").splitlines():
+        words = line.split()
+        if words[:1] == ["format"]:
+            text = words[1:2] == ["ascii"]
+        elif words[:1] == ["element"] and len(words) == 3 and words[2].lstrip("-").isdigit():
+            counts.append((words[1], int(words[2])))
+            rows[words[1]] = 0
+        elif words[:1] == ["property"] and counts and len(words) >= 3:
+            rows[counts[-1][0]] += _SIZES.get(words[2] if words[1] == "list" else words[1], 1)
+    for name, count in counts:
+        need = count if text else count * rows[name]
+        have = body.count(b"\n") + 1 if text else len(body)
+        if count < 0 or need > have:
+            raise GeometryFileError(path, f"element {name!r} announces {count} rows, which the "
+                                          f"{len(body)} bytes after the header cannot hold")
+
+
 def read(path):
     try:
         with open(path, "rb") as handle:
-            ply = plyfile.PlyData.read(handle)
+            data = handle.read()
+    except OSError as exc:
+        raise GeometryFileError(path, f"cannot read it ({exc})") from None
+    check_counts(path, data)
+    try:
+        ply = plyfile.PlyData.read(io.BytesIO(data))
     except Exception as exc:  # plyfile raises several kinds for malformed or truncated data
         raise GeometryFileError(path, f"cannot parse PLY: {exc}") from None
     names = [el.name for el in ply.elements]

@@ -3,114 +3,78 @@
 ``read(path)`` returns a :class:`~spacedeform.geometry.Volume` holding every grid of the file and
 the file's metadata; ``write(path, volume)`` writes one back atomically (a temporary file in the
 destination folder, renamed when complete). Float and vec3s grids only (what the Python module
-handles): the file's grid descriptors are read first, by a small parser of the header, so that a
-grid of any other type (double, int, bool, points, ...) is refused with its name and type, and a
-truncated file (a grid that ends past the end of the file) or a file that is not a VDB file is
-refused before OpenVDB reads anything.
+handles).
+
+OpenVDB trusts every count and size in a file, so a damaged one makes it allocate without bound,
+read past its buffers or crash. Before OpenVDB reads anything, the whole file is walked by
+:mod:`spacedeform.io.vdb_structure` (header, grid descriptors, metadata, transforms, tree topology,
+every value block decoded and checked finite): a grid of another type (double, int, bool, points,
+...) is refused with its name and type, a damaged or truncated file with the grid and what is wrong,
+and the memory OpenVDB will need (from the node counts found) is checked against the budget
+(:func:`spacedeform.backend.memory.check_memory`). OpenVDB then reads the file at once (its delayed
+loading, which would read the values later, off), and the leaves it read are counted against the walk.
 """
 import os
 import shutil
-import struct
 import tempfile
 
+from ..backend.memory import check_memory
 from ..geometry.volume import Volume, import_openvdb
 from .atomic import atomic_output
-from .errors import GeometryFileError
+from .vdb_structure import NEWEST_VERSION, VolumeFileError, read_header, read_structure
 
 __all__ = ["read", "write", "grid_descriptors", "VolumeFileError", "SUPPORTED_GRID_TYPES"]
 
-#: OpenVDB's magic number, the first 8 bytes of a .vdb file (little-endian int64).
-MAGIC = 0x56444220
 #: Tree types spacedeform reads (a ``_HalfFloat`` suffix means 16-bit storage on disk).
 SUPPORTED_GRID_TYPES = {"Tree_float_5_4_3": "float", "Tree_vec3s_5_4_3": "vec3s"}
-#: The oldest file format version this header parser reads (OpenVDB's
-#: OPENVDB_FILE_VERSION_BOOST_UUID: a 36-character UUID; grid instancing parents since 216).
-_OLDEST_VERSION = 218
-
-
-class VolumeFileError(GeometryFileError):
-    """A .vdb file that is truncated, not a VDB file, or holds a grid spacedeform cannot handle."""
-
-
-class _Reader:
-    def __init__(self, handle, path, size):
-        self.handle, self.path, self.size = handle, path, size
-
-    def take(self, count, what):
-        data = self.handle.read(count)
-        if len(data) != count:
-            raise VolumeFileError(self.path, f"truncated file: it ends inside the header ({what})")
-        return data
-
-    def unpack(self, fmt, what):
-        return struct.unpack("<" + fmt, self.take(struct.calcsize("<" + fmt), what))
-
-    def string(self, what):
-        (length,) = self.unpack("I", what)
-        if length > self.size:
-            raise VolumeFileError(self.path, f"corrupt header: {what} of {length} bytes")
-        return self.take(length, what).decode("utf-8", errors="replace")
+#: OpenVDB reads every value when this is set, instead of mapping the file and reading them on access.
+_NO_DELAYED_LOAD = "OPENVDB_DISABLE_DELAYED_LOAD"
 
 
 def grid_descriptors(path):
     """``[(name, tree_type), ...]`` of a .vdb file, read from its header without OpenVDB.
 
     Raises :class:`VolumeFileError` for a file that is not a VDB file, one whose header is
-    truncated, and one whose grids end past the end of the file.
+    truncated or damaged, and one whose grids end past the end of the file.
     """
     name = os.fspath(path)
-    size = os.path.getsize(name)
     with open(name, "rb") as handle:
-        reader = _Reader(handle, name, size)
-        head = handle.read(8)
-        if len(head) < 8 or struct.unpack("<q", head)[0] != MAGIC:
-            raise VolumeFileError(name, "not an OpenVDB file (no VDB magic number at its start)")
-        (version,) = reader.unpack("I", "file version")
-        reader.unpack("II", "library version")
-        if version < _OLDEST_VERSION:
-            raise VolumeFileError(name, f"OpenVDB file format version {version} is too old to check; "
-                                        f"spacedeform reads version {_OLDEST_VERSION} and later")
-        (has_offsets,) = reader.unpack("B", "grid offsets flag")
-        reader.take(36, "UUID")
-        (n_meta,) = reader.unpack("i", "metadata count")
-        for _ in range(max(n_meta, 0)):
-            reader.string("metadata name")
-            reader.string("metadata type")
-            (length,) = reader.unpack("I", "metadata size")
-            reader.take(length, "metadata value")
-        if not has_offsets:
-            raise VolumeFileError(name, "a VDB file without grid offsets (an old or streamed file) "
-                                        "is not supported")
-        (n_grids,) = reader.unpack("i", "grid count")
-        grids = []
-        for index in range(n_grids):
-            grid_name = reader.string(f"name of grid {index}").split("\x1e")[0]
-            tree_type = reader.string(f"type of grid {grid_name!r}")
-            reader.string(f"instance parent of grid {grid_name!r}")
-            _, _, end = reader.unpack("qqq", f"offsets of grid {grid_name!r}")
-            if end > size:
-                raise VolumeFileError(name, f"truncated file: grid {grid_name!r} ends at byte {end}, the "
-                                            f"file has {size} bytes")
-            grids.append((grid_name, tree_type))
-            handle.seek(end)
-    return grids
+        data = handle.read()
+    return [(grid.name, grid.tree_type) for grid in read_header(data, name).grids]
+
+
+def _refuse_unsupported(name, structure):
+    for grid in structure.grids:
+        if grid.base_type not in SUPPORTED_GRID_TYPES:
+            value = grid.base_type.split("_")[1] if grid.base_type.count("_") >= 1 else grid.base_type
+            raise VolumeFileError(name, f"grid {grid.name!r} has type {grid.tree_type} ({value} values); "
+                                        f"spacedeform handles float and vec3s grids only")
 
 
 def read(path):
     """A :class:`~spacedeform.geometry.Volume` of every grid in the .vdb file at ``path``."""
     name = os.fspath(path)
-    descriptors = grid_descriptors(name)
-    for grid_name, tree_type in descriptors:
-        base = tree_type.replace("_HalfFloat", "")
-        if base not in SUPPORTED_GRID_TYPES:
-            value = base.split("_")[1] if base.count("_") >= 1 else base
-            raise VolumeFileError(name, f"grid {grid_name!r} has type {tree_type} ({value} values); "
-                                        f"spacedeform handles float and vec3s grids only")
     vdb = import_openvdb()
+    structure = read_structure(name, min(NEWEST_VERSION, int(vdb.FILE_FORMAT_VERSION)))
+    _refuse_unsupported(name, structure)
+    counts = ", ".join(f"{grid.name!r}: {grid.leaves} leaves" for grid in structure.grids)
+    check_memory(structure.memory, f"reading {name} ({counts})",
+                 "free memory or raise the memory limit (a file this size needs this much to read)")
+    previous = os.environ.get(_NO_DELAYED_LOAD)
+    os.environ[_NO_DELAYED_LOAD] = "1"
     try:
         grids, metadata = vdb.readAll(name)
-    except (TypeError, KeyError, IndexError, OSError, RuntimeError, ValueError) as error:
-        raise VolumeFileError(name, f"OpenVDB could not read it (truncated or corrupt?): {error}") from None
+    except Exception as error:   # noqa: B902 - whatever OpenVDB raises (RuntimeError, KeyError, MemoryError ...)
+        raise VolumeFileError(name, f"OpenVDB could not read it ({type(error).__name__}: {error})") from None
+    finally:
+        if previous is None:
+            del os.environ[_NO_DELAYED_LOAD]
+        else:
+            os.environ[_NO_DELAYED_LOAD] = previous
+    for grid, walked in zip(grids, structure.grids):
+        if grid.leafCount() != walked.leaves:
+            raise VolumeFileError(name, f"grid {walked.name!r}: OpenVDB read {grid.leafCount()} leaves, the "
+                                        f"file's structure has {walked.leaves}")
     return Volume(grids, metadata, source=name)
 
 

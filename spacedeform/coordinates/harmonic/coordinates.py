@@ -8,6 +8,8 @@ Laplace solve per cage vertex, LANES vertices at a time (:mod:`~spacedeform.coor
 multigrid-preconditioned conjugate gradients); trilinear interpolation at the query points; small weights
 dropped and the rows corrected.
 """
+import time
+
 import numpy as np
 from scipy import sparse
 
@@ -16,6 +18,7 @@ from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
 from ...mesh.queries import normalized_cage_frame
 from ..base import Coordinates, as_query_points
+from ..footprint import check_harmonic_memory
 from ..mvc import mean_value_coordinates, mean_value_weights_numpy
 from ..method import Method, Option
 from ..outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
@@ -400,7 +403,11 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         ``weights`` a sparse CSR (n, V) matrix; ``inside`` the points inside the cage;
         ``parameters`` records resolution, tolerance, threshold, dtype, outside, the grid, the
         solver's iterations (total and per batch) and its largest final relative residual,
-        the node counts, and the row correction's ``unreproduced`` / ``reproduction_deviation``;
+        the node counts, the row correction's ``unreproduced`` / ``reproduction_deviation``, and
+        ``stage_seconds``: the time of each stage (``classify``: the grid's cells and the points'
+        inside test; ``boundary``: the cut-cell scheme and the interpolation matrices; ``solve``:
+        the Laplace solves with the values interpolated at the points; ``weights``: thresholding,
+        the row correction and the outside points);
         ``grid`` is the :class:`HarmonicGrid` when ``keep_grid``, else None.
     """
     points = as_query_points(points)
@@ -412,10 +419,13 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         raise ValueError(f"threshold must be a number in [0, 1), not {threshold!r}")
     engine, used_dtype = resolve_precision(device, dtype)
     grid = Grid.around(cage, resolution)
+    check_harmonic_memory(grid, resolution, len(points), cage, used_dtype, engine, gradients, keep_grid)
+    stages, clock = {}, time.perf_counter()
     cells = classify_cells(grid, cage)
     inside = points_inside(grid, cells, points, cage)
     if outside == "error" and not inside.all():
         raise ValueError(outside_message(points, inside, "harmonic"))
+    stages["classify"], clock = time.perf_counter() - clock, time.perf_counter()
 
     scheme = boundary_scheme(grid, cage, cells)
     nodes = scheme.labels
@@ -427,6 +437,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     T, dT = interpolation_matrices(grid, points[rows], gradients=gradients)
     V = cage.n_vertices
     rhs = scheme.rhs.tocsc()
+    stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
     raw, raw_gradients, kept = [], [[], [], []], []
     iterations, residual = [], 0.0
     batch = np.zeros((grid.n_nodes, lanes), dtype=real)
@@ -451,6 +462,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     weights = (sparse.hstack(raw, format="csr") if raw else sparse.csr_matrix((len(rows), V))) + T @ known
     grads = ([sparse.hstack(g, format="csr") + d @ known for g, d in zip(raw_gradients, dT)]
              if gradients else None)
+    stages["solve"], clock = time.perf_counter() - clock, time.perf_counter()
     report = {}
     weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold, report, engine=engine)
     weights = _scatter_rows(weights, rows, len(points))
@@ -467,6 +479,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
                      zip(grads, _mvc_gradients(points[outside_rows], cage))]
     elif outside_rows.size and outside == "fixed":
         fixed_points = (outside_rows, points[outside_rows].copy())
+    stages["weights"] = time.perf_counter() - clock
 
     parameters = {
         "resolution": int(resolution), "tolerance": float(tolerance), "threshold": float(threshold),
@@ -480,6 +493,7 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
             scheme.unknown_nodes]).sum() if scheme.unknown_nodes.size else 0),
         "repaired_edges": int(scheme.repaired), "unreproduced": report["unreproduced"],
         "reproduction_deviation": report["reproduction_deviation"],
+        "stage_seconds": {name: round(seconds, 6) for name, seconds in stages.items()},
     }
     coordinates = Coordinates(weights, cage, "harmonic", parameters, gradients=grads, inside=inside,
                               fixed_points=fixed_points)

@@ -4,6 +4,7 @@ import warnings
 
 import numpy as np
 
+from ...backend.memory import check_memory
 from ...geometry.volume import grid_kind
 from ...mesh.queries import inside_cage
 from .inside import count_outside, inside_rest_cage
@@ -20,6 +21,11 @@ from .transform import IndexTransform
 VOXEL_OFFSETS = np.stack(np.meshgrid(*(np.arange(LATTICE),) * 3, indexing="ij"), -1).reshape(-1, 3)
 VOXEL_WEIGHTS = np.prod(np.where(CORNERS[None] == 1, (VOXEL_OFFSETS / LATTICE)[:, None, :],
                                  1.0 - (VOXEL_OFFSETS / LATTICE)[:, None, :]), axis=2)
+#: Peak bytes per output leaf of the active region and lattice stages (keys, lattice cells and nodes, their
+#: Newton state), and per voxel of the inverse map, sampling and output (measured: 460 to 570 in all).
+OUTPUT_LEAF_BYTES, VOXEL_BYTES = 16 << 10, 600
+ADVICE = ("use a grid with coarser voxels or cropped to the region of interest, or a posed cage that expands "
+          "space less")
 #: Metadata that OpenVDB writes itself (file statistics) or that the grid object carries.
 _OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
 
@@ -88,6 +94,9 @@ def active_region(grid, kind, background, fmap, transform, report):
     margin = (1.0 + 2.0 * bend)[:, None]
     lo = np.floor_divide(np.ceil(mapped_corners.min(axis=1) - margin).astype(np.int64), LEAF)
     hi = np.floor_divide(np.floor(mapped_corners.max(axis=1) + margin).astype(np.int64), LEAF)
+    spans = np.prod(np.maximum(hi - lo + 1, 0).astype(np.float64), axis=1)
+    check_memory(int(spans.sum() * OUTPUT_LEAF_BYTES), f"grid {grid.name!r}: mapping its {len(leaves)} leaves to "
+                                                       f"{spans.sum():.3g} output leaves", ADVICE)
     out_leaves = box_keys(lo, hi) * LEAF if len(leaves) else np.zeros((0, 3), dtype=np.int64)
     report.output_leaves = len(out_leaves)
     content = Content(grid, kind, leaves, background)
@@ -109,6 +118,8 @@ def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations,
     cells, node_of, node_x, node_j = lattice_map(out_leaves, fmap, transform, tolerance, max_iterations,
                                                  report)
     touches = cells_near_content(transform.to_index(node_x)[node_of], content)
+    voxels = int(touches.sum()) * len(VOXEL_OFFSETS)
+    check_memory(voxels * VOXEL_BYTES, f"grid {report.name!r}: the inverse map at {voxels:.3g} voxels", ADVICE)
     cells, interpolation = cells[touches], CellInterpolation(node_of[touches])
     ijk = (cells[:, None, :] + VOXEL_OFFSETS[None]).reshape(-1, 3)
     x0 = interpolation(node_x)
