@@ -180,15 +180,9 @@ def main():
         posers.append({"cage_vertices": len(cage.vertices), "setup_s": setup, "pose_s": seconds})
         print(f"CagePoser, {len(cage.vertices)}-vertex cage: setup {setup * 1e3:.1f} ms, new pose {seconds * 1e3:.1f} ms")
     result = {"benchmark": "bench_arap", "started": datetime.datetime.now().isoformat(timespec="seconds"),
-              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False),
+              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False, ("libigl", "open3d", "pytetwild")),
               "iterations": ITERATIONS, "repeats": args.repeats, "surface": rows, "volume": volume,
               "cage_poser": posers}
-    from importlib import metadata
-    for package in ("libigl", "open3d", "pytetwild"):
-        try:
-            result["versions"][package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            pass
     path = args.json or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                      f"bench_arap-{datetime.date.today().isoformat()}.json")
     write_json(result, path)

@@ -128,16 +128,10 @@ def main():
                   f"{ours['inside']:7.2%} {ours['inside_by_margin']:7.2%} {ours['self_intersecting_pairs']:6} "
                   f"{ours['volume_ratio']:6.2f} {ours['repairs']:7} | {lazy}", flush=True)
     result = {"benchmark": "bench_cage", "started": datetime.datetime.now().isoformat(timespec="seconds"),
-              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False),
+              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False, ("pymeshlab", "gpytoolbox", "libigl")),
               "default_margin_of_diagonal": make_cage_module.DEFAULT_MARGIN,
               "targets": {"seconds_per_input": TARGET_SECONDS, "ratio_over_lazy_cage_at_most": TARGET_TIGHTER},
               "rows": rows}
-    from importlib import metadata
-    for package in ("pymeshlab", "gpytoolbox", "libigl"):
-        try:
-            result["versions"][package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            pass
     path = args.json or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                      f"bench_cage-{datetime.date.today().isoformat()}.json")
     write_json(result, path)

@@ -117,7 +117,11 @@ def source_digests():
     return digests
 
 
-def versions(engine, with_vtk):
+def versions(engine, with_vtk, packages=()):
+    """The versions of everything a run depends on; ``packages``: further installed distributions
+    (those not installed are left out)."""
+    from importlib import metadata
+
     import pyopencl
     found = {"spacedeform": sd.__version__, "numpy": np.__version__, "pyopencl": pyopencl.VERSION_TEXT,
              "opencl_platform": engine.device.platform.version.strip(),
@@ -126,6 +130,11 @@ def versions(engine, with_vtk):
     if with_vtk:
         import vtk
         found["vtk"] = vtk.vtkVersion.GetVTKVersion()
+    for package in packages:
+        try:
+            found[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
     return found
 
 

@@ -22,12 +22,12 @@ import argparse
 import datetime
 import os
 import sys
-import time
 import warnings
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_arap import best_of  # noqa: E402
 from bench_mvc import machine_info, versions, write_json  # noqa: E402
 
 import spacedeform as sd  # noqa: E402
@@ -42,15 +42,6 @@ CASES = {"bunny": ("cages-tri-misc/bunny.obj", "cages-tri-misc/bunny-cage-robust
          "bar": ("cages-gc-bar/bar_model_3d.obj", "cages-gc-bar/bar_cage_3d.obj")}
 NEAR = 0.01          # offsets along the normals, in cage sizes
 OUTSIDE = 0.02       # Green's case: this fraction of the points just outside the cage
-
-
-def best_of(function, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return min(times), result
 
 
 def surface_samples(mesh, count, rng):
@@ -94,7 +85,7 @@ def reevaluation_reasons(points, cage):
 
 
 def mvc_rate(points, cage, repeats):
-    seconds, coordinates = best_of(lambda: sd.mean_value_coordinates(points, cage, progress=False), repeats)
+    seconds, coordinates = best_of(repeats, lambda: sd.mean_value_coordinates(points, cage, progress=False))
     return seconds, len(points) * len(cage.triangles) / seconds, coordinates.parameters["reevaluated"]
 
 
@@ -129,12 +120,12 @@ def main():
         _, small_rate, _ = mvc_rate(small, cage, repeats)
         near, far = reevaluation_reasons(inside, cage)
         mixed = np.concatenate([inside[len(outside):], outside])
-        mvc_mixed, _ = best_of(lambda: sd.mean_value_coordinates(mixed, cage, progress=False), repeats)
-        green_mixed, _ = best_of(lambda: sd.green_coordinates(mixed, cage, progress=False), repeats)
+        mvc_mixed, _ = best_of(repeats, lambda: sd.mean_value_coordinates(mixed, cage, progress=False))
+        green_mixed, _ = best_of(repeats, lambda: sd.green_coordinates(mixed, cage, progress=False))
         pmvc_points = inside[:30_000] if args.quick else inside
-        pmvc_seconds, _ = best_of(lambda: sd.positive_mean_value_coordinates(pmvc_points, cage, resolution=32,
-                                                                             progress=False), 1)
-        mvc_pmvc_points, _ = best_of(lambda: sd.mean_value_coordinates(pmvc_points, cage, progress=False), repeats)
+        pmvc_seconds, _ = best_of(1, lambda: sd.positive_mean_value_coordinates(pmvc_points, cage, resolution=32,
+                                                                                progress=False))
+        mvc_pmvc_points, _ = best_of(repeats, lambda: sd.mean_value_coordinates(pmvc_points, cage, progress=False))
         row = {"case": name, "points": len(inside), "triangles": len(cage.triangles), "mvc_s": seconds,
                "mvc_rate": rate, "rate_over_icosphere": rate / ico_rate, "small_points": len(small),
                "small_over_large_rate": small_rate / rate, "reevaluated_fraction": flagged / len(inside),
