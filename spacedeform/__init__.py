@@ -4,10 +4,12 @@ from .backend.engine import DeviceError
 from .backend.memory import ResourceError
 from .coordinates import (METHODS, Coordinates, green_coordinates, harmonic_coordinates, mean_value_coordinates,
                           positive_mean_value_coordinates)
+from .deformation.animation import read_poses
 from .deformation.binding import Binding, BindingError, bind
 from .editing.arap import ARAP
 from .editing.laplacian import LaplacianEditor
 from .deformation.one_pass import deform
+from .deformation.streaming import deform_file
 from .deformation.posing import CagePoser
 from .geometry import GeometryError, PointCloud, PolygonSoup, TetMesh, TriangleMesh, Volume
 from .io import GeometryFileError, read, write
@@ -19,7 +21,7 @@ from .version import __version__
 __all__ = [
     "ARAP", "CagePoser", "LaplacianEditor", "Binding", "BindingError", "Cage", "CageError", "Coordinates", "DeviceError", "GeometryError",
     "GeometryFileError", "METHODS", "PointCloud", "PolygonSoup", "ResourceError", "TetMesh", "TriangleMesh", "Volume",
-    "bind", "deform", "make_cage", "tetrahedralize",
+    "bind", "deform", "deform_file", "make_cage", "tetrahedralize",
     "green_coordinates", "harmonic_coordinates", "mean_value_coordinates", "positive_mean_value_coordinates",
-    "read", "write", "__version__",
+    "read", "read_poses", "write", "__version__",
 ]

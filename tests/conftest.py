@@ -107,6 +107,19 @@ def cpu_engine(request):
     return request.param
 
 
+@pytest.fixture(scope="module")
+def client():
+    """A Dask client of a local cluster on 127.0.0.1: two worker processes of one thread each."""
+    pytest.importorskip("distributed")
+    from spacedeform.deformation.cluster import local_cluster
+
+    client = local_cluster(2)
+    yield client
+    cluster = client.cluster
+    client.close()
+    cluster.close()
+
+
 def pytest_report_header(config):
     engine = _default_engine()
     default = "none" if engine is None else ("numpy (the NumPy twin)" if engine == "numpy" else engine.name)

@@ -182,3 +182,38 @@ def test_posed_cage_file_with_faces_reordered_and_rotated_is_the_same_cage(tmp_p
     sd.write(posed_path, sd.TriangleMesh(vertices[:7], faces=quads[:1]))
     with pytest.raises(sd.CageError, match="the posed cage has 7 vertices, the rest cage 8"):
         sd.deform(np.array([[0.5, 0.5, 0.5]]), cage, posed_path, progress=False)
+
+
+def check_empty_cloud(method, device, cage, folder):
+    """0 points: deform and bind give empty results (normals and attributes kept), every point-cloud
+    format writes an empty file that reads back, and the empty binding saves and loads."""
+    posed = posed_cage(cage.vertices)
+    options = {"resolution": 16} if method == "harmonic" else {}
+    normals = sd.METHODS[method].gradients
+    cloud = sd.PointCloud(np.zeros((0, 3)), normals=np.zeros((0, 3)) if normals else None,
+                          attributes={"intensity": np.zeros(0, np.float32)})
+    deformed = sd.deform(cloud, cage, posed, method, device=device, progress=False, **options)
+    assert deformed.points.shape == (0, 3) and deformed.attributes["intensity"].shape == (0,)
+    assert (deformed.normals.shape == (0, 3)) if normals else deformed.normals is None
+    if normals:
+        distorted = sd.deform(cloud, cage, posed, method, device=device, progress=False, distortion=True, **options)
+        assert distorted.attributes["distortion"].shape == (0,)
+    assert sd.deform(np.zeros((0, 3)), cage, posed, method, device=device, progress=False, **options).shape == (0, 3)
+    for name in ("empty.ply", "empty.las", "empty.laz", "empty.pcd"):
+        sd.write(folder / name, deformed)
+        assert sd.read(folder / name).points.shape == (0, 3), name
+    binding = sd.bind(np.zeros((0, 3)), cage, method=method, device=device, progress=False, **options)
+    assert binding.coordinates.weights.shape == (0, cage.n_vertices)
+    binding.save(folder / "empty.binding.npz")
+    loaded = sd.Binding.load(folder / "empty.binding.npz", geometry=np.zeros((0, 3)))
+    assert loaded.apply(posed).shape == (0, 3)
+
+
+@pytest.mark.parametrize("method", sorted(sd.METHODS))
+def test_empty_cloud_on_the_numpy_twin(method, cage, tmp_path):
+    check_empty_cloud(method, "numpy", cage, tmp_path)
+
+
+@pytest.mark.parametrize("method", sorted(sd.METHODS))
+def test_empty_cloud_on_the_device(method, cage, tmp_path, engine):
+    check_empty_cloud(method, engine, cage, tmp_path)

@@ -7,7 +7,7 @@ from conftest import box_cage, shared_data
 from spacedeform.cli import build_parser, main
 from spacedeform.datasets import posed_cage, scan_cage, synthetic_scan
 
-COMMANDS = ["deform", "bind", "apply", "fit", "cage", "pose", "edit", "validate-cage", "info", "demo"]
+COMMANDS = ["deform", "bind", "apply", "fit", "cage", "pose", "edit", "validate-cage", "info", "demo", "animate", "blender-addon"]
 
 
 @pytest.fixture()

@@ -1,4 +1,4 @@
-"""The ``spacedeform`` command line: deform, bind, apply, fit, pose, edit, validate-cage, info, demo.
+"""The spacedeform command line: deform, bind, apply, animate, fit, pose, edit, cage, validate-cage, info, demo.
 
 Every command exits 0 on success; on failure it prints one line ``spacedeform: error: ...`` on
 stderr, exits 1 and leaves no output file (all writes are atomic).
@@ -30,11 +30,14 @@ from ..notes import Note
 from ..backend.engine import device_report
 from ..backend.memory import ENVIRONMENT_VARIABLE, format_bytes, memory_budget, parse_size
 from ..version import __version__
+from .blender_addon import add_blender_addon_command
+from .animate import HELP as ANIMATE_HELP, add_animate_arguments, run_animate
 from .demo import run_demo
+from .stream import add_stream_options, run_streamed, wants_stream
 
 _FAILURES = (ValueError, TypeError, OSError, RuntimeError, MemoryError)
 #: The commands that allocate in proportion to their input: they take --memory-limit.
-ALLOCATING = ("deform", "bind", "apply", "pose", "edit", "fit", "cage", "demo")
+ALLOCATING = ("deform", "bind", "apply", "pose", "edit", "fit", "cage", "demo", "animate")
 
 
 def _flagged_options():
@@ -113,6 +116,10 @@ def _posed_by_handles(args, cage):
 
 def _deform(args):
     start = time.perf_counter()
+    if wants_stream(args):      # large files, tiles, --stream / cluster options: spacedeform.cli.stream
+        cage = as_cage(args.cage)
+        posed = args.posed if args.handles is None else _posed_by_handles(args, cage)
+        return run_streamed(args, cage, posed, _method_options(args), lambda message: _say(args, message))
     geometry = read(args.input)
     cage = as_cage(args.cage)
     posed = args.posed if args.handles is None else _posed_by_handles(args, cage)
@@ -273,8 +280,10 @@ def build_parser():
                                          "others are copied unchanged)")
     p.add_argument("--preserve-mass", action="store_true",
                    help="volumes: divide fog density by det J so that total mass is kept")
-    p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL, VDB)")
-    p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")
+    add_stream_options(p)
+    p.add_argument("input", metavar="INPUT", help="geometry file (PLY, PCD, XYZ, LAS, LAZ, E57, OBJ, OFF, STL, VDB), "
+                                                  "or a directory / glob of point-cloud tiles")
+    p.add_argument("output", metavar="OUTPUT", help="deformed geometry file (a directory for tiles)")
     p.set_defaults(run=_deform)
 
     p = commands.add_parser("bind", help="compute the coordinates of geometry in a rest cage, save a binding")
@@ -296,6 +305,13 @@ def build_parser():
     p.add_argument("posed", metavar="POSED", help="posed cage file")
     p.add_argument("output", metavar="OUTPUT", help="deformed geometry file")
     p.set_defaults(run=_apply)
+
+    p = commands.add_parser("animate", help=ANIMATE_HELP)
+    add_animate_arguments(p)
+    _add_engine_options(p)
+    _add_quiet(p)
+    _add_jacobian_options(p)
+    p.set_defaults(run=lambda args: run_animate(args, _method_options(args)))
 
     p = commands.add_parser("pose", help="pose a cage by handles (cage vertices or points anywhere)")
     p.add_argument("--cage", required=True, help="rest cage file")
@@ -350,6 +366,7 @@ def build_parser():
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
     _add_quiet(p)
     p.set_defaults(run=_demo)
+    add_blender_addon_command(commands)
     for name in ALLOCATING:
         commands.choices[name].add_argument(
             "--memory-limit", type=_memory_size, default=None, metavar="SIZE",

@@ -2,33 +2,7 @@
 outside the cage, with their exact gradients; OpenCL kernel (``kernels/green.cl``) and NumPy
 float64 twin.
 
-The deformation is x' = sum_i phi_i(x) v'_i + sum_j psi_j(x) s_j n'_j (vertex weights phi, face
-weights psi, posed unit normals n'_j and the paper's stretch factors s_j, see
-:func:`spacedeform.coordinates.stretch.stretched_face_normals`). Per triangle the interior formula
-of the paper (signed solid angle, the C_v log terms, Pt and J_v of its reference code) is evaluated in a rewritten form, see
-``kernels/green.cl``: the solid angle by Van Oosterom & Strackee's atan2, the log terms as
-log1p(|d| (R + |d|) / P) with P = |a||b| + a.b computed without cancellation near an edge.
-
-**Outside** (winding number, the sum of the signed solid angles, below 1/2) the interior formula
-reproduces zero; following the paper's section 4.2 the point is written in the frame of one face
-t_j, x = sum_k alpha_k c_k + alpha_4 N_j (alpha_k the barycentric coordinates of x's projection
-on t_j's plane, alpha_4 its signed distance to that plane), and alpha_k is added to phi of t_j's
-corners and alpha_4 to psi_j. This reproduces x and every similarity transform of the cage, and
-is continuous (indeed analytic) across the interior of t_j. **Rule for t_j**: the face nearest to
-x (Euclidean distance to the triangle); when several faces are at the same distance (the nearest
-cage point is on an edge or a vertex), the one whose plane x lies farthest in front of; then the
-lowest index. The map outside is therefore smooth inside each face's region and jumps across the
-boundaries between regions (for a non-similarity pose), as in the paper; far away the rule is the
-same (no special case, no NaN; float32 kernels hand points beyond 50 cage sizes to float64).
-
-**On the cage**: a point on a face is reproduced by the formula's limit (the solid angle's atan2
-takes its boundary value, and the winding number sends it to the inside or to the extension
-through that face, which agree there). A point within ``ON_CAGE`` of an edge or a corner (where
-the log terms diverge) gets the barycentric coordinates of its nearest point on the nearest face as
-phi and psi = 0: it moves with that face, piecewise linearly.
-
-Points are expressed about the cage's centre in units of its size (``spacedeform.mesh.queries.normalized_cage_frame``):
-phi is invariant, psi scales with length and is multiplied back by ``cage.scale``.
+How it is computed: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse
@@ -177,7 +151,7 @@ def interior_numpy(points, k, gradients):
 
 
 def nearest_faces(points, k):
-    """Per point, the face of the exterior rule (module docstring): the nearest (distance to the
+    """Per point, the face of the exterior rule (docs/guide/implementation.md): the nearest (distance to the
     triangle), then among those equally near the one whose plane the point lies farthest in front
     of, then the lowest index. Only the few triangles that can be nearest are measured
     (:func:`~spacedeform.mesh.queries.candidate_triangles`)."""
@@ -470,7 +444,7 @@ def _storage_layout(n_points, cage, dtype, device, gradients):
 
 def green_coordinates(points, cage, *, dtype="float32", device=None, progress=True, gradients=False, out=None):
     """Green coordinates of ``points`` with respect to ``cage`` (Lipman, Levin, Cohen-Or 2008),
-    inside and outside (module docstring: the exterior rule, points on the cage).
+    inside and outside (the exterior rule and points on the cage: :doc:`/guide/methods`).
 
     Parameters
     ----------
@@ -525,7 +499,7 @@ def green_coordinates(points, cage, *, dtype="float32", device=None, progress=Tr
         host = GreenTwin(local_vertices, triangles, gradients=gradients, scale=scale)
     else:
         host = GreenKernel(engine, local_vertices, triangles, used_dtype, gradients=gradients, scale=scale)
-    chunk = min(host.chunk_points, lane_padded(n, host.lanes))
+    chunk = min(host.chunk_points, lane_padded(max(n, 1), host.lanes))       # no points: no chunk
     on_edge = np.zeros(n, dtype=bool)
     winding = np.empty(n)
     with progress_bar(n, "green coordinates", progress) as bar:

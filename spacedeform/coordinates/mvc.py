@@ -1,25 +1,7 @@
 """Mean value coordinates (Ju, Schaefer, Warren, "Mean value coordinates for closed triangular
 meshes", SIGGRAPH 2005), in OpenCL (``kernels/mvc.cl``) and in its NumPy float64 twin.
 
-Both use the same reformulation of the paper's weights (see ``kernels/mvc.cl``): per edge, the
-angle and its functions from the chord between unit vectors; the spherical law of cosines for
-the paper's c_i and the triple product for its s_i; one division per triangle; a numerator
-summed from its O(theta^4) terms only, so that small spherical triangles lose nothing.
-
-Points are first expressed about the cage's centre and in units of its size (the coordinates
-do not change under a similarity), so float32 kernels keep their precision for georeferenced
-data. Points the float32 kernel cannot resolve — within 1e-3 cage sizes of the surface, farther
-than 50 cage sizes, or where its own rounding-error estimate exceeds 1e-5 of the total weight
-(typically outside the cage, where front and back faces cancel) — are flagged by the kernel and
-re-evaluated in float64: by the float64 kernel where the device has it, then by the NumPy twin
-for the few the float64 kernel flags in turn (within 1e-8 cage sizes of the surface).
-A point on a face, an edge or a vertex gets the interpolating limit: the barycentric
-coordinates of its projection onto that face.
-
-With ``gradients=True`` the exact derivatives of the weights with respect to the point come
-too, by the chain rule through the same formulas (``mean_value_weights_gradients`` in the
-kernel, ``gradients=True`` in the twin); at points on the cage, the one-sided derivative from
-inside the cage (evaluated 1e-6 cage sizes inside).
+How it is computed: ``docs/guide/implementation.md``.
 """
 from collections import namedtuple
 
@@ -263,7 +245,7 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
         host = MeanValueTwin(local_vertices, cage.triangles, gradients=gradients, scale=cage.scale)
     else:
         host = MeanValueKernel(engine, local_vertices, cage.triangles, dtype, gradients=gradients, scale=cage.scale)
-    chunk = min(host.chunk_points, lane_padded(len(points), host.lanes))
+    chunk = min(host.chunk_points, lane_padded(max(len(points), 1), host.lanes))       # no points: no chunk
     # Without gradients each chunk is computed into storage of its own size: a kernel writing
     # rows as long as the whole point set thrashes the TLB (measured 1.7x slower at 1e6 points),
     # so several chunks are computed apart and copied into ``out``. With gradients (4x the rows,

@@ -2,39 +2,7 @@
 value coordinates for mesh deformations", SGP 2007), in OpenCL (``kernels/pmvc.cl``) and in a
 NumPy float64 ray-casting twin.
 
-The mean value integral of Ju et al., lambda_i(p) ~ integral over the sphere of
-Gamma_i(x(w)) / |x(w) - p| dw, is restricted to the part of the cage *visible* from p: x(w) is the
-nearest cage point along direction w. The sphere is discretised by a cube map of
-``resolution`` x ``resolution`` pixels per face centred on p; each pixel takes the triangle its
-centre's ray hits first (rasterization with a depth test in the kernel, one ray per pixel
-centre in the twin), and contributes its exact solid angle times that triangle's hat function
-at the hit point over the hit distance (``quadrature="midpoint"``, the paper's rule, the
-default: every term is non-negative, so the weights are), or the exact integral of that linear
-integrand over the pixel (``quadrature="moment"``; terms clamped at zero per triangle). The sum
-is normalised. Where the whole cage is visible (convex cages) this converges to MVC as the
-resolution grows (second order for the midpoint rule).
-
-Linear precision holds: the visible surface is star-shaped about p, so
-sum_i lambda_i (c_i - p) ~ integral of (x(w) - p) / |x(w) - p| = integral of w over the sphere = 0,
-and the discrete sum vanishes too (antipodal pixels of the cube map cancel), up to rounding (and
-to the clamp of ``quadrature="moment"``). What PMVC give up against MVC is smoothness: the
-weights are only continuous where visibility changes.
-
-Deformation forms (``form=``): ``"position"`` (the default), p' = sum lambda_i c'_i, as for every
-method; ``"displacement"``, p' = p + sum lambda_i (c'_i - c_i): exact for the rest cage and for
-translations whatever the weights' rounding (float32: about 1e-7 cage sizes in position form),
-so a bound shape is reproduced bit-exactly until the cage moves. Both are recorded in the
-parameters, so binding files keep them.
-
-Kernel decompositions (``PositiveMeanValueKernel(variant=...)``, chosen by device type):
-``"items"`` on CPUs (one work-item per point, explicit 16-pixel vectors, back faces culled,
-integration by runs and prefix sums, winding numbers summed in the set-up) and
-``"work-group"`` on GPUs (one work-group per point, local-memory cube map, atomics); see
-``kernels/pmvc.cl``.
-
-Only points inside the cage have coordinates; the ``outside=`` policies are those of
-:mod:`spacedeform.coordinates.outside`. Points are expressed about the cage's centre and in units
-of its size before they reach the kernel (:func:`spacedeform.mesh.queries.normalized_cage_frame`).
+How it is computed: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

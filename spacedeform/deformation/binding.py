@@ -18,7 +18,7 @@ from ..coordinates.outside import deformed_points, needs_rest_points
 from ..backend.memory import ResourceError, check_memory
 from ..coordinates.registry import method_named
 from ..geometry.foreign import from_foreign
-from ..geometry.kinds import PointCloud
+from ..geometry.kinds import PointCloud, TriangleMesh
 from ..io.atomic import atomic_output
 from ..io.errors import irregular_file
 from ..mesh.cage import Cage, as_cage, posed_positions
@@ -120,6 +120,31 @@ class Binding:
         moved = moved if part is self.geometry else self.geometry.with_present_part(moved)
         return moved if self._back is None else self._back(moved)
 
+    def apply_sequence(self, poses, *, vectors=(), distortion=False):
+        """The geometry deformed by each pose of ``poses`` in turn: a generator, one matrix product per
+        frame (and one per gradient where normals, ``vectors`` or ``distortion`` use the Jacobian),
+        written into the storage of the first frame's result.
+
+        Parameters
+        ----------
+        poses : iterable
+            Posed cages (Cage, (V, 3) array_like, cage file) or ``(time, vertices)`` pairs as
+            :func:`spacedeform.read_poses` yields them.
+        vectors, distortion
+            As for :meth:`apply`.
+
+        Yields
+        ------
+        The geometry of each frame, equal to what :meth:`apply` gives for the pose. It is the same
+        object every frame, its arrays overwritten by the next frame: write or copy it before asking
+        for the next. (Bindings whose apply needs more than products, e.g. Green's face terms, kept rest
+        points, or normals re-estimated from neighbourhoods, give a new object per frame.)
+        """
+        frames = _Frames(self, vectors, distortion)
+        for pose in poses:
+            timed = isinstance(pose, tuple) and len(pose) == 2 and np.ndim(pose[0]) == 0
+            yield frames.deform(pose[1] if timed else pose)
+
     def fit(self, targets, *, indices=None, smoothness=1e-3, rigid=False):
         """Posed cage vertices ``(V, 3)`` whose deformation best matches ``targets`` ``(m, 3)``: where
         the bound points (all, or those at ``indices``) should go (least squares on the weights plus
@@ -207,6 +232,75 @@ class Binding:
             raise BindingError(f"{name}: {error}") from None
         binding = cls(coordinates, None, source=header.get("source"), points_sha256=header["points_sha256"])
         return binding.attach(geometry) if geometry is not None else binding
+
+
+class _Frames:
+    """The frames of :meth:`Binding.apply_sequence`: the first by :meth:`Binding.apply`, the others as
+    products into that result's arrays (where the binding's apply is products only)."""
+
+    def __init__(self, binding, vectors, distortion):
+        self.binding, self.vectors, self.distortion = binding, vectors, distortion
+        c = binding.coordinates
+        matrices = [c.weights] + list(c.gradients or ())
+        self.products = (all(isinstance(m, np.ndarray) for m in matrices) and c.face_weights is None
+                         and c.fixed_points is None and not needs_rest_points(c) and binding._back is None)
+        self.result = None
+
+    def deform(self, pose):
+        if self.result is None or not self.products:
+            self.result = self.binding.apply(pose, vectors=self.vectors, distortion=self.distortion)
+            if self.products:
+                self._prepare()
+            return self.result
+        binding = self.binding
+        c, centre = binding.coordinates, binding.cage.centre
+        offsets = posed_positions(binding.cage, pose) - centre
+        moved = _product_into(c.weights, offsets, self.buffer) + centre
+        target = getattr(self.result, "points", self.result)
+        target[self.keep] = moved
+        if self.derived.needed:
+            for axis, gradient in enumerate(c.gradients):
+                self.jacobians[:, :, axis] = _product_into(gradient, offsets, self.buffer)
+            self.derived.add(slice(None), self.jacobians)
+            if self.derived.new_normals is not None:
+                self.result.normals[self.keep] = self.derived.new_normals
+            attributes = getattr(self.result, "attributes", None)
+            attributes = getattr(self.result, "vertex_attributes", attributes)
+            for name, values in list(self.derived.vectors.items()) + list(self.derived.distortion.items()):
+                attributes[name][self.keep] = values
+        return self.result
+
+    def _prepare(self):
+        """Buffers for the frames after the first; falls back to :meth:`Binding.apply` per frame where the
+        result is not products alone (mesh normals recomputed from faces, cloud normals re-estimated)."""
+        binding = self.binding
+        part = bound_part(binding.geometry)
+        self.derived = DerivedAttributes(part, self.vectors, self.distortion)
+        c = binding.coordinates
+        if (isinstance(part, TriangleMesh) and part.normals is not None) or (
+                self.derived.needed and c.gradients is None):
+            self.products = False
+            return
+        missing = getattr(binding.geometry, "missing", None)
+        self.keep = slice(None) if missing is None or not missing.any() else ~missing
+        self.buffer = np.empty((3, len(binding)) if _vertex_major(c.weights) else (len(binding), 3),
+                               dtype=c.weights.dtype)
+        self.jacobians = np.empty((len(binding), 3, 3)) if self.derived.needed else None
+
+
+def _vertex_major(matrix):
+    """Whether an ``(n, V)`` matrix is a transposed view of ``(V, n)`` storage (as the kernels write it)."""
+    return matrix.flags.f_contiguous and not matrix.flags.c_contiguous
+
+
+def _product_into(matrix, offsets, out):
+    """``matrix @ offsets`` ``(n, 3)`` in the matrix's precision, computed into ``out``: ``(3, n)`` for a
+    vertex-major matrix, whose transposed product ``offsets.T @ matrix.T`` is about 4x faster; returns an
+    ``(n, 3)`` view."""
+    offsets = offsets.astype(matrix.dtype)
+    if _vertex_major(matrix):
+        return np.matmul(offsets.T, matrix.T, out=out).T
+    return np.matmul(matrix, offsets, out=out)
 
 
 #: Header keys of a binding file and their types.

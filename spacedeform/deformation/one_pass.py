@@ -34,6 +34,34 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
     A :class:`~spacedeform.geometry.Volume` is deformed by inverse mapping instead
     (:func:`spacedeform.deformation.volume.deform_volume`, which takes ``grids=``, ``preserve_mass=``,
     ``tolerance=`` and ``max_iterations=`` in ``options``).
+
+    Parameters
+    ----------
+    geometry : PointCloud, TriangleMesh, PolygonSoup, Volume, Open3D or pymeshlab object, or (n, 3) array_like of float
+        What to deform (not modified).
+    cage : Cage or cage file
+        The rest cage.
+    posed_cage : Cage, (V, 3) array_like of float or cage file
+        The posed cage, with the rest cage's connectivity.
+    method : {"mvc", "green", "harmonic", "pmvc"}
+        A name of :data:`~spacedeform.METHODS`.
+    dtype : {"float32", "float64"}
+        Precision on the device.
+    device : str, optional
+        ``"numpy"``, ``"cpu"``, ``"gpu"``, ``"P:D"`` or part of a device name; ``None``: the default.
+    progress : bool
+        Show a progress bar on a terminal.
+    vectors : sequence of str
+        Names of ``(n, 3)`` attributes to transform by the Jacobian.
+    distortion : bool
+        Add the ``jacobian_det`` and ``distortion`` attributes.
+    **options
+        The method's options (``resolution=``, ``outside=``, ...; see ``METHODS[method].options``).
+
+    Returns
+    -------
+    deformed : the type of ``geometry``
+        A new object with the deformed points, every attribute kept.
     """
     geometry, back = from_foreign(geometry)
     if back is not None:

@@ -1,22 +1,6 @@
 """Posing a cage by a few handles anywhere in space (the course's "combinaison de manipulateurs").
 
-Each handle point ``h_i`` has cage coordinates ``w_i`` (any method whose deformation is linear in
-the cage vertices), so where the posed cage ``C'`` puts it is ``W C'``. The posed cage minimises
-``handle_weight^2 * sum_i ||w_i . C' - t_i||^2`` plus a rigidity energy of the cage itself:
-
-- ``"arap"``: surface ARAP on the cage's triangles (spokes and rims, :mod:`spacedeform.editing.arap`),
-  by the local/global alternation, its matrix (rigidity plus ``handle_weight^2 W^T W``) factorised once;
-- ``"smooth_rotations"``: the same with Levi & Gotsman's smooth-rotation energy (``smoothness=``);
-- ``"volume_arap"``: volume ARAP (one rotation per tetrahedron, Sorkine & Alexa 2007's elements
-  energy) on a tetrahedralisation of the cage's interior by TetGen that keeps the cage's vertices and
-  triangles (:func:`spacedeform.tetrahedralize`), so the cage resists bending as a solid rather
-  than as a shell; the interior vertices are solved with the cage's and dropped;
-- ``"laplacian"``: Laplacian editing of the cage with implicit rotations
-  (:mod:`spacedeform.editing.laplacian`), one linear solve, in the frame of the rigid motion that
-  best fits the handles (the linearised rotations then only carry what that motion does not).
-
-The result is a pose for everything else: ``binding.apply(poser.solve(targets))``,
-``sd.deform(volume, cage, poser.solve(targets))``.
+How it is computed: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import linalg, sparse
@@ -35,7 +19,9 @@ POSER_ENERGIES = ("arap", "smooth_rotations", "volume_arap", "laplacian")
 
 
 class CagePoser:
-    """Posed cage vertices from handle points and their targets (module docstring).
+    """Posed cage vertices from handle points and their targets: the handles' cage coordinates plus a
+    rigidity energy of the cage (ARAP, Sorkine & Alexa 2007, on its triangles or tetrahedra; or
+    Laplacian editing, Sorkine et al. 2004); user guide: :doc:`/guide/handles`.
 
     Parameters
     ----------

@@ -1,27 +1,7 @@
 """As-rigid-as-possible surface deformation (Sorkine & Alexa, "As-rigid-as-possible surface
 modeling", SGP 2007): a few handle vertices are placed, the others follow as rigidly as possible.
 
-The energy is a sum of weighted edge terms ``w ||(p'_a - p'_b) - R_r (p_a - p_b)||^2``, each edge
-of a triangle owned by one rotation ``R_r``:
-
-- ``"spokes"``: the paper's energy; rotations per vertex, the edges around each vertex (its spokes);
-- ``"spokes_and_rims"``: rotations per vertex, the edges of every triangle around it (Chao et al.
-  2010, CGAL's SPOKES_AND_RIMS): stiffer, and better behaved on irregular meshes;
-- ``"elements"``: one rotation per triangle, its three edges;
-- ``"smooth_rotations"``: the spokes energy plus Levi & Gotsman's term that couples neighbouring
-  rotations ("Smooth rotation enhanced as-rigid-as-possible mesh animation", TVCG 2015),
-  ``smoothness * A * sum_i sum_j w_ij ||R_i - R_j||_F^2`` (``A`` the surface area, so that the
-  weight is scale-free; default 0.02, CGAL's SRE_ARAP ``sre_alpha``). Its local step updates
-  the rotations one colour class at a time (no two neighbours in a class), each the best for its
-  covariance plus ``2 smoothness A sum_j w_ij R_j``: an exact block descent, so the energy still
-  never increases.
-
-It is minimised by the slides' local/global alternation: rotations fitted to each owner's
-covariance (:mod:`spacedeform.editing.rotations`: an OpenCL kernel, or the SVD with the det fix as
-its NumPy twin), then the positions by one
-Poisson solve with the handles as hard constraints. Its matrix does not depend on the pose: it is
-factorised once, at construction, and every :meth:`ARAP.solve` reuses it. Neither step can
-increase the energy, so the recorded energy never increases from one iteration to the next.
+How it is computed: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse
@@ -138,7 +118,7 @@ def check_components(cells, n_vertices, held):
 
 class RigidityEnergy:
     """The ARAP energy of a triangle or tetrahedral mesh as weighted edge terms
-    ``w ||(p_a - p_b) - R_r (rest_a - rest_b)||^2`` (module docstring): the local step
+    ``w ||(p_a - p_b) - R_r (rest_a - rest_b)||^2`` (docs/guide/implementation.md): the local step
     (:meth:`rotations`), the global step's matrix ``D^T W D`` (:attr:`matrix`, the same for every
     pose) and right-hand side (:meth:`rhs`), and the energy. ``cells`` are triangles ``(F, 3)`` or
     tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
@@ -288,7 +268,9 @@ def alternate(rigidity, positions, global_step, extra_energy, iterations, tolera
 
 
 class ARAP:
-    """As-rigid-as-possible deformation of a triangle mesh driven by handle vertices (module docstring).
+    """As-rigid-as-possible deformation of a mesh driven by handle vertices (Sorkine & Alexa, SGP 2007;
+    ``"smooth_rotations"``: Levi & Gotsman, "Smooth rotation enhanced as-rigid-as-possible mesh
+    animation", TVCG 2015; user guide: :doc:`/guide/handles`).
 
     Parameters
     ----------

@@ -65,7 +65,8 @@ def implicit_transform_matrix(vertices, delta, rings):
 
 
 class LaplacianEditor:
-    """Laplacian editing of a triangle mesh by handle vertices (module docstring).
+    """Laplacian editing of a triangle mesh by handle vertices (Sorkine, Cohen-Or, Lipman, Alexa,
+    Rössl, Seidel, "Laplacian surface editing", SGP 2004; user guide: :doc:`/guide/handles`).
 
     Parameters
     ----------

@@ -20,11 +20,15 @@ ext     read as                                write accepts
 .msh    TetMesh (Gmsh)                         TetMesh
 .vtk    TetMesh (legacy VTK)                   TetMesh
 .node   TetMesh (TetGen .node + .ele pair)     TetMesh (both files)
+.usd    TriangleMesh, PointCloud, Volume       PointCloud, TriangleMesh
+        (USD Mesh, Points and Volume prims;    (:mod:`spacedeform.io.usd`)
+        also .usda and .usdc)
 ======  =====================================  ==========================================
 
 ``read(path, kind="soup")`` reads a mesh file as a PolygonSoup, ``kind="mesh"`` welds an STL
 into a TriangleMesh (exactly equal corners merged), ``kind="cloud"`` gives a mesh file's vertices
-as a PointCloud (normals and vertex attributes kept).
+as a PointCloud (normals and vertex attributes kept). USD files take ``prim=`` (the prim's path)
+and ``time=`` (a time code).
 """
 import os
 
@@ -38,8 +42,9 @@ __all__ = ["read", "write", "GeometryFileError", "atomic_output", "SUPPORTED_EXT
 
 
 def _formats():
-    from . import las, obj, off, pcd, ply, stl, tets, vdb, xyz
+    from . import las, obj, off, pcd, ply, stl, tets, usd, vdb, xyz
     return {
+        ".usd": usd, ".usda": usd, ".usdc": usd,
         ".ply": ply, ".pcd": pcd, ".xyz": xyz, ".las": las, ".laz": las,
         ".obj": obj, ".off": off, ".stl": stl, ".vdb": vdb,
         ".mesh": tets, ".msh": tets, ".vtk": tets, ".node": tets, ".ele": tets,
@@ -47,7 +52,7 @@ def _formats():
 
 
 SUPPORTED_EXTENSIONS = (".ply", ".pcd", ".xyz", ".las", ".laz", ".obj", ".off", ".stl", ".vdb", ".mesh", ".msh",
-                        ".vtk", ".node", ".ele")
+                        ".vtk", ".node", ".ele", ".usd", ".usda", ".usdc")
 _KINDS = (None, "cloud", "mesh", "soup")
 
 
@@ -71,7 +76,7 @@ def _soup_to_mesh(soup):
     return TriangleMesh(unique, inverse.reshape(-1, 3), face_attributes=soup.face_attributes)
 
 
-def read(path, *, kind=None):
+def read(path, *, kind=None, prim=None, time=None):
     """Read a geometry file.
 
     Parameters
@@ -79,6 +84,10 @@ def read(path, *, kind=None):
     path : str or os.PathLike
     kind : {None, "cloud", "mesh", "soup"}, optional
         Convert to this kind; ``None`` keeps the format's natural kind.
+    prim : str, optional
+        USD files: the path of the prim to read (needed when the stage holds several).
+    time : float, optional
+        USD files: the time code (default: the earliest time sample, else the default value).
 
     Returns
     -------
@@ -95,6 +104,9 @@ def read(path, *, kind=None):
     if kind not in _KINDS:
         raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}")
     module = _module_for(path)
+    usd_options = {"prim": prim, "time": time} if module.__name__.endswith(".usd") else {}
+    if not usd_options and (prim is not None or time is not None):
+        raise ValueError(f"{os.fspath(path)}: prim= and time= apply to USD files (.usd, .usda, .usdc) only")
     try:
         irregular = irregular_file(path)
     except FileNotFoundError:
@@ -102,7 +114,7 @@ def read(path, *, kind=None):
     if irregular:
         raise GeometryFileError(path, f"is {irregular}, not a file")
     try:
-        geometry = module.read(path)
+        geometry = module.read(path, **usd_options)
     except GeometryError as exc:  # bad geometry inside a well-formed file
         raise GeometryFileError(path, str(exc)) from exc
     if kind is None:

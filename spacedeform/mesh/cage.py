@@ -67,8 +67,8 @@ def _self_intersection_note(pairs):
             f"(harmonic, positive mean value and Green coordinates and volume deformation can be misled by them)")
 
 
-def _read_mesh(path):
-    mesh = read(path, kind="mesh")
+def _read_mesh(path, **usd_options):
+    mesh = read(path, kind="mesh", **usd_options)
     notes = []
     n = int(getattr(mesh, "triangulated", 0) or 0)
     if n:
@@ -179,16 +179,19 @@ class Cage:
         return cls._make(vertices, triangles, [], orient=True)
 
     @classmethod
-    def load(cls, path, *, orient=False):
-        """Read a cage from an OBJ, PLY or OFF file (polygons are fan-triangulated, with a warning).
+    def load(cls, path, *, orient=False, prim=None, time=None):
+        """Read a cage from an OBJ, PLY, OFF or USD file (polygons are fan-triangulated, with a warning).
 
         Parameters
         ----------
         path : str or path-like
         orient : bool, keyword-only
             Flip every triangle when the cage points inwards (as :meth:`oriented`).
+        prim, time : keyword-only
+            USD files: the mesh prim's path (when the stage holds several) and the time code
+            (:func:`spacedeform.read`).
         """
-        mesh, notes = _read_mesh(path)
+        mesh, notes = _read_mesh(path, **({} if prim is None and time is None else {"prim": prim, "time": time}))
         for note in notes:
             warnings.warn(f"{path}: {note}", Note, stacklevel=2)
         return cls._make(mesh.vertices, mesh.triangles, notes, context=str(path), orient=orient, faces=mesh.faces)

@@ -1,19 +1,7 @@
 """Automatic enclosing cages: an alpha wrap of any geometry (MeshLab's, through pymeshlab), its
 vertex count searched, its enclosure of every input point checked exactly and repaired.
 
-The margin comes from what is wrapped. The points are binned into cells twice the margin in size.
-Around each cell goes a guard: an icosahedron whose inradius is the margin plus the cell's own
-radius. Cells whose six neighbours are all occupied get none. An alpha wrap strictly encloses its
-input, and so the solid of each guard, so the cage keeps the margin from every guarded point.
-(Measured: it does when alpha is much larger than the guards. With alpha near their size, as for a
-few points and many vertices, it need not, and the check below catches it.)
-
-The check does not trust this. Every input point must lie at least ``margin`` from the cage; the
-distances come from MeshLab and are recomputed in float64 (:func:`.queries.triangle_distances`)
-wherever that decides the answer. Every point must also have a winding number above 1/2
-(:func:`.queries.winding_numbers`). One is taken per group of points whose cage-free balls overlap,
-since all of a group lie on one side. A point that fails gets a guard of its own and the wrap is done
-again.
+How it is computed: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy.sparse import coo_matrix

@@ -13,7 +13,7 @@ import time
 import numpy as np
 from scipy import sparse
 
-from ...backend.engine import NUMPY, resolve_device, resolve_precision
+from ...backend.engine import NUMPY, resolve_precision
 from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
 from ...mesh.queries import normalized_cage_frame
@@ -43,6 +43,10 @@ MVC_GRADIENT_STEP = 1e-5
 class HarmonicGrid:
     """Solved harmonic coordinate functions on the grid: coordinates anywhere are a trilinear look-up.
 
+    A look-up (:meth:`coordinates`) runs the bind's own interpolation, row correction and
+    ``outside`` policy on the values kept as the solve gave them, so it gives the weights of
+    :func:`harmonic_coordinates` at the same points, bit for bit.
+
     Attributes
     ----------
     grid : Grid
@@ -52,22 +56,49 @@ class HarmonicGrid:
         EXTERIOR (0), FIXED (1: boundary values) or UNKNOWN (2: solved).
     cell_labels : (nz, ny, nx) uint8 ndarray
         EXTERIOR (0), BOUNDARY (1) or INTERIOR (2).
-    values : (nodes, V) sparse CSR matrix
-        The coordinate functions at the nodes (flat C order), values below ``threshold`` dropped.
+    solved : list of (unknown nodes, k) ndarray
+        The solution at the UNKNOWN nodes (flat C order), one array per batch of solved cage
+        vertices, in the solve's precision.
+    known : (nodes, V) sparse CSR matrix of float64
+        The boundary values (FIXED nodes and the exterior corners of cut cells).
     threshold : float
+    parameters : dict
+        The solve's options and record (``resolution``, ``tolerance``, ``max_iterations``,
+        ``dtype``, iterations, residual, node counts: as in the bind's ``parameters``).
     """
 
-    def __init__(self, grid, cage, node_labels, cell_labels, values, threshold):
+    def __init__(self, grid, cage, node_labels, cell_labels, solved, known, threshold, parameters):
         self.grid = grid
         self.cage = cage
         self.node_labels = node_labels
         self.cell_labels = cell_labels
-        self.values = values
+        self.solved = solved
+        self.known = known
         self.threshold = float(threshold)
+        self.parameters = parameters
 
     def __repr__(self):
         return (f"HarmonicGrid(cells={self.grid.cells.tolist()}, spacing={self.grid.spacing:.4g}, "
-                f"stored={self.values.nnz})")
+                f"stored={sum(block.size for block in self.solved) + self.known.nnz})")
+
+    @property
+    def values(self):
+        """(nodes, V) sparse CSR matrix of float64: the coordinate functions at the nodes (flat C
+        order), values below ``threshold`` dropped."""
+        unknown = np.flatnonzero(self.node_labels.ravel() == UNKNOWN)
+        solved = sparse.csr_matrix(np.hstack(self.solved).astype(np.float64))
+        values = (_scatter_rows(solved, unknown, self.grid.n_nodes) + self.known).tocsr()
+        values.data[np.abs(values.data) < self.threshold] = 0
+        values.eliminate_zeros()
+        return values
+
+    def batches(self):
+        """Yields the solved values of each batch at every node, (nodes, k), zero off the UNKNOWN nodes."""
+        unknown = np.flatnonzero(self.node_labels.ravel() == UNKNOWN)
+        for solved in self.solved:
+            values = np.zeros((self.grid.n_nodes, solved.shape[1]), dtype=solved.dtype)
+            values[unknown] = solved
+            yield values
 
     def defined(self, points):
         """(n,) bool: points whose cell has values at all eight corners (inside the cage, and
@@ -77,8 +108,9 @@ class HarmonicGrid:
         label = self.cell_labels[cell[:, 2], cell[:, 1], cell[:, 0]]
         return on_grid & (label != 0)
 
-    def coordinates(self, points, *, gradients=False, threshold=None, device=None):
-        """Coordinates of any points by trilinear look-up in the solved grid.
+    def coordinates(self, points, *, gradients=False, threshold=None, outside="fixed", device=None):
+        """Coordinates of any points by trilinear look-up in the solved grid: those of
+        :func:`harmonic_coordinates` with ``grid=self``.
 
         Parameters
         ----------
@@ -88,28 +120,34 @@ class HarmonicGrid:
         threshold : float, optional
             Weights below it are dropped and rows corrected as at bind (default: the bind's);
             0 keeps the raw interpolated values.
+        outside : {"fixed", "error", "mvc"}
+            Points outside the cage (winding number, as at bind): by default zero rows, the
+            points kept where they are.
         device : optional
             Where the row correction runs (as for :func:`harmonic_coordinates`).
 
         Returns
         -------
         Coordinates
-            ``method="harmonic"``; ``inside`` marks the points where the grid has values
-            (:meth:`defined`); the other rows are zero.
+            ``method="harmonic"``; ``inside`` marks the points inside the cage.
         """
-        points = as_query_points(points)
-        threshold = self.threshold if threshold is None else float(threshold)
-        defined = self.defined(points)
-        rows = np.flatnonzero(defined)
-        T, dT = interpolation_matrices(self.grid, points[rows], gradients=gradients)
-        weights = (T @ self.values).tocsr()
-        grads = [(d @ self.values).tocsr() for d in dT] if gradients else None
-        weights, grads = sparse_weights(weights, grads, points[rows], self.cage, threshold,
-                                        engine=resolve_device(device))
-        weights = _scatter_rows(weights, rows, len(points))
-        grads = None if grads is None else [_scatter_rows(g, rows, len(points)) for g in grads]
-        return Coordinates(weights, self.cage, "harmonic", {"threshold": threshold}, gradients=grads,
-                           inside=defined)
+        solve = self.parameters
+        return harmonic_coordinates(points, self.cage, resolution=solve["resolution"], tolerance=solve["tolerance"],
+                                    threshold=self.threshold if threshold is None else threshold,
+                                    dtype=solve["dtype"], device=device, progress=False, outside=outside,
+                                    gradients=gradients, max_iterations=solve["max_iterations"], grid=self)
+
+
+def _interpolated(matrices, batches, known):
+    """Raw interpolated weights ``M @ (solved + known)`` for each interpolation matrix ``M``
+    (n, nodes): each batch of solved values ((nodes, k) ndarrays) interpolated on its own, then the
+    boundary values' part added. The bind and the look-up in a kept grid both go through here, so
+    they round alike. Returns one (n, V) CSR matrix per matrix."""
+    parts = [[] for _ in matrices]
+    for values in batches:
+        for part, matrix in zip(parts, matrices):
+            part.append(sparse.csr_matrix(np.asarray(matrix @ values)))
+    return [sparse.hstack(part, format="csr") + matrix @ known for part, matrix in zip(parts, matrices)]
 
 
 def _scatter_rows(matrix, rows, n):
@@ -283,6 +321,8 @@ def _positive_correction(w, d, row, indptr, n):
 def _on_pattern(matrix, pattern):
     """Values of ``matrix`` at the stored entries of ``pattern`` (CSR, sorted indices), 0 where absent."""
     rows = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr))
+    if rows.size == 0:          # scipy answers an empty fancy index with a sparse matrix, not values
+        return np.zeros(0)
     return np.asarray(matrix[rows, pattern.indices]).ravel().astype(np.float64)
 
 
@@ -320,8 +360,9 @@ def _mvc_gradients(points, cage):
 
 def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, threshold=1e-5, dtype="float32",
                          device=None, progress=True, outside="error", keep_grid=False, gradients=False,
-                         max_iterations=200):
-    """Harmonic coordinates of ``points`` inside ``cage``, by a grid Laplace solve.
+                         max_iterations=200, grid=None):
+    """Harmonic coordinates of ``points`` inside ``cage``, by a grid Laplace solve (Joshi, Meyer,
+    DeRose, Green, Sanocki, "Harmonic coordinates for character articulation", SIGGRAPH 2007).
 
     **Grid.** Cubic cells, ``resolution`` of them along the cage's longest side, plus a margin;
     cells touched by the cage are *boundary* cells, the exterior is flood-filled from the grid's
@@ -390,12 +431,17 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         functions there) but only C0, the derivative jumps; their rows are dense.
     keep_grid : bool
         Keep the solved grid as ``coordinates.grid`` (a :class:`HarmonicGrid`), for look-ups at
-        new points (and their gradients); costs the grid values' memory (sparse, thresholded).
+        new points (and their gradients); costs the solved values' memory (the unknown nodes times
+        V, in ``dtype``).
     gradients : bool
         Also the weights' gradients (trilinear gradients of the grid functions, corrected like the
         weights), so that ``Coordinates.jacobians`` works.
     max_iterations : int
         Conjugate gradient iterations per batch at most.
+    grid : HarmonicGrid, optional
+        A grid solved before for this cage (``keep_grid``): its values are interpolated instead of
+        solving again, giving the same weights, bit for bit, as a bind of the same points would
+        (``resolution``, ``tolerance``, ``max_iterations`` and ``dtype`` must be the grid's).
 
     Returns
     -------
@@ -408,60 +454,47 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         inside test; ``boundary``: the cut-cell scheme and the interpolation matrices; ``solve``:
         the Laplace solves with the values interpolated at the points; ``weights``: thresholding,
         the row correction and the outside points);
-        ``grid`` is the :class:`HarmonicGrid` when ``keep_grid``, else None.
+        ``grid`` is the :class:`HarmonicGrid` when ``keep_grid`` (or the one given), else None.
     """
     points = as_query_points(points)
-    warn_if_self_intersecting(cage, "harmonic coordinates (their grid's inside cells)")
     check_outside_policy(outside)
     if not (isinstance(tolerance, (float, int)) and 0 < tolerance < 1):
         raise ValueError(f"tolerance must be a number in (0, 1), not {tolerance!r}")
     if not (isinstance(threshold, (float, int)) and 0 <= threshold < 1):
         raise ValueError(f"threshold must be a number in [0, 1), not {threshold!r}")
     engine, used_dtype = resolve_precision(device, dtype)
-    grid = Grid.around(cage, resolution)
-    check_harmonic_memory(grid, resolution, len(points), cage, used_dtype, engine, gradients, keep_grid)
+    if grid is None:
+        warn_if_self_intersecting(cage, "harmonic coordinates (their grid's inside cells)")
+        placement = Grid.around(cage, resolution)
+    else:
+        _check_kept_grid(grid, cage, resolution=int(resolution), tolerance=float(tolerance),
+                         max_iterations=max_iterations, dtype=used_dtype)
+        placement = grid.grid
+    check_harmonic_memory(placement, resolution, len(points), cage, used_dtype, engine, gradients,
+                          keep_grid and grid is None)
     stages, clock = {}, time.perf_counter()
-    cells = classify_cells(grid, cage)
-    inside = points_inside(grid, cells, points, cage)
+    cells = classify_cells(placement, cage) if grid is None else grid.cell_labels
+    inside = points_inside(placement, cells, points, cage)
     if outside == "error" and not inside.all():
         raise ValueError(outside_message(points, inside, "harmonic"))
     stages["classify"], clock = time.perf_counter() - clock, time.perf_counter()
 
-    scheme = boundary_scheme(grid, cage, cells)
-    nodes = scheme.labels
-    solver = LaplaceSolver(nodes == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
-                           tolerance=tolerance, max_iterations=max_iterations)
-    lanes = solver.lanes
-    real = np.dtype(used_dtype).type
     rows = np.flatnonzero(inside)
-    T, dT = interpolation_matrices(grid, points[rows], gradients=gradients)
-    V = cage.n_vertices
-    rhs = scheme.rhs.tocsc()
-    stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
-    raw, raw_gradients, kept = [], [[], [], []], []
-    iterations, residual = [], 0.0
-    batch = np.zeros((grid.n_nodes, lanes), dtype=real)
-    with progress_bar(V, "harmonic coordinates", progress) as bar:
-        for first in range(0, V, lanes):
-            count = min(lanes, V - first)
-            batch[...] = 0
-            block = rhs[:, first:first + count].tocoo()
-            batch[block.row, block.col] = block.data
-            values, its, res = solver.solve(batch)
-            values = values[:, :count]
-            iterations.append(its)
-            residual = max(residual, float(res[:count].max()))
-            raw.append(sparse.csr_matrix(np.asarray(T @ values)))
-            if gradients:
-                for axis in range(3):
-                    raw_gradients[axis].append(sparse.csr_matrix(np.asarray(dT[axis] @ values)))
-            if keep_grid:
-                kept.append(sparse.csr_matrix(values.astype(np.float64)))
-            bar.update(count)
-    known = scheme.known
-    weights = (sparse.hstack(raw, format="csr") if raw else sparse.csr_matrix((len(rows), V))) + T @ known
-    grads = ([sparse.hstack(g, format="csr") + d @ known for g, d in zip(raw_gradients, dT)]
-             if gradients else None)
+    T, dT = interpolation_matrices(placement, points[rows], gradients=gradients)
+    if grid is None:
+        scheme = boundary_scheme(placement, cage, cells)
+        solver = LaplaceSolver(scheme.labels == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
+                               tolerance=tolerance, max_iterations=max_iterations)
+        iterations, kept = [], []
+        stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
+        batches = _solved_batches(solver, scheme, cage.n_vertices, used_dtype, iterations,
+                                  kept if keep_grid else None, progress)
+        known = scheme.known
+    else:
+        stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
+        batches, known = grid.batches(), grid.known
+    weights, *grads = _interpolated([T] + (dT if gradients else []), batches, known)
+    grads = grads if gradients else None
     stages["solve"], clock = time.perf_counter() - clock, time.perf_counter()
     report = {}
     weights, grads = sparse_weights(weights, grads, points[rows], cage, threshold, report, engine=engine)
@@ -481,30 +514,65 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         fixed_points = (outside_rows, points[outside_rows].copy())
     stages["weights"] = time.perf_counter() - clock
 
-    parameters = {
-        "resolution": int(resolution), "tolerance": float(tolerance), "threshold": float(threshold),
-        "dtype": used_dtype, "outside": outside, "grid": grid.to_dict(),
-        "solver": "multigrid-preconditioned conjugate gradients",
-        "boundary": "symmetric Shortley-Weller (hat functions at the edge crossings)",
-        "multigrid_levels": len(solver.masks),
-        "iterations": int(sum(iterations)), "batch_iterations": [int(i) for i in iterations],
-        "residual": residual, "unknown_nodes": int(scheme.unknown_nodes.size),
-        "fixed_nodes": int(scheme.fixed_nodes.size), "cut_edges": int(np.isfinite(scheme.theta[
-            scheme.unknown_nodes]).sum() if scheme.unknown_nodes.size else 0),
-        "repaired_edges": int(scheme.repaired), "unreproduced": report["unreproduced"],
-        "reproduction_deviation": report["reproduction_deviation"],
-        "stage_seconds": {name: round(seconds, 6) for name, seconds in stages.items()},
-    }
+    if grid is None:
+        solve = {
+            "resolution": int(resolution), "tolerance": float(tolerance), "max_iterations": int(max_iterations),
+            "dtype": used_dtype, "grid": placement.to_dict(),
+            "solver": "multigrid-preconditioned conjugate gradients",
+            "boundary": "symmetric Shortley-Weller (hat functions at the edge crossings)",
+            "multigrid_levels": len(solver.masks),
+            "iterations": int(sum(i for i, _ in iterations)), "batch_iterations": [int(i) for i, _ in iterations],
+            "residual": max((r for _, r in iterations), default=0.0),
+            "unknown_nodes": int(scheme.unknown_nodes.size),
+            "fixed_nodes": int(scheme.fixed_nodes.size), "cut_edges": int(np.isfinite(scheme.theta[
+                scheme.unknown_nodes]).sum() if scheme.unknown_nodes.size else 0),
+            "repaired_edges": int(scheme.repaired),
+        }
+    else:
+        solve = grid.parameters
+    parameters = dict(solve, threshold=float(threshold), outside=outside, unreproduced=report["unreproduced"],
+                      reproduction_deviation=report["reproduction_deviation"],
+                      stage_seconds={name: round(seconds, 6) for name, seconds in stages.items()})
     coordinates = Coordinates(weights, cage, "harmonic", parameters, gradients=grads, inside=inside,
                               fixed_points=fixed_points)
-    coordinates.grid = None
-    if keep_grid:
-        values = sparse.hstack(kept, format="csr") if kept else sparse.csr_matrix((grid.n_nodes, V))
-        values = (values + known).tocsr()
-        values.data[np.abs(values.data) < threshold] = 0
-        values.eliminate_zeros()
-        coordinates.grid = HarmonicGrid(grid, cage, nodes, cells, values, threshold)
+    coordinates.grid = grid
+    if keep_grid and grid is None:
+        coordinates.grid = HarmonicGrid(placement, cage, scheme.labels, cells, kept, known, threshold, solve)
     return coordinates
+
+
+def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress):
+    """Solve the Laplace equation for the cage's ``V`` hat functions, ``solver.lanes`` at a time
+    (right-hand sides in ``dtype``); yields each batch's values at every node, (nodes, k). Appends ``(iterations, residual)`` of each
+    batch to ``iterations`` and, if ``kept`` is a list, the values at the unknown nodes to it."""
+    rhs = scheme.rhs.tocsc()
+    unknown = np.flatnonzero(scheme.labels.ravel() == UNKNOWN)
+    batch = np.zeros((rhs.shape[0], solver.lanes), dtype=dtype)
+    with progress_bar(V, "harmonic coordinates", progress) as bar:
+        for first in range(0, V, solver.lanes):
+            count = min(solver.lanes, V - first)
+            batch[...] = 0
+            block = rhs[:, first:first + count].tocoo()
+            batch[block.row, block.col] = block.data
+            values, its, res = solver.solve(batch)
+            values = values[:, :count]
+            iterations.append((its, float(res[:count].max())))
+            if kept is not None:
+                kept.append(values[unknown])
+            yield values
+            bar.update(count)
+
+
+def _check_kept_grid(grid, cage, **solve):
+    """Refuse a kept grid (``grid=``) of another cage or solved with other options."""
+    if not isinstance(grid, HarmonicGrid):
+        raise TypeError(f"grid must be a HarmonicGrid (keep_grid=True), not {type(grid).__name__}")
+    if grid.cage.hash() != cage.hash():
+        raise ValueError("grid was solved for another cage (its rest cage's hash differs)")
+    for name, value in solve.items():
+        if grid.parameters[name] != value:
+            raise ValueError(f"{name}={value!r} differs from the grid's {name} ({grid.parameters[name]!r}): "
+                             f"solve the grid again")
 
 
 def _replace_rows(matrix, rows, dense_rows):
@@ -529,4 +597,5 @@ METHOD = Method(
              Option("tolerance", "relative residual of the Laplace solves (default 1e-6)"),
              Option("threshold", "weights below it are dropped (default 1e-5)"),
              Option("max_iterations", "conjugate-gradient iterations at most per batch of vertices (default 200)"),
-             Option("keep_grid", "keep the solved grid for look-ups at new points")))
+             Option("keep_grid", "keep the solved grid for look-ups at new points"),
+             Option("grid", "a HarmonicGrid solved before (keep_grid) to interpolate instead of solving")))

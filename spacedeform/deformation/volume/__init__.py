@@ -4,7 +4,8 @@ A deformed volume is sampled at its own voxels: every output voxel centre ``y`` 
 the grid's own index space and transform) needs the rest-space point ``x`` with ``f(x) = y``,
 where ``f`` is the cage deformation (coordinates w.r.t. the rest cage applied to the posed cage:
 :class:`~.cage_map.CageMap`). The input grid is then sampled at ``x``. Per grid
-(:func:`~.grid.deform_grid`, one function per stage), the stages are:
+(:func:`~.grid.deform_grid`, one function per stage; :class:`~.grid.GridDeformation` runs stages 2-4
+on any block of output leaves, so that a cluster can share them out), the stages are:
 
 1. **Active region** (:func:`~.grid.active_region`, :mod:`.region`). The input's leaf nodes and
    active tiles are found by probing the tree (one accessor probe per internal node, then per
@@ -52,14 +53,15 @@ import numpy as np
 from ...geometry.volume import Volume, grid_kind
 from ...mesh.cage import as_cage, posed_positions, warn_if_self_intersecting
 from .cage_map import CageMap
-from .grid import deform_grid
+from .grid import GridDeformation, deform_grid
 from .report import GridReport, OutsideCageWarning
 
 __all__ = ["GridReport", "deform_volume", "OutsideCageWarning"]
 
 
 def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserve_mass=False, tolerance=0.01,
-                  max_iterations=12, dtype="float32", device=None, progress=True, **options):
+                  max_iterations=12, dtype="float32", device=None, progress=True, rest_work=None, blocks=None,
+                  **options):
     """``volume`` deformed from ``cage`` to ``posed_cage`` by inverse mapping (see the module docstring).
 
     Parameters
@@ -79,6 +81,17 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
         Newton steps at most per voxel.
     dtype, device, progress, **options
         As for :func:`spacedeform.deform`; ``options`` go to the coordinate method.
+    rest_work : dict, optional
+        The rest-side work of each grid (:class:`~.rest.RestWork`: occupied leaves, content masks, the
+        inside test's boxes), kept here by grid name and reused by later calls with the same grids and
+        rest cage (the poses of an animation); the results are the same as without it.
+    blocks : callable, optional
+        ``blocks(deformation, out_leaves) -> gather``: starts stages 2-4 of a grid elsewhere (``deformation``: its
+        :class:`~.grid.GridDeformation`, ``out_leaves``: its output leaves ``(m, 3)`` int64), for instance by
+        blocks of output leaves across a Dask cluster (:func:`spacedeform.deformation.cluster.deform_volume_file`);
+        ``gather()``, called once every grid is started, returns the grid's ``(ijk, values)`` and adds the
+        blocks' counters to ``deformation.report`` (:func:`~.grid.add_block_report`). The result is the same
+        as without it.
 
     Returns
     -------
@@ -98,7 +111,9 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
     if unknown:
         raise ValueError(f"grids {unknown} are not in the volume, which has {names}")
     fmap = CageMap(cage, posed, method, dtype=dtype, device=device, options=options)
-    out_grids, reports = [], []
+    settings = dict(tolerance=tolerance, max_iterations=max_iterations, preserve_mass=preserve_mass,
+                    rest_work=rest_work)
+    out_grids, reports, pending = [], [], []
     for grid in volume.grids:
         if grid.name not in selected:
             copy = grid.deepCopy()
@@ -107,13 +122,16 @@ def deform_volume(volume, cage, posed_cage, method="mvc", *, grids=None, preserv
             out_grids.append(copy)
             reports.append(report)
             continue
-        start = fmap.evaluations
-        fmap.evaluations = 0
-        deformed, report = deform_grid(grid, fmap, tolerance=tolerance, max_iterations=max_iterations,
-                                       preserve_mass=preserve_mass, progress=progress)
-        fmap.evaluations += start
+        if blocks is None:
+            deformed, report = deform_grid(grid, fmap, progress=progress, **settings)
+        else:   # stage 1 here, stages 2-4 elsewhere: every grid's blocks under way before the first is merged
+            deformation = GridDeformation(grid, fmap, **settings)
+            pending.append((len(out_grids), deformation, blocks(deformation, deformation.region())))
+            deformed, report = None, deformation.report
         out_grids.append(deformed)
         reports.append(report)
+    for index, deformation, gather in pending:
+        out_grids[index] = deformation.finish(*gather())
     result = Volume(out_grids, volume.metadata, source=None)
     result.report = reports
     return result

@@ -6,13 +6,12 @@ import numpy as np
 
 from ...backend.memory import check_memory
 from ...geometry.volume import grid_kind
-from ...mesh.queries import inside_cage
-from .inside import count_outside, inside_rest_cage
+from .inside import inside_rest_cage
 from .keys import CELL, CORNERS, LATTICE, LEAF, box_keys, in_sorted, linear_keys
 from .level_set import rebuild_level_set
 from .newton import CHORD_STEPS, inverse, matvec, newton
-from .region import Content, occupied_leaves
 from .report import GridReport, OutsideCageWarning
+from .rest import RestWork
 from .sampling import BlockSampler, write_blocks
 from .transform import IndexTransform
 
@@ -30,43 +29,102 @@ ADVICE = ("use a grid with coarser voxels or cropped to the region of interest, 
 _OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
 
 
-def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False):
-    """The grid deformed by ``fmap`` (a :class:`CageMap`), and its :class:`GridReport`."""
-    kind = grid_kind(grid)
-    report = GridReport(grid.name, kind, grid.gridClass)
-    report.tolerance = tolerance
-    level_set = kind == "float" and grid.gridClass == "level set"
-    use = jacobian_use(kind, preserve_mass, level_set)
-    background = np.array(grid.background, dtype=np.float64)
-    transform = IndexTransform(grid)
-    t0 = time.perf_counter()
-    report.input_active = grid.activeVoxelCount()
-    out_leaves, content = active_region(grid, kind, background, fmap, transform, report)
-    report.timings["active region"] = time.perf_counter() - t0
-    if report.active_outside_cage:
-        warnings.warn(f"grid {grid.name!r}: {report.active_outside_cage} active voxels lie outside the rest "
-                      f"cage; output voxels that map there get the background", OutsideCageWarning,
-                      stacklevel=3)
+#: The report's counters that stages 2-4 fill, summed over the blocks of a grid deformed block by block
+#: (lattice nodes shared by two blocks are counted in each); ``max_residual`` is their maximum.
+BLOCK_COUNTS = ("lattice_nodes", "evaluated", "converged", "not_converged", "inside_tested", "outside_cage",
+                "exact_jacobians", "evaluations")
 
-    t0 = time.perf_counter()
-    # where J is used, Newton with exact Jacobians from the first step (J of the last evaluation,
-    # at the converged x); otherwise chord steps with the interpolated inverse Jacobian
-    ijk, x, exact_j, ok = inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations,
-                                      0 if use else CHORD_STEPS, report)
-    report.timings["inverse map"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    values = sample(grid, kind, background, x[ok], transform, fmap.cage, tolerance, report)
-    if use:
-        jacobians = exact_j[ok]  # exact at every converged voxel (evaluated at its final x)
-        report.exact_jacobians = int(np.isfinite(jacobians).all(axis=(1, 2)).sum())
-        values = carried_values(grid, use, values, jacobians, background)
-    report.timings["sampling"] = time.perf_counter() - t0
+def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False,
+                rest_work=None):
+    """The grid deformed by ``fmap`` (a :class:`CageMap`), and its :class:`GridReport`: the stages of a
+    :class:`GridDeformation` in turn. ``rest_work`` (a dict, optional) keeps the grid's
+    :class:`~.rest.RestWork` under its name for later poses, and takes it from there when it is this grid's
+    with ``fmap``'s rest cage."""
+    deformation = GridDeformation(grid, fmap, tolerance=tolerance, max_iterations=max_iterations,
+                                  preserve_mass=preserve_mass, rest_work=rest_work)
+    ijk, values = deformation.block(deformation.region(), deformation.report)
+    return deformation.finish(ijk, values), deformation.report
 
-    out = output_grid(grid, kind, level_set, ijk[ok], values, background, report)
-    report.output_active = out.activeVoxelCount()
-    report.evaluations = fmap.evaluations
-    return out, report
+
+class GridDeformation:
+    """One grid's deformation by ``fmap`` (a :class:`CageMap`), stage by stage: :meth:`region` (stage 1),
+    :meth:`block` (stages 2-4 of any set of output leaves, so that blocks of them can be computed apart),
+    :meth:`finish` (stage 5). ``rest_work``: as for :func:`deform_grid`."""
+
+    def __init__(self, grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, rest_work=None):
+        self.grid, self.fmap = grid, fmap
+        self.tolerance, self.max_iterations = tolerance, max_iterations
+        self.kind = grid_kind(grid)
+        self.report = GridReport(grid.name, self.kind, grid.gridClass)
+        self.report.tolerance = tolerance
+        self.level_set = self.kind == "float" and grid.gridClass == "level set"
+        self.use = jacobian_use(self.kind, preserve_mass, self.level_set)
+        self.background = np.array(grid.background, dtype=np.float64)
+        self.transform = IndexTransform(grid)
+        t0 = time.perf_counter()
+        rest = None if rest_work is None else rest_work.get(grid.name)
+        if rest is None or not rest.serves(grid, fmap.cage):
+            rest = RestWork(grid, self.kind, self.background, self.transform, fmap.cage)
+            if rest_work is not None:
+                rest_work[grid.name] = rest
+        self.rest = rest
+        self._rest_seconds = time.perf_counter() - t0
+
+    def region(self):
+        """Stage 1: the output leaves ``(m, 3)`` int64 to look at (:func:`active_region`); warns
+        (:class:`OutsideCageWarning`) when input active voxels lie outside the rest cage."""
+        report, start = self.report, self.fmap.evaluations
+        t0 = time.perf_counter()
+        report.input_active = self.grid.activeVoxelCount()
+        out_leaves, _ = active_region(self.grid, self.fmap, self.transform, report, self.rest)
+        report.timings["active region"] = self._rest_seconds + time.perf_counter() - t0
+        report.evaluations += self.fmap.evaluations - start
+        if report.active_outside_cage:
+            warnings.warn(f"grid {self.grid.name!r}: {report.active_outside_cage} active voxels lie outside the "
+                          f"rest cage; output voxels that map there get the background", OutsideCageWarning,
+                          stacklevel=4)
+        return out_leaves
+
+    def block(self, out_leaves, report):
+        """Stages 2-4 at the output leaves ``out_leaves`` ``(m, 3)`` int64 (any subset of :meth:`region`'s):
+        the voxels ``ijk`` ``(n, 3)`` int64 that got a value and their ``values`` ``(n,)`` or ``(n, 3)``
+        float64; the counters of :data:`BLOCK_COUNTS`, ``max_residual`` and the stages' timings go to
+        ``report`` (a :class:`GridReport`)."""
+        start = self.fmap.evaluations
+        t0 = time.perf_counter()
+        # where J is used, Newton with exact Jacobians from the first step (J of the last evaluation,
+        # at the converged x); otherwise chord steps with the interpolated inverse Jacobian
+        ijk, x, exact_j, ok = inverse_map(out_leaves, self.rest.content, self.fmap, self.transform, self.tolerance,
+                                          self.max_iterations, 0 if self.use else CHORD_STEPS, report)
+        report.timings["inverse map"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        values = sample(self.grid, self.kind, self.background, x[ok], self.transform, self.fmap.cage,
+                        self.tolerance, report, self.rest.boxes)
+        if self.use:
+            jacobians = exact_j[ok]  # exact at every converged voxel (evaluated at its final x)
+            report.exact_jacobians = int(np.isfinite(jacobians).all(axis=(1, 2)).sum())
+            values = carried_values(self.grid, self.use, values, jacobians, self.background)
+        report.timings["sampling"] = time.perf_counter() - t0
+        report.evaluations += self.fmap.evaluations - start
+        return ijk[ok], values
+
+    def finish(self, ijk, values):
+        """Stage 5: the output grid of the voxels ``ijk`` and their ``values`` (:func:`output_grid`)."""
+        out = output_grid(self.grid, self.kind, self.level_set, ijk, values, self.background, self.report)
+        self.report.output_active = out.activeVoxelCount()
+        return out
+
+
+def add_block_report(report, block):
+    """Add the counters of a block's report (``block``: a dict of :data:`BLOCK_COUNTS`, ``max_residual`` and
+    ``timings``) to the grid's ``report``; timings are summed (seconds of all the workers)."""
+    for name in BLOCK_COUNTS:
+        setattr(report, name, getattr(report, name) + int(block[name]))
+    report.max_residual = max(report.max_residual, float(block["max_residual"]))
+    for stage, seconds in block["timings"].items():
+        report.timings[stage] = report.timings.get(stage, 0.0) + float(seconds)
 
 
 def jacobian_use(kind, preserve_mass, level_set):
@@ -77,19 +135,17 @@ def jacobian_use(kind, preserve_mass, level_set):
     return "mass" if preserve_mass and not level_set else None
 
 
-def active_region(grid, kind, background, fmap, transform, report):
-    """Stage 1: the output leaves ``(m, 3)`` that the input's leaves reach (their corners mapped by ``f``,
-    with a margin for the support and the map's bend) and the input's :class:`Content`; counts the input
-    active voxels outside the rest cage (voxel by voxel in leaves with a corner outside)."""
-    leaves = occupied_leaves(grid)
+def active_region(grid, fmap, transform, report, rest):
+    """Stage 1: the output leaves ``(m, 3)`` that the input's leaves (``rest``, a :class:`~.rest.RestWork`)
+    reach (their corners mapped by ``f``, with a margin for the support and the map's bend) and the input's
+    :class:`~.region.Content`; the input active voxels outside the rest cage are counted by ``rest`` (voxel by voxel
+    in leaves with a corner outside)."""
+    leaves = rest.leaves
     report.input_leaves = len(leaves)
-    corner_index = (leaves[:, None, :] + CORNERS[None] * LEAF - 0.5).reshape(-1, 3)
-    centre_index = leaves + (LEAF - 1) / 2.0
-    corner_keys, corner_inverse = np.unique(corner_index, axis=0, return_inverse=True)
-    corner_world = transform.to_world(corner_keys)
-    mapped = transform.to_index(fmap(np.concatenate([corner_world, transform.to_world(centre_index)])))
-    mapped_corners = mapped[:len(corner_keys)][corner_inverse.reshape(-1)].reshape(-1, 8, 3)
-    mapped_centres = mapped[len(corner_keys):]
+    corners = len(rest.corner_world)
+    mapped = transform.to_index(fmap(np.concatenate([rest.corner_world, rest.centre_world])))
+    mapped_corners = mapped[:corners][rest.corner_inverse].reshape(-1, 8, 3)
+    mapped_centres = mapped[corners:]
     bend = np.abs(mapped_centres - mapped_corners.mean(axis=1)).max(axis=1)
     margin = (1.0 + 2.0 * bend)[:, None]
     lo = np.floor_divide(np.ceil(mapped_corners.min(axis=1) - margin).astype(np.int64), LEAF)
@@ -99,15 +155,9 @@ def active_region(grid, kind, background, fmap, transform, report):
                                                        f"{spans.sum():.3g} output leaves", ADVICE)
     out_leaves = box_keys(lo, hi) * LEAF if len(leaves) else np.zeros((0, 3), dtype=np.int64)
     report.output_leaves = len(out_leaves)
-    content = Content(grid, kind, leaves, background)
-    report.content_blocks = len(content.blocks)
-    if len(leaves):
-        corner_inside = inside_cage(corner_world, fmap.cage)[corner_inverse.reshape(-1)].reshape(-1, 8)
-        partial = np.flatnonzero(~corner_inside.all(axis=1))
-        if partial.size:
-            report.active_outside_cage = count_outside(grid, kind, leaves[partial], background,
-                                                       transform.to_world, fmap.cage)
-    return out_leaves, content
+    report.content_blocks = len(rest.content.blocks)
+    report.active_outside_cage = rest.active_outside_cage
+    return out_leaves, rest.content
 
 
 def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations, chord_steps, report):
@@ -203,9 +253,10 @@ class InterpolatedInverse:
         return self.interpolation.rows(self.node_jinv, self.voxels[rows])
 
 
-def sample(grid, kind, background, x, transform, cage, tolerance, report):
+def sample(grid, kind, background, x, transform, cage, tolerance, report, boxes=None):
     """Stage 3: the input sampled at the world points ``x``, with the background where ``x`` lies outside
-    the rest cage (tested only where the value differs from the background)."""
+    the rest cage (tested only where the value differs from the background; ``boxes``: the inside test's
+    box states kept from frame to frame, :func:`~.inside.inside_rest_cage`)."""
     sampler = BlockSampler(grid, kind)
     sample_at = transform.to_index(x)
     # within a tenth of the tolerance of a voxel centre, sample at the centre: identities and
@@ -218,7 +269,8 @@ def sample(grid, kind, background, x, transform, cage, tolerance, report):
     differs = single if kind == "float" else np.any(single, axis=1)
     outside = np.zeros(len(values), dtype=bool)
     rows = np.flatnonzero(differs)
-    inside, report.inside_tested = inside_rest_cage(sample_at[rows], cage, transform.to_world, transform.to_index)
+    inside, report.inside_tested = inside_rest_cage(sample_at[rows], cage, transform.to_world, transform.to_index,
+                                                    boxes)
     outside[rows] = ~inside
     values[outside] = background
     report.outside_cage = int(outside.sum())

@@ -2,7 +2,7 @@
 import numpy as np
 
 from ...mesh.queries import inside_cage
-from .keys import LEAF, linear_keys, unlinear_keys
+from .keys import LEAF, in_sorted, linear_keys, unlinear_keys
 
 
 #: Box sizes (voxels) of the hierarchical inside/outside test, coarse to fine.
@@ -30,11 +30,13 @@ def _boxes_cut(boxes, size, triangles):
     return cut
 
 
-def inside_rest_cage(index_points, cage, to_world, to_index):
+def inside_rest_cage(index_points, cage, to_world, to_index, boxes=None):
     """``(n,)`` bool: which input index-space points lie inside the rest cage, and how many were
     tested point by point. Hierarchical: points are grouped by boxes of 32, then 8, then 4 voxels;
     a box that no cage triangle can cut (:func:`_boxes_cut`) takes the winding number at its
-    centre, the points of boxes cut at the finest level are tested one by one."""
+    centre, the points of boxes cut at the finest level are tested one by one. ``boxes`` (a dict,
+    optional) keeps the boxes' states from call to call (the frames of an animation: the rest cage
+    and the grid's transform must stay the same), so that each box is classified once."""
     n = len(index_points)
     result = np.zeros(n, dtype=bool)
     if n == 0:
@@ -46,19 +48,33 @@ def inside_rest_cage(index_points, cage, to_world, to_index):
         if pending.size == 0:
             break
         linear, inverse = np.unique(linear_keys(np.floor_divide(voxel[pending], size)), return_inverse=True)
-        unique = unlinear_keys(linear)
-        cut = _boxes_cut(unique, size, triangles)
-        uniform = np.flatnonzero(~cut)
-        if uniform.size:
-            centres = unique[uniform] * float(size) + (size / 2.0 - 0.5)
-            answer = np.zeros(len(unique), dtype=bool)
-            answer[uniform] = inside_cage(to_world(centres), cage)
-            settled = ~cut[inverse]
-            result[pending[settled]] = answer[inverse[settled]]
-            pending = pending[~settled]
+        state = _box_states(linear, size, triangles, cage, to_world, {} if boxes is None else boxes)
+        settled = state[inverse] >= 0
+        result[pending[settled]] = state[inverse[settled]] == 1
+        pending = pending[~settled]
     if pending.size:
         result[pending] = inside_cage(to_world(index_points[pending]), cage)
     return result, int(pending.size)
+
+
+def _box_states(linear, size, triangles, cage, to_world, known):
+    """``(m,)`` int8 of the boxes ``linear`` (sorted linear keys) of ``size`` voxels: -1 where a cage
+    triangle may cut the box, else 1 inside and 0 outside (the winding number at its centre); the
+    states in ``known[size]`` are used and the new ones added there."""
+    keys, states = known.get(size, (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int8)))
+    found, at = in_sorted(keys, linear)
+    state = np.where(found, states[at] if len(keys) else 0, -1).astype(np.int8)
+    new = np.flatnonzero(~found)
+    if new.size:
+        unique = unlinear_keys(linear[new])
+        cut = _boxes_cut(unique, size, triangles)
+        uniform = np.flatnonzero(~cut)
+        centres = unique[uniform] * float(size) + (size / 2.0 - 0.5)
+        state[new[uniform]] = inside_cage(to_world(centres), cage) if uniform.size else 0
+        merged = np.concatenate([keys, linear[new]])
+        order = np.argsort(merged, kind="stable")
+        known[size] = (merged[order], np.concatenate([states, state[new]])[order])
+    return state
 
 
 def count_outside(grid, kind, leaves, background, to_world, cage):
