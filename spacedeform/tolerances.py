@@ -1,6 +1,6 @@
 """The tolerances that several parts of spacedeform share, each with one value.
 
-Lengths are in cage sizes (``Cage.scale``, half the bounding-box diagonal) unless said otherwise.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 
 #: A point within this distance of a cage vertex (or this angular gap of a face or an edge) is

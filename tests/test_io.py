@@ -624,3 +624,15 @@ def test_reading_never_modifies_and_moved_is_writable(tmp_path):
     sio.write(tmp_path / "b.obj", moved)
     assert np.array_equal(sio.read(tmp_path / "b.obj").vertices, before * 2)
     assert np.array_equal(mesh.vertices, before)
+
+
+@pytest.mark.parametrize("ext", ["ply", "pcd", "xyz", "las", "laz"])
+def test_an_empty_cloud_with_attributes_writes_and_reads_back(tmp_path, ext):
+    cloud = PointCloud(np.zeros((0, 3)), normals=np.zeros((0, 3)),
+                       attributes={"distortion": np.zeros(0), "vel": np.zeros((0, 3)),
+                                   "intensity": np.zeros(0, np.uint16)})
+    sio.write(tmp_path / f"empty.{ext}", cloud)
+    back = sio.read(tmp_path / f"empty.{ext}")
+    assert back.points.shape == (0, 3)
+    if ext != "xyz":     # an empty XYZ file has no header to name its columns
+        assert "distortion" in back.attributes and "intensity" in back.attributes

@@ -136,7 +136,69 @@ def test_harmonic_grid_is_solved_once_and_chunk_independent(engine):
     assert deformer._grid is grid                           # one solve for every chunk
     assert np.array_equal(parts, whole.points)
     in_memory = sd.deform(points, cage, posed, "harmonic", resolution=16, progress=False)
-    assert np.abs(in_memory - whole.points).max() < 1e-3 * cage.scale    # the look-up rounds differently
+    assert np.array_equal(in_memory, whole.points)          # the look-up is the bind's own code
+
+
+def _outside_points(cage, rng):
+    """Points just outside the cage's faces (in its grid's boundary cells) and far away."""
+    corners = cage.vertices[cage.triangles]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals *= np.sign(cage.signed_volume()) / np.linalg.norm(normals, axis=1, keepdims=True)
+    near = corners.mean(axis=1) + 2e-3 * cage.scale * normals
+    return np.vstack([near, cage.vertices.mean(axis=0) + rng.uniform(-2, 2, size=(150, 3)) * cage.scale])
+
+
+@pytest.fixture(scope="module")
+def harmonic_files(tmp_path_factory, scene):
+    """A scan inside the concave cage with points outside it, as LAS (an extra dimension) and as
+    binary PLY (normals: the streamed Jacobians too)."""
+    cage, _ = scene
+    folder = tmp_path_factory.mktemp("harmonic")
+    scan = synthetic_scan(4000, seed=9)
+    outside = _outside_points(cage, np.random.default_rng(9))
+    points = np.vstack([scan.points, outside])
+    normals = np.vstack([scan.normals, np.tile([0.0, 0.0, 1.0], (len(outside), 1))])
+    cloud = sd.PointCloud(points, normals=normals, attributes={"intensity": np.arange(len(points), dtype=np.float32)})
+    sd.write(folder / "scan.ply", cloud)
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales, header.offsets = [0.0005] * 3, [0.5, -0.25, 0.125]
+    header.add_extra_dims([laspy.ExtraBytesParams("quality", "u2")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.quality = np.arange(len(points)) % 1000
+    las.write(str(folder / "scan.las"))
+    return folder
+
+
+@pytest.mark.parametrize("outside", ["mvc", "fixed"])
+@pytest.mark.parametrize("name", ["scan.las", "scan.ply"])
+def test_streamed_harmonic_file_is_the_in_memory_file(harmonic_files, scene, tmp_path, name, outside, engine):
+    """Harmonic coordinates streamed through the grid solved once: the in-memory file, byte for byte,
+    at chunk sizes that cut anywhere, with points outside the cage (the same winding-number test)."""
+    cage, posed = scene
+    options = dict(resolution=16, outside=outside)
+    reference = tmp_path / ("reference_" + name)
+    _in_memory(harmonic_files / name, reference, cage, posed, "harmonic", **options)
+    inside = sd.harmonic_coordinates(sd.read(harmonic_files / name).points, cage, progress=False, **options).inside
+    assert 100 < (~inside).sum() < len(inside) - 3000       # the file has points on both sides
+    for chunk in (613, 2777):
+        streamed = tmp_path / f"{chunk}_{name}"
+        report = sd.deform_file(harmonic_files / name, streamed, cage, posed, "harmonic", chunk_points=chunk,
+                                progress=False, **options)
+        assert report["points"] == len(inside)
+        assert filecmp.cmp(reference, streamed, shallow=False), f"{name}, chunks of {chunk}: bytes differ"
+
+
+def test_kept_grid_refuses_another_cage_or_solve(scene):
+    cage, posed = scene
+    grid = sd.harmonic_coordinates(np.zeros((0, 3)), cage, resolution=8, keep_grid=True, progress=False).grid
+    point = cage.vertices.mean(axis=0, keepdims=True)
+    with pytest.raises(ValueError, match="resolution=16 differs from the grid's resolution"):
+        sd.harmonic_coordinates(point, cage, resolution=16, grid=grid, progress=False)
+    with pytest.raises(ValueError, match="another cage"):
+        sd.harmonic_coordinates(point, ico_cage(1), resolution=8, grid=grid, progress=False)
+    with pytest.raises(TypeError, match="grid must be a HarmonicGrid"):
+        sd.harmonic_coordinates(point, cage, resolution=8, grid=grid.values, progress=False)
 
 
 def test_pcd_missing_points_pass_through_streaming(scene, tmp_path, engine):
@@ -244,8 +306,7 @@ def test_bad_inputs_are_refused_cleanly(files, scene, tmp_path, capsys):
 def test_empty_clouds_stream_as_in_memory(scene, tmp_path, name):
     cage, posed = scene
     sd.write(tmp_path / name, sd.PointCloud(np.zeros((0, 3))))
-    # the in-memory file of no points (sd.deform of an empty cloud fails in the MVC chunk loop today)
-    sd.write(tmp_path / ("ref_" + name), sd.read(tmp_path / name))
+    _in_memory(tmp_path / name, tmp_path / ("ref_" + name), cage, posed)
     assert sd.deform_file(tmp_path / name, tmp_path / ("out_" + name), cage, posed)["points"] == 0
     assert filecmp.cmp(tmp_path / ("ref_" + name), tmp_path / ("out_" + name), shallow=False)
 

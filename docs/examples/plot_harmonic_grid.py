@@ -32,7 +32,7 @@ x = np.linspace(grid.origin[0], grid.origin[0] + grid.spacing * (nx - 1), 200)
 z = np.linspace(grid.origin[2], grid.origin[2] + grid.spacing * (nz - 1), 200)
 xx, zz = np.meshgrid(x, z)
 plane = np.stack([xx.ravel(), np.full(xx.size, grid.origin[1] + grid.spacing * j), zz.ravel()], axis=1)
-defined = harmonic.defined(plane)
+defined = harmonic.defined(plane) & inside_cage(plane, cage)      # the coordinates live inside the cage
 values = np.full(len(plane), np.nan)
 values[defined] = np.asarray(harmonic.coordinates(plane[defined]).weights[:, [vertex]].todense()).ravel()
 

@@ -1,14 +1,6 @@
 """The OpenCL engine: device choice, one context and its programs per device, float types, chunking.
 
-Device choice, first match wins: the ``device=`` argument, then the ``SPACEDEFORM_DEVICE``
-environment variable, then the first GPU, then the first OpenCL device of any kind. A device
-is named by ``"numpy"`` (the float64 NumPy twin of every kernel, no OpenCL at all), ``"cpu"``
-or ``"gpu"`` (first device of that type), ``"P:D"`` (platform and device index, as
-``spacedeform info`` lists them), a case-insensitive substring of the device or platform name,
-or a ``pyopencl.Device``.
-
-Programs are built from the ``.cl`` files shipped in ``spacedeform._kernels`` once per context
-and build options; pyopencl keeps its own on-disk cache of the binaries.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 import re

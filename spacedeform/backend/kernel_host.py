@@ -3,10 +3,7 @@ method's kernel host: device, float type, read-only buffers, local-memory fit, f
 re-evaluation of flagged points), points as lane-padded structure-of-arrays, and outputs written
 straight into host memory on CPU devices.
 
-A kernel stores its results row-major by coordinate, ``out[row, column]`` with one column per
-point, or point-major, ``out[point, row]`` (Green coordinates). On a CPU device the kernel writes
-into the caller's array itself (a buffer over its host memory, made once per array); elsewhere
-into a device buffer that is copied back into the requested points.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import threading
 

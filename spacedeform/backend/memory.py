@@ -1,11 +1,6 @@
 """The memory budget, checked before an operation allocates in proportion to its parameters.
 
-The budget is the memory available now (Linux: ``MemAvailable`` of ``/proc/meminfo``; elsewhere the
-physical memory, from ``os.sysconf``), lowered by the ``SPACEDEFORM_MEMORY_LIMIT`` environment
-variable (bytes, or a number with a ``K``, ``M``, ``G`` or ``T`` suffix, powers of 1024), which the
-command line's ``--memory-limit`` sets. :func:`check_memory` compares an operation's estimated peak
-to it and raises :class:`ResourceError`, with the estimate, the budget and what to change, before
-anything is allocated.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 import re

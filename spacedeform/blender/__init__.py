@@ -2,10 +2,7 @@
 follow the cage's evaluated pose every frame (like Mesh Deform, with the bind done by spacedeform's
 OpenCL engine in a worker process).
 
-Blender imports this package as the add-on (``spacedeform blender-addon OUT.zip`` writes it as an
-installable zip) and calls :func:`register`. Nothing here imports ``bpy`` at module level, so the
-worker (:mod:`spacedeform.blender.worker`, run with the project's own Python) imports its package
-without Blender.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 
 bl_info = {

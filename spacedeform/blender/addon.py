@@ -1,18 +1,6 @@
 """The add-on inside Blender: per-object settings, the operators, the frame-change and save handlers.
 
-- ``bpy.ops.object.spacedeform_bind(cage="NAME", method="mvc", resolution=0)`` binds the active mesh or
-  point cloud to the cage object's evaluated shape at the current frame, in world space, by the worker
-  (:mod:`.jobs`), and stores the binding in a file beside the ``.blend`` (``<name>_spacedeform/``; in a
-  temporary folder for an unsaved file, copied beside it when it is saved). The rest positions are kept
-  in the ``spacedeform_rest`` point attribute. On a VDB volume object it bakes instead: the volume
-  deformed for every frame of the scene into a cached ``.vdb`` sequence that the object then points to.
-- Every frame (``frame_change_post``) each bound object's positions become ``weights @ posed``, the
-  posed cage being the cage object's evaluated vertices in world space (keyframes, shape keys,
-  armatures, modifiers: whatever animates it, as long as its vertex count stays).
-- ``spacedeform_unbind`` restores the rest positions (a volume its original file).
-- ``spacedeform_make_cage`` adds a cage object around the active object (:func:`spacedeform.make_cage`);
-  ``spacedeform_pose_by_handles`` poses a cage by the selected empties (:class:`spacedeform.CagePoser`),
-  written into the cage's ``spacedeform pose`` shape key.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import atexit
 import os

@@ -1,15 +1,7 @@
 """What the add-on needs inside Blender without spacedeform, SciPy or OpenCL: the worker process that
 runs spacedeform's jobs, and the binding file's weights read with NumPy alone.
 
-The bind (and the other costly jobs: volumes, cages, poses) runs in a worker,
-``python -m spacedeform.blender.worker``, started with the Python that has spacedeform installed:
-``$SPACEDEFORM_PYTHON`` when set, else the interpreter recorded in the add-on's ``config.json`` by
-``spacedeform blender-addon``, else Blender's own when it can import spacedeform. The worker stays up
-for the session, so only the first job pays for its start (imports, OpenCL context). Requests and
-replies are JSON lines on its standard input and output; arrays travel as ``.npz`` files.
-
-Each frame needs only ``weights @ posed_cage`` (:func:`read_weights`, :func:`deformed_positions`):
-the add-on binds with methods whose deformation is that product (no face weights, position form).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import atexit
 import importlib.util

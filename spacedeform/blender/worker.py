@@ -1,17 +1,7 @@
 """The add-on's worker: ``python -m spacedeform.blender.worker``, run with the Python that has
 spacedeform (not Blender's), does the costly jobs outside Blender's thread with the OpenCL engine.
 
-It reads one JSON request per line on its standard input and answers one JSON line on its standard
-output (``{"ok": true, "seconds": ...}`` or ``{"ok": false, "error": "..."}``); everything else it or
-the libraries print goes to standard error. Arrays come and go as ``.npz`` files read with
-``allow_pickle=False`` and written atomically. Jobs (each a function below, named by ``"job"``):
-
-- ``bind``: ``request`` holds ``points`` (n, 3) and the rest cage (``cage_vertices``, ``cage_triangles``),
-  all in world space; the :class:`~spacedeform.Binding` is saved to ``output``.
-- ``volume``: the VDB ``input`` deformed from the rest cage to each of ``poses`` (F, V, 3), written to
-  ``pattern % frame`` for each of ``frames`` (the rest-side work done once).
-- ``cage``: :func:`~spacedeform.make_cage` of ``points`` (and ``triangles`` when a mesh), to ``output``.
-- ``pose``: the cage posed by ``handles`` moved to ``targets`` (:class:`~spacedeform.CagePoser`).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import json
 import os

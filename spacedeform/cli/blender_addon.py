@@ -1,8 +1,7 @@
 """``spacedeform blender-addon OUT.zip``: the Blender add-on (:mod:`spacedeform.blender`) as a zip that
 Blender installs (Edit > Preferences > Add-ons > Install from Disk, or ``bpy.ops.preferences.addon_install``).
 
-The zip holds one package, ``spacedeform_blender``: the add-on's modules that run inside Blender, and a
-``config.json`` naming this Python (the one that has spacedeform), which runs the add-on's worker.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import json
 import os

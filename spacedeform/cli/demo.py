@@ -1,9 +1,6 @@
 """The demo behind ``spacedeform demo OUTDIR`` and ``make demo``.
 
-It generates a synthetic scan of a carved "statue", builds a cage around it, bends and twists
-the cage, deforms the scan through the cage with mean value coordinates (with exact Jacobians:
-normals and a distortion measure), and writes the scan, the cages and a before/after picture
-into ``OUTDIR``; then the same for a generated fog volume.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import time
 from pathlib import Path

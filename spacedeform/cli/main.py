@@ -1,7 +1,6 @@
 """The spacedeform command line: deform, bind, apply, animate, fit, pose, edit, cage, validate-cage, info, demo.
 
-Every command exits 0 on success; on failure it prints one line ``spacedeform: error: ...`` on
-stderr, exits 1 and leaves no output file (all writes are atomic).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import argparse
 import os

@@ -3,8 +3,7 @@ checked against the memory budget (:func:`spacedeform.backend.memory.check_memor
 cannot fit is refused at once with the estimate and what to change, instead of failing after it has
 allocated (or running for minutes first).
 
-The estimates follow the allocations of each method (per grid node, per weight, per pixel); a test
-compares them with the measured peaks (``tests/test_memory.py``).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 from ..backend.engine import LANES, NUMPY, resolve_precision
 from ..backend.memory import ResourceError, check_memory, format_bytes, shares_host_memory

@@ -2,7 +2,7 @@
 outside the cage, with their exact gradients; OpenCL kernel (``kernels/green.cl``) and NumPy
 float64 twin.
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse

@@ -1,7 +1,7 @@
 """What a coordinate method declares about itself, so that binding, the one-pass deformation, the
 volume map and the command line read its capabilities instead of testing names and signatures.
 
-Each method module ends with one :class:`Method`; :mod:`spacedeform.coordinates.registry` lists them.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 from dataclasses import dataclass
 from typing import Callable, Optional, Tuple

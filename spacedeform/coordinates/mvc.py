@@ -1,7 +1,7 @@
 """Mean value coordinates (Ju, Schaefer, Warren, "Mean value coordinates for closed triangular
 meshes", SIGGRAPH 2005), in OpenCL (``kernels/mvc.cl``) and in its NumPy float64 twin.
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 from collections import namedtuple
 

@@ -1,23 +1,6 @@
 """Points outside the cage, for the methods defined only inside it (harmonic, positive mean value).
 
-One implementation of the ``outside=`` policies, shared by those methods:
-
-``"error"`` (the default)
-    Raise a ``ValueError`` that counts the outside points and locates the first of them.
-``"fixed"``
-    Outside points do not move: their weight rows are zero and the deformation leaves them at
-    their rest position (:class:`AnchoredCoordinates`; a binding file records the policy and its
-    ``inside`` mask, and :meth:`Binding.apply` uses the geometry's own points). Cheap, but the
-    deformation is discontinuous across the cage surface.
-``"mvc"``
-    Outside points get mean value coordinates (defined everywhere, with linear precision): the
-    deformation is continuous across the cage wherever the inside method meets MVC on the
-    surface (both interpolate the cage there), but not smooth, and the outside weights may be
-    negative. Costs one MVC evaluation of the outside points.
-
-Inside means a generalized winding number above one half
-(:func:`spacedeform.mesh.queries.inside_cage`), so the test is robust for points near the surface
-and needs no ray parity.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

@@ -2,7 +2,7 @@
 value coordinates for mesh deformations", SGP 2007), in OpenCL (``kernels/pmvc.cl``) and in a
 NumPy float64 ray-casting twin.
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

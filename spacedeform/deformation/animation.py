@@ -1,14 +1,6 @@
 """Cage animations: the poses of a cage over frames, and geometry deformed frame by frame.
 
-A pose source is a file pattern (``cage_####.obj``: a run of ``#`` is the zero-padded frame number;
-``cage_%04d.ply``: printf style), a glob (``poses/*.obj``: each name's last number is its frame) or a
-USD file whose mesh prim has time samples (:func:`read_poses`). :func:`animate` binds the geometry once
-and applies every selected pose (:meth:`~spacedeform.Binding.apply_sequence`: one matrix product per
-frame), writing one file per frame (an output pattern, numbered by the pose's frame) or one USD prim
-with time samples. A volume is deformed by inverse mapping at every frame, its rest-side work (occupied
-leaves, content masks, the inside test's boxes) done once (``rest_work`` of
-:func:`~spacedeform.deformation.volume.deform_volume`); a VDB sequence (``smoke_####.vdb``, or a USD
-volume whose fields' ``filePath`` is time-sampled) pairs its frames with the poses'.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import glob
 import os

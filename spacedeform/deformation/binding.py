@@ -1,8 +1,6 @@
 """Bind geometry to a cage once, apply any number of poses.
 
-``bind`` computes the coordinates (the costly step) and returns a :class:`Binding`, which saves
-to a versioned ``.npz`` file (NumPy arrays and a JSON header; never pickled) recording the
-method, its parameters, the rest cage (and its hash) and the geometry it was made for.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import hashlib
 import json
@@ -285,7 +283,8 @@ class _Frames:
         self.keep = slice(None) if missing is None or not missing.any() else ~missing
         self.buffer = np.empty((3, len(binding)) if _vertex_major(c.weights) else (len(binding), 3),
                                dtype=c.weights.dtype)
-        self.jacobians = np.empty((len(binding), 3, 3)) if self.derived.needed else None
+        # entry-major (each J_ia a contiguous row), the layout transformed_normals reads fastest
+        self.jacobians = np.empty((3, 3, len(binding))).transpose(2, 0, 1) if self.derived.needed else None
 
 
 def _vertex_major(matrix):

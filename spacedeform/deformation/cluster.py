@@ -1,29 +1,7 @@
 """Point-cloud files deformed across a Dask cluster (``dask.distributed``), with the same bytes as
 one process.
 
-One large file (LAS, LAZ by its chunk table, binary PLY / PCD by offset) is cut into point ranges
-of ``chunk_points`` (smaller where needed for PARTS_PER_WORKER parts per worker); each worker reads its
-range directly, deforms it and writes the part (the deformed points, normals or Jacobian attributes
-where there are any, and a LAS chunk's records) atomically into ``OUTPUT.parts/``. As the parts come
-in, the client writes them out in order through the same writer as a single process
-(:func:`spacedeform.io.chunks.chunk_writer`; PLY / PCD rows read again through their memory maps, LAS
-records from the part, so no LAZ is decoded twice): the output is the same bytes. A directory or
-glob of tiles goes tile to tile, one task per tile, each tile streamed by its worker into its own
-output.
-
-Each worker process keeps its own OpenCL context and built programs (the engine caches them per
-process) and its :class:`~spacedeform.deformation.streaming.ChunkDeformer` (harmonic: its solved
-grid) per run. A worker that dies mid-task loses only that task: the scheduler runs it again
-elsewhere, and since parts are written atomically no half part is ever read. With ``resume`` the
-parts (or tile outputs) of an interrupted run with the same settings are kept.
-
-A .vdb volume (:func:`deform_volume_file`) goes grid by grid: the client reads the file and finds each
-grid's output leaves (stage 1 of :mod:`spacedeform.deformation.volume`), cuts them into blocks of
-consecutive leaves, and each worker opens the file itself (its path: grids are not sent), computes its
-block's inverse map, samples and carried values (stages 2-4, :meth:`~.volume.grid.GridDeformation.block`)
-and writes the voxels ``(ijk, values)`` and its counters atomically into ``OUTPUT.parts/``; the client
-merges the blocks into one grid (stage 5: output grid, level-set rebuild, metadata) and writes the .vdb
-atomically. The grids are those of the single-process :func:`spacedeform.deform`, voxel for voxel.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import hashlib
 import json

@@ -3,15 +3,7 @@ cage-based reverse engineering and animation transfer (Thiery, Tierny & Boubekeu
 reverse engineering of animated 3D shapes", Computer Graphics Forum 2012; Ben-Chen, Weber & Gotsman,
 "Spatial deformation transfer", SCA 2009).
 
-For every method whose deformation is linear in the cage vertices (all but Green's), a bound point
-moves to ``p'(C') = p'(C) + W (C' - C)``, ``W`` its weights. The fit minimises
-
-    (1 / m) sum_i ||p'_i(C') - t_i||^2  +  (smoothness / V) ||L (C' - C)||^2
-
-over the ``m`` targets ``t_i``, ``L`` the cage's cotangent Laplacian (clamped), so that the
-smoothness does not depend on the number of targets or cage vertices. The normal equations are a
-``V x V`` system, whatever ``m``: the targets' weights are accumulated in blocks, so a million
-targets take seconds. ``rigid=True`` fits one rigid motion instead (Kabsch on ``W C``).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import linalg, sparse

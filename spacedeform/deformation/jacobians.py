@@ -8,13 +8,30 @@ from ..geometry import GeometryError, PointCloud, TriangleMesh
 DISTORTION_ATTRIBUTES = ("jacobian_det", "distortion")
 
 
+#: Points per block of :func:`transformed_normals` (its temporaries stay in the cache).
+NORMAL_BLOCK = 8192
+
+
 def transformed_normals(jacobians, normals):
-    """Normals carried exactly by the deformation: cof(J) n, normalised (cof(J) = det(J) J^-T)."""
-    c0, c1, c2 = jacobians[:, :, 0], jacobians[:, :, 1], jacobians[:, :, 2]
-    carried = (normals[:, :1] * np.cross(c1, c2) + normals[:, 1:2] * np.cross(c2, c0)
-               + normals[:, 2:] * np.cross(c0, c1))
-    length = np.linalg.norm(carried, axis=1, keepdims=True)
-    return np.where(length > 0, carried / np.where(length > 0, length, 1.0), normals)
+    """Normals carried exactly by the deformation: cof(J) n, normalised (cof(J) = det(J) J^-T).
+
+    ``jacobians`` ``(n, 3, 3)`` is read entry by entry as ``(n,)`` views, by the cyclic cofactor formula
+    ``cof_ia = J_(i+1)(a+1) J_(i+2)(a+2) - J_(i+1)(a+2) J_(i+2)(a+1)``, in blocks of ``NORMAL_BLOCK`` points:
+    a Jacobian array stored entry-major (``np.empty((3, 3, n)).transpose(2, 0, 1)``, as
+    :meth:`Binding.apply_sequence` keeps it) is read in contiguous rows; any layout gives the same values."""
+    out = np.empty((len(normals), 3))
+    for start in range(0, len(normals), NORMAL_BLOCK):
+        block = slice(start, start + NORMAL_BLOCK)
+        j = [[jacobians[block, i, a] for a in range(3)] for i in range(3)]
+        n = [normals[block, a] for a in range(3)]
+        carried = [sum(n[a] * (j[(i + 1) % 3][(a + 1) % 3] * j[(i + 2) % 3][(a + 2) % 3]
+                               - j[(i + 1) % 3][(a + 2) % 3] * j[(i + 2) % 3][(a + 1) % 3]) for a in range(3))
+                   for i in range(3)]
+        length = np.sqrt(carried[0] * carried[0] + carried[1] * carried[1] + carried[2] * carried[2])
+        scale = np.where(length > 0, length, 1.0)
+        for i in range(3):
+            out[block, i] = np.where(length > 0, carried[i] / scale, n[i])
+    return out
 
 
 def distortion_measures(jacobians):

@@ -1,8 +1,6 @@
 """Deform geometry from a rest cage to a posed cage in one pass.
 
-For methods with weight chunks, bind and apply are fused chunk by chunk: the full weight matrix
-is never held, so memory is bounded by the chunk size, not by the point count. Volumes are
-deformed by inverse mapping (:mod:`spacedeform.deformation.volume`).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

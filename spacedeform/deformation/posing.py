@@ -1,6 +1,6 @@
 """Posing a cage by a few handles anywhere in space (the course's "combinaison de manipulateurs").
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import linalg, sparse

@@ -1,17 +1,6 @@
 """Point-cloud files deformed chunk by chunk: memory bounded by the chunk, not the file.
 
-:func:`deform_file` reads the input with :func:`spacedeform.io.chunks.open_chunks`, deforms each
-chunk and appends it to :func:`spacedeform.io.chunks.chunk_writer`. A point's deformed position
-does not depend on the chunk it is in (checked by ``tests/test_stream.py`` for every method at
-chunk sizes that cut the engine's own chunks anywhere): MVC, Green and PMVC evaluate each point on
-its own (the float64 re-evaluation of flagged points included) and the weights' products are
-row by row, so the chunks are deformed by :func:`spacedeform.deform` itself and the output is the
-same, bit for bit, as the in-memory ``deform`` then ``write``.
-
-Harmonic coordinates solve their grid once (``keep_grid``) and each chunk is deformed by
-:func:`spacedeform.deform` with that grid (``grid=``): the bind's own interpolation, row
-correction and ``outside`` policy run on the solved values, so the output is again the in-memory
-file, bit for bit.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import glob
 import hashlib
@@ -26,7 +15,7 @@ from ..io.chunks import open_chunks, chunk_writer, STREAMED_EXTENSIONS
 from ..mesh.cage import as_cage, posed_positions
 from ..backend.memory import check_memory
 from ..backend.progress import progress_bar
-from .cluster import deform_on_cluster
+from .cluster import deform_on_cluster, deform_volume_file
 from .one_pass import deform
 
 __all__ = ["deform_file", "ChunkDeformer", "DEFAULT_CHUNK_POINTS", "tile_paths"]
@@ -121,7 +110,9 @@ def deform_file(input, output, cage, posed, method="mvc", *, chunk_points=None, 
     ----------
     input : str or os.PathLike
         A LAS, LAZ, binary PLY, binary PCD, XYZ or E57 file; or a directory or glob pattern of
-        such tiles (then ``output`` is a directory, one file per tile, same names).
+        such tiles (then ``output`` is a directory, one file per tile, same names); or a .vdb volume,
+        deformed by blocks of output leaves (:func:`~spacedeform.deformation.cluster.deform_volume_file`:
+        ``options`` takes its ``grids=``, ``preserve_mass=``, ``block_leaves=``, ...).
     output : str or os.PathLike
         The deformed file: the same bytes as ``spacedeform.write(output, spacedeform.deform(
         spacedeform.read(input), ...))``.
@@ -144,6 +135,11 @@ def deform_file(input, output, cage, posed, method="mvc", *, chunk_points=None, 
         ``points`` (int), ``files`` (int, outputs written), ``seconds`` (float) and, with a
         client, ``parts`` and ``skipped`` (parts kept from an earlier run).
     """
+    if os.path.splitext(os.fspath(input))[1].lower() == ".vdb":    # volumes: by blocks of output leaves
+        if chunk_points is not None or vectors or distortion:
+            raise ValueError("chunk_points, vectors and distortion are for point clouds, not a .vdb volume")
+        return deform_volume_file(input, output, cage, posed, method, client=client, resume=resume, dtype=dtype,
+                                  device=device, progress=progress, **options)
     chunk_points = DEFAULT_CHUNK_POINTS if chunk_points is None else chunk_points
     if not (isinstance(chunk_points, (int, np.integer)) and chunk_points > 0):
         raise ValueError(f"chunk_points must be a positive integer, not {chunk_points!r}")

@@ -1,7 +1,7 @@
 """As-rigid-as-possible surface deformation (Sorkine & Alexa, "As-rigid-as-possible surface
 modeling", SGP 2007): a few handle vertices are placed, the others follow as rigidly as possible.
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse

@@ -3,11 +3,7 @@ editing", SGP 2004): the Laplacian coordinates ``delta = L V`` of the rest shape
 squares sense while handle vertices are pulled to their targets (the slides' extra weighted rows
 L', D').
 
-``rotations="none"`` keeps ``delta`` as it is: translations are exact, but a rotated handle set
-shears the detail. ``rotations="implicit"`` is the paper's linearised transformation: each vertex's
-``delta`` is transformed by the similarity ``T_i`` (scale and linearised rotation, plus a translation)
-that best fits its rest one-ring to its deformed one-ring, ``T_i`` being a linear function of the
-unknown positions, so the system stays linear and small rotations of the detail come for free.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse

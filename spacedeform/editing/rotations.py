@@ -1,11 +1,6 @@
 """The local step of ARAP: the rotation closest to each covariance ``S = sum_j w_j e'_j e_j^T``.
 
-The NumPy twin is the slides' SVD, ``R = U diag(1, 1, det(U V^T)) V^T`` for ``S = U Sigma V^T``
-(Sorkine & Alexa 2007; the "det fix" keeps R a rotation, never a reflection). The OpenCL kernel
-(``kernels/rotations.cl``) computes the same maximiser of ``trace(R^T S)`` by Horn's quaternion
-method, one work-item per covariance, its eigenvalue by Newton's method on the characteristic
-polynomial (Theobald's QCP) and its eigenvector from the adjugate; they agree to 1e-13 in float64
-and 1e-5 in float32.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

@@ -2,17 +2,7 @@
 ``sd.deform``, ``sd.bind``, ``Binding.apply``, ``sd.make_cage`` and ``sd.Cage`` and get the same type
 back, with its other data kept.
 
-- ``open3d.geometry.PointCloud``: points, normals, colours (as the ``colors`` attribute); the result
-  is a copy of the input (covariances and anything else kept) with points and normals replaced.
-- ``open3d.geometry.TriangleMesh``: vertices, triangles, vertex normals and colours; the result is a
-  copy (UVs, textures, materials kept), its triangle normals recomputed where it had them.
-- ``open3d.t.geometry.PointCloud``: every point attribute (``positions``, ``normals``, ``colors``,
-  any other), the result a clone with positions and normals replaced in their dtype and device.
-- ``pymeshlab.Mesh``: vertices, faces, vertex normals, colours (RGBA in [0, 1]) and scalars (quality),
-  face colours and scalars, vertex and wedge texture coordinates; a mesh without faces is a point
-  cloud. Its custom attributes cannot be listed through pymeshlab's API, so they are not carried.
-
-Neither library is imported unless such an object is passed (the ``open3d`` and ``cage`` extras).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

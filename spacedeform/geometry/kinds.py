@@ -1,12 +1,6 @@
 """Geometry kinds that a cage deforms: point clouds, triangle meshes and polygon soups.
 
-Every kind offers the same two things to the engine, which knows nothing else about it:
-
-- ``points``: the query points, an ``(n, 3)`` float64 array;
-- ``moved(new_points)``: a copy with the points replaced and every other attribute kept,
-  normals brought up to date.
-
-Inputs are never modified: constructors and ``moved`` copy every array they keep.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import copy
 

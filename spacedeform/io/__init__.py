@@ -1,34 +1,6 @@
 """Reading and writing geometry files.
 
-``read(path)`` picks the format from the extension (case-insensitive) and returns a
-:class:`~spacedeform.geometry.PointCloud`, :class:`~spacedeform.geometry.TriangleMesh` or
-:class:`~spacedeform.geometry.PolygonSoup`; ``write(path, geometry)`` writes one back, atomically.
-
-======  =====================================  ==========================================
-ext     read as                                write accepts
-======  =====================================  ==========================================
-.ply    PointCloud (no faces) / TriangleMesh   PointCloud, TriangleMesh, PolygonSoup
-.pcd    PointCloud                             PointCloud (binary PCD)
-.xyz    PointCloud                             PointCloud
-.las    PointCloud                             PointCloud
-.laz    PointCloud                             PointCloud
-.obj    TriangleMesh                           TriangleMesh, PolygonSoup
-.off    TriangleMesh                           TriangleMesh, PolygonSoup
-.stl    PolygonSoup                            PolygonSoup, TriangleMesh (binary STL)
-.vdb    Volume (float and vec3s grids)         Volume
-.mesh   TetMesh (MEDIT, through meshio)        TetMesh
-.msh    TetMesh (Gmsh)                         TetMesh
-.vtk    TetMesh (legacy VTK)                   TetMesh
-.node   TetMesh (TetGen .node + .ele pair)     TetMesh (both files)
-.usd    TriangleMesh, PointCloud, Volume       PointCloud, TriangleMesh
-        (USD Mesh, Points and Volume prims;    (:mod:`spacedeform.io.usd`)
-        also .usda and .usdc)
-======  =====================================  ==========================================
-
-``read(path, kind="soup")`` reads a mesh file as a PolygonSoup, ``kind="mesh"`` welds an STL
-into a TriangleMesh (exactly equal corners merged), ``kind="cloud"`` gives a mesh file's vertices
-as a PointCloud (normals and vertex attributes kept). USD files take ``prim=`` (the prim's path)
-and ``time=`` (a time code).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 

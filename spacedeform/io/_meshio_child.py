@@ -1,9 +1,7 @@
 """Run by :func:`spacedeform.io.tets.read` as a child process: read a tetrahedral mesh file with meshio
 under an address-space limit and write its points, tetrahedra and per-vertex data to an ``.npz`` file.
 
-Arguments: the file, meshio's format name, the ``.npz`` to write, the bytes the child may map beyond
-what it holds once meshio is imported. Exit status 0 on success, 2 when meshio refuses the file (its
-error on stderr), 3 when the limit is reached. It does not import spacedeform (a quick start).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import sys
 

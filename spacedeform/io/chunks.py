@@ -1,27 +1,6 @@
 """Point-cloud files read and written chunk by chunk, so that memory is bounded by the chunk.
 
-:func:`open_chunks` gives a reader of the file's points in ranges (``reader.read(start, stop)``, a
-:class:`~spacedeform.geometry.PointCloud` holding what :func:`spacedeform.io.read` would give for
-those points), and :func:`chunk_writer` a writer that appends deformed chunks in order and leaves,
-atomically, the bytes that :func:`spacedeform.io.write` of the whole cloud would have written:
-
-=========  =====================================================================================
-format     how it streams
-=========  =====================================================================================
-LAS, LAZ   laspy's reader (``seek`` + ``read_points``: LAZ seeks by its chunk table) and
-           ``LasWriter`` appending (every dimension, extra bytes, VLRs and EVLRs kept; header
-           bounds, counts by return and point count updated by laspy as the points go by)
-PLY, PCD   binary only: the vertex rows through a memory map (NumPy / plyfile) at their offset
-XYZ        line by line (a first pass counts the points and applies the module's normals rule)
-E57        pye57 (libE57): every scan read in blocks, its pose applied, intensity and colour kept;
-           written back as one E57 scan per input scan (``cartesianX/Y/Z``, ``intensity``,
-           ``colorRed/Green/Blue``; pye57 writes a scan in one call and stores float32 coordinates)
-=========  =====================================================================================
-
-A PLY, PCD or XYZ chunk is decoded and encoded by the format's own module (:mod:`.ply`, :mod:`.pcd`,
-:mod:`.xyz`) on a scratch file holding only that chunk's rows, so a chunk means exactly what the
-in-memory reader and writer make of it; only the point counts of the header differ, and the
-writer puts the whole file's there.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import copy
 import os

@@ -1,14 +1,7 @@
 """Handle files: where handles are and where they go, for ``spacedeform pose``, ``deform --handles``
 and ``edit``.
 
-JSON::
-
-    {"handles": [{"vertex": 12, "target": [x, y, z]}, {"point": [x, y, z], "target": [x, y, z]}]}
-
-or CSV with the header ``vertex,tx,ty,tz`` or ``x,y,z,tx,ty,tz``. A ``vertex`` is an index into the
-edited mesh or the cage; a ``point`` is anywhere. Bad files (no handle, unknown keys, a vertex or
-point given twice, non-finite numbers, a vertex out of range) are refused naming the row (rows
-count from 1, the CSV header excluded). Reading runs no code from the file.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import csv
 import json

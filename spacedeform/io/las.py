@@ -1,17 +1,6 @@
 """ASPRS LAS and LAZ point clouds through ``laspy`` (LAZ with the ``lazrs`` backend).
 
-Points are the scaled float64 coordinates ``X * scale + offset`` (full precision). Every other
-point dimension becomes an attribute holding the **stored** values bit for bit, in point-format
-order: the packed sub-byte fields (``return_number``, ``classification``, flags...) as their small
-integers, and extra-bytes dimensions as their raw stored values (not scaled). The header
-(version, point format, scales, offsets, VLRs and EVLRs, hence the CRS) is kept in ``source``.
-
-Writing reuses that header and re-quantises the points with its scales and offsets
-(``round((x - offset) / scale)``); a coordinate that no longer fits the int32 range raises
-:class:`~spacedeform.geometry.GeometryError`. A cloud that did not come from a LAS file is
-written as LAS 1.4, point format 7 when it has ``red green blue`` attributes and 6 otherwise,
-with offsets at the minimum and the finest power-of-ten scale that fits; attributes named like
-standard dimensions fill them, the others (and normals, as ``normal_x/y/z``) become extra bytes.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import copy
 import os
@@ -132,7 +121,7 @@ def _fresh_header(cloud):
         value = np.asarray(value)
         if name in standard:
             continue
-        flat = value.reshape(len(pts), -1)
+        flat = value.reshape(len(pts), int(np.prod(value.shape[1:])))
         names = [name] if value.ndim == 1 else [f"{name}_{j}" for j in range(flat.shape[1])]
         for j, sub in enumerate(names):
             columns[sub] = flat[:, j]

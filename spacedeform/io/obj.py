@@ -1,19 +1,6 @@
 """Wavefront OBJ meshes.
 
-Read: ``v x y z [extra...]`` (three extra columns become the vertex attribute ``"color"``, any
-other number the attribute ``"v_extra"``), ``vn``, ``vt``, ``f`` with ``a``, ``a/t``, ``a//n``,
-``a/t/n`` corners and negative (relative) indices, polygons (fan-triangulated into
-``triangles``; ``faces`` keeps them). ``o``, ``g``, ``s``, ``usemtl`` and ``mtllib`` lines are
-kept in ``source`` and written back at the same place among the faces; comments and other
-statements (``l``, ``p``, free-form curves) are skipped.
-
-Per-vertex normals: when faces reference ``vn``, each vertex takes the normal of its corners
-(averaged if its corners disagree); a file with as many ``vn`` as ``v`` and no normal indices
-uses them in order.
-
-Write: vertices (with their colour/extra columns), texture coordinates and their corner indices
-when the mesh came from an OBJ with the same faces, one ``vn`` per vertex when the mesh has
-normals, and the faces as stored.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

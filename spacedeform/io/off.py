@@ -1,10 +1,7 @@
 """Object File Format (OFF) meshes: ``OFF``, ``COFF``, ``NOFF``, ``CNOFF`` (and ``ST`` texture
 prefixes) headers, ``#`` comments, counts on the header line or the next one.
 
-Vertex lines: ``x y z`` then ``nx ny nz`` when the header has ``N``, texture ``u v`` with ``ST``,
-colour (3 or 4 values) with ``C`` -> vertex attribute ``"color"`` (float64). Face lines: ``k i1
-.. ik`` then optional colour values; when every face has the same number (> 0) of them they
-become the face attribute ``"color"`` (float64), otherwise they are ignored.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

@@ -1,15 +1,7 @@
 """Point Cloud Library PCD files (v0.7 and older): ``DATA ascii``, ``binary`` and
 ``binary_compressed`` (LZF).
 
-``FIELDS``/``SIZE``/``TYPE``/``COUNT`` are honoured: ``x y z`` become the points (float64),
-``normal_x normal_y normal_z`` the normals, every other field an attribute with its exact dtype
-(shape ``(n,)``, or ``(n, count)`` when ``COUNT > 1``), bit for bit for binary data; the packed
-float ``rgb``/``rgba`` fields stay float32 arrays whose bits are the packed colour. Repeated field
-names (PCL's ``_`` padding) get a suffix ``_1``, ``_2``... The header (``VERSION``, ``VIEWPOINT``,
-``WIDTH``/``HEIGHT``, field types) is kept in ``source`` and reused on writing, which always
-writes ``DATA binary``. Points with a NaN coordinate are PCL's missing points (an organized
-cloud's pixels without a return, ``WIDTH`` x ``HEIGHT`` kept): they are read as
-``PointCloud.missing`` and pass through every deformation unchanged; infinities are refused.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

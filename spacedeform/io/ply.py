@@ -1,16 +1,6 @@
 """Stanford PLY files (ascii, binary little and big endian) through ``plyfile``.
 
-Without a ``face`` element the file is a :class:`PointCloud`: ``x y z`` -> points, ``nx ny nz``
--> normals, every other vertex property -> an attribute with its exact dtype (list properties
-as object arrays), in file order. With a ``face`` element (``vertex_indices`` or
-``vertex_index``, polygons allowed) it is a :class:`TriangleMesh` keeping the vertex properties
-(``vertex_attributes``) and the other face properties (``face_attributes``).
-
-``source`` remembers the format (ascii / byte order), comments, obj_info, the properties' types
-and order, and any other elements, so that an unchanged object writes back the same
-properties, types and comments. Coordinates keep the file's type (a float32 file stays float32);
-new geometry is written as float64. A 2-D attribute ``a`` of shape ``(n, k)`` is written as
-the properties ``a_0 .. a_{k-1}``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import io
 
@@ -146,7 +136,7 @@ def _attribute_columns(n, attributes):
     for name, value in attributes.items():
         value = np.asarray(value)
         if value.ndim > 1:
-            flat = value.reshape(n, -1)
+            flat = value.reshape(n, int(np.prod(value.shape[1:])))
             for j in range(flat.shape[1]):
                 cols[f"{name}_{j}"] = flat[:, j]
         else:

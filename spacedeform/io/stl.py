@@ -1,8 +1,6 @@
 """STL triangle soups, ascii and binary (read) and binary (write).
 
-A binary file is recognised by its size (``84 + 50 * count``); otherwise a file starting with
-``solid`` is read as ascii. Binary attribute words become the face attribute ``"attribute"``
-(uint16). Stored facet normals are ignored: writers recompute them from the corners.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

@@ -1,16 +1,7 @@
 """Tetrahedral meshes through meshio: MEDIT ``.mesh``, Gmsh ``.msh``, legacy VTK ``.vtk`` and TetGen
 ``.node``/``.ele`` (reading either file of the pair reads both; writing writes both).
 
-Only the tetrahedra of a file are kept (its other cells, e.g. boundary triangles, are dropped);
-point data arrays with one value per vertex become ``vertex_attributes`` (not the formats' own
-reference numbers, ``medit:ref`` and the like). Writes are atomic: into
-a temporary folder beside the target, then renamed.
-
-meshio's readers trust the counts in a file (a damaged count allocates that much, an empty TetGen
-file loops forever), so files are read by meshio in a child process (``_meshio_child.py``, about
-0.4 s to start) under an address-space limit of CHILD_MEMORY_BASE + CHILD_MEMORY_PER_BYTE times the
-files' size (or the memory budget, when lower) and a time limit of CHILD_SECONDS + CHILD_SECONDS_PER_MB
-per megabyte: a damaged file costs the child, and is refused with GeometryFileError.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 import shutil

@@ -1,21 +1,6 @@
 """USD stages (``.usd``, ``.usda``, ``.usdc``) through Pixar's ``usd-core`` (the ``pxr`` modules).
 
-Read: a ``UsdGeomMesh`` as a :class:`~spacedeform.geometry.TriangleMesh` (or a cage:
-:meth:`spacedeform.Cage.load`), a ``UsdGeomPoints`` as a :class:`~spacedeform.geometry.PointCloud`,
-a ``UsdVolVolume`` as the :class:`~spacedeform.geometry.Volume` of the OpenVDB files its
-``OpenVDBAsset`` fields point to. Points and normals come in world space (the prim's local-to-world
-transform at ``time`` applied); numeric primvars of ``vertex``/``varying`` interpolation become
-per-point (per-vertex) attributes, ``uniform`` ones per-face attributes, ``widths`` and ``ids``
-attributes of the same names. A left-handed mesh's faces are reversed (spacedeform's faces turn
-counter-clockwise seen from outside).
-
-Write (:class:`AnimationWriter`; :func:`write` is one frame at the default time): one prim, at the
-path the geometry was read from (else ``/Geometry``), world-space points, normals and every
-attribute as a primvar, with time samples for an animation. A geometry read from USD takes its
-prim from the source stage (flattened: every property, primvar, relationship and piece of metadata,
-constant and face-varying primvars too), without its transform ops (the points are in world space).
-The stage's ``metersPerUnit``, up axis, ``timeCodesPerSecond`` and ``startTimeCode`` /
-``endTimeCode`` are kept from the source stage (given, or the geometry's own).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 import shutil

@@ -1,18 +1,6 @@
 """OpenVDB files (``.vdb``) through Debian's ``pyopenvdb`` (OpenVDB 10).
 
-``read(path)`` returns a :class:`~spacedeform.geometry.Volume` holding every grid of the file and
-the file's metadata; ``write(path, volume)`` writes one back atomically (a temporary file in the
-destination folder, renamed when complete). Float and vec3s grids only (what the Python module
-handles).
-
-OpenVDB trusts every count and size in a file, so a damaged one makes it allocate without bound,
-read past its buffers or crash. Before OpenVDB reads anything, the whole file is walked by
-:mod:`spacedeform.io.vdb_structure` (header, grid descriptors, metadata, transforms, tree topology,
-every value block decoded and checked finite): a grid of another type (double, int, bool, points,
-...) is refused with its name and type, a damaged or truncated file with the grid and what is wrong,
-and the memory OpenVDB will need (from the node counts found) is checked against the budget
-(:func:`spacedeform.backend.memory.check_memory`). OpenVDB then reads the file at once (its delayed
-loading, which would read the values later, off), and the leaves it read are counted against the walk.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import os
 import shutil

@@ -2,18 +2,7 @@
 OpenVDB reads it (OpenVDB trusts every count and size it reads: a damaged one makes it allocate that
 much, read past a buffer or crash).
 
-Format versions 222 to 224 (OpenVDB 3 to 10; OpenVDB's ``io/File.cc``, ``io/Archive.cc``,
-``io/GridDescriptor.cc``, ``io/Compression.h``, ``tree/RootNode.h``, ``tree/InternalNode.h``,
-``tree/LeafNode.h``), float and vec3s trees ``5_4_3``, full or half float, uncompressed, zlib or blosc,
-with or without active-mask compression. Checked: the header (magic number, version, UUID, metadata),
-the grid descriptors (names, types, instance parents, offsets within the file), and in every grid its
-compression flags, metadata (fixed-size types have their size; OpenVDB's delayed-load record its
-counts), transform (a known map, finite), tree topology (buffer count, root tiles and children sorted,
-aligned and unique, node masks consistent, every count within the bytes there, ending where the data
-block starts) and value buffers (one per leaf, each leaf's mask as in the topology, every block
-decoded — zlib by :mod:`zlib`, blosc by the libblosc OpenVDB links — to the size OpenVDB expects and
-its values finite, ending where the grid ends). The node counts give what OpenVDB will allocate
-(:attr:`GridStructure.memory`).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import ctypes
 import ctypes.util

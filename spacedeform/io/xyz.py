@@ -1,12 +1,6 @@
 """XYZ point clouds: whitespace (or comma) separated text, one point a line, ``#`` comments.
 
-Rule for the columns: the first three are ``x y z``. When there are exactly six columns and
-columns 4-6 are unit vectors on every line (length within 1e-3 of 1), they are the normals.
-Otherwise every column after the third is kept, in order, in the single float64 attribute
-``"extra"`` of shape ``(n, k)``. Every line must have the same number of columns.
-
-Writing: ``x y z``, then the normals, then every attribute's columns (cast to float64, in
-dictionary order), with full float64 precision.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
@@ -51,7 +45,7 @@ def write(path, cloud):
     if cloud.normals is not None:
         cols.append(cloud.normals)
     for value in cloud.attributes.values():
-        cols.append(np.asarray(value).reshape(n, -1).astype(np.float64))
+        cols.append(np.asarray(value).reshape(n, int(np.prod(np.shape(value)[1:]))).astype(np.float64))
     rows = np.hstack(cols)
     with atomic_output(path, "w") as out:
         out.write("".join(" ".join(map(fmt, r)) + "\n" for r in rows.tolist()))

@@ -1,9 +1,6 @@
 """Closed triangle cages: the validated class, its orientation, hash, poses and loading.
 
-A :class:`Cage` is the control polyhedron of every coordinate method in spacedeform. It is validated on
-construction: it must be a closed, manifold, consistently and outwardly oriented triangle surface with
-finite coordinates and no degenerate or duplicate triangles. Every problem found is collected and a single
-:class:`CageError` names them all (most basic first), with counts and the offending indices.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import hashlib
 import os

@@ -1,7 +1,7 @@
 """Automatic enclosing cages: an alpha wrap of any geometry (MeshLab's, through pymeshlab), its
 vertex count searched, its enclosure of every input point checked exactly and repaired.
 
-How it is computed: ``docs/guide/implementation.md``.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy.sparse import coo_matrix

@@ -1,11 +1,7 @@
 """Operators on triangle meshes for the surface deformers: the mesh arrays, per-edge weights
 (cotangent or uniform) and the Laplacian they make.
 
-Cotangent weights (Pinkall & Polthier 1993; Meyer et al. 2003): a triangle's edge opposite corner k
-has weight cot(angle at k) / 2 in that triangle; the edge's weight is the sum over its triangles.
-Real scans have obtuse triangles whose cotangents are negative (the Laplacian is then no longer an
-M-matrix and ARAP can diverge, as libigl's spokes energy does on the shared bunny): the half
-cotangents are clamped at zero per triangle, as CGAL's Surface_mesh_deformation does.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse

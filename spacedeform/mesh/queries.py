@@ -1,7 +1,7 @@
 """Geometric queries on a cage: its normalized frame, edge table, generalized winding numbers (the
 inside test), and distances and closest points from points to its triangles.
 
-Every method and stage asks these questions through this module, so that each has one answer.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

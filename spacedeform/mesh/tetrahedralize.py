@@ -1,14 +1,6 @@
 """Tetrahedral meshes of closed surfaces, for volume ARAP, through one of two well-kept libraries:
 
-- ``method="tetgen"`` (the default): TetGen's constrained Delaunay tetrahedralisation (Si, "TetGen, a
-  Delaunay-based quality tetrahedral mesh generator", ACM TOMS 2015; the PyPI package ``tetgen``, its
-  wrapper MIT, TetGen itself AGPL-3.0). The boundary is the input surface, unchanged: the input's
-  vertices are the first vertices of the result, in their order, and the boundary triangles are the
-  input's. It needs a clean surface (no self-intersections).
-- ``method="ftetwild"``: fTetWild (Hu et al., "Fast tetrahedral meshing in the wild", SIGGRAPH 2020;
-  the PyPI package ``pytetwild``, MPL-2.0): robust to the self-intersections and gaps of real scans,
-  but it remeshes the surface (the boundary approximates the input within ``epsilon`` of its size,
-  its vertices are new), and it is slow (minutes for a 35,000-vertex scan here).
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

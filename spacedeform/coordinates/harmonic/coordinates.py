@@ -1,12 +1,7 @@
 """Harmonic coordinates (Joshi, Meyer, DeRose, Green, Sanocki, "Harmonic coordinates for character
 articulation", SIGGRAPH 2007): a Laplace solve on a voxel grid, in OpenCL, with sparse weights.
 
-Steps (see :func:`harmonic_coordinates`): a grid over the cage (:mod:`~spacedeform.coordinates.harmonic.grid`: cubic
-cells, robust exterior / boundary / interior classification); the cage's hat functions imposed
-on the cage where grid edges cross it (:func:`~spacedeform.coordinates.harmonic.boundary.boundary_scheme`); one
-Laplace solve per cage vertex, LANES vertices at a time (:mod:`~spacedeform.coordinates.harmonic.laplace`:
-multigrid-preconditioned conjugate gradients); trilinear interpolation at the query points; small weights
-dropped and the rows corrected.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import time
 
@@ -576,14 +571,15 @@ def _check_kept_grid(grid, cage, **solve):
 
 
 def _replace_rows(matrix, rows, dense_rows):
-    """``matrix`` (CSR) with ``rows`` replaced by ``dense_rows`` (stored as they are, zeros dropped)."""
-    matrix = sparse.csr_matrix(matrix)
-    keep = np.ones(matrix.shape[0], dtype=bool)
-    keep[rows] = False
-    selector = sparse.diags(keep.astype(np.float64))
-    replacement = sparse.csr_matrix(dense_rows.astype(matrix.dtype))
-    placed = _scatter_rows(replacement, rows, matrix.shape[0])
-    return (selector @ matrix + placed).tocsr()
+    """``matrix`` (CSR) with ``rows`` replaced by ``dense_rows`` (stored as they are, zeros dropped).
+    The result is canonical (sorted columns in each row), so each row's products sum in an order
+    of its own, whatever the other rows."""
+    kept = sparse.coo_matrix(matrix)
+    stay = ~np.isin(kept.row, rows)
+    placed = _scatter_rows(sparse.csr_matrix(dense_rows.astype(kept.dtype)), rows, matrix.shape[0]).tocoo()
+    return sparse.csr_matrix((np.concatenate([kept.data[stay], placed.data]),
+                              (np.concatenate([kept.row[stay], placed.row]),
+                               np.concatenate([kept.col[stay], placed.col]))), shape=matrix.shape)
 
 
 METHOD = Method(

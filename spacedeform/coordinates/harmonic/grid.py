@@ -1,23 +1,7 @@
 """The voxel grid of harmonic coordinates: placement, robust cell classification, point location
 and trilinear interpolation (with its gradient).
 
-Cells are cubes of side ``h = (longest side of the cage's bounding box) / resolution``; the grid
-covers the bounding box plus ``MARGIN`` cells on every side, centred on the box (so a cage
-symmetric about its box's centre gets a symmetric grid), each axis' cell count rounded up to a
-multiple of ``ALIGN`` for the multigrid levels.
-
-Classification. A cell is *boundary* when the cage surface touches the closed cell, enlarged by
-``1e-6`` cells: a conservative triangle-box overlap test (separating axes). Any path of
-face-adjacent cells from inside the cage to outside crosses the surface in a point of one of its
-cells, so boundary cells separate the two: the exterior is the 6-connected flood fill of the
-other cells from the grid's border, and what remains is interior. A part of the cage thinner than
-a cell has no interior cells, a face exactly on a grid plane makes the cells on both sides
-boundary, and a gap narrower than a cell is all boundary cells: none of them leak.
-
-Nodes: a node is *boundary* (its value is imposed) when it is a corner of a boundary cell,
-*unknown* when all eight cells around it are interior, and *exterior* otherwise. Interior and
-exterior cells never share a face, so the neighbours of an unknown node are unknown or boundary
-nodes, and the corners of every interior or boundary cell have values.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import ndimage, sparse

@@ -1,29 +1,7 @@
 """The grid Laplace solve of harmonic coordinates: multigrid-preconditioned conjugate gradients,
 in OpenCL (``kernels/harmonic.cl``) and in its NumPy twin, for many right-hand sides at once.
 
-Why this method. The system is the symmetric Shortley-Weller discretisation of the Laplacian on the
-unknown (inside) nodes of a box grid (see :func:`~spacedeform.coordinates.harmonic.boundary.boundary_scheme`):
-a 7-point stencil whose edges cut by the cage are shortened to the crossing (weight 1/theta on the diagonal,
-the crossing's known value in the right-hand side). Symmetric positive definite, an M-matrix, one
-operator for all V cage vertices. A direct factorisation (what Blender's Mesh Deform does with
-SparseLU) costs O(N^2) memory and time in 3D and cannot run on the device; plain Jacobi or
-Gauss-Seidel needs O(N^(2/3)) sweeps. Geometric multigrid needs a number of iterations independent
-of the grid, but rediscretised coarse grids represent an irregular (embedded) domain badly near its
-boundary, so V-cycles alone lose their rate there. Used as the preconditioner of conjugate
-gradients, the V-cycle (red-black Gauss-Seidel with the fine operator's own diagonal and links, red
-then black before the coarse correction and black then red after: a symmetric operator; coarse
-levels are the plain 7-point Laplacian on the coarsened unknown mask) gives a robust 5-11
-iterations for a 1e-6 relative residual at 32^3 to 128^3. Gauss-Seidel solves the stiff rows of
-short cut edges (diagonal up to 1/THETA_MIN) exactly, so they do not slow the iteration. Every
-kernel is a stencil or a vector update over nodes that each hold LANES right-hand sides as one
-vector, so the work is contiguous and vectorised; memory is six fine vectors of LANES values per
-node (x, r, p, q, z and the right-hand side) plus about a seventh of that for the coarse levels,
-plus one scalar diagonal and one byte of links per node, whatever V.
-
-Stopping rule: every lane's recursive residual, scaled by the inverse diagonal,
-``||D^-1 (b - A x)|| <= tolerance * ||D^-1 b||`` (2-norms over the unknown nodes; the scaling
-measures residuals in the units of the solution, so the large rows of short cut edges do not
-dominate the norms). The reported residual is the same ratio recomputed from the solution.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 

@@ -1,52 +1,6 @@
 """OpenVDB volumes deformed through a cage, by inverse mapping.
 
-A deformed volume is sampled at its own voxels: every output voxel centre ``y`` (deformed space,
-the grid's own index space and transform) needs the rest-space point ``x`` with ``f(x) = y``,
-where ``f`` is the cage deformation (coordinates w.r.t. the rest cage applied to the posed cage:
-:class:`~.cage_map.CageMap`). The input grid is then sampled at ``x``. Per grid
-(:func:`~.grid.deform_grid`, one function per stage; :class:`~.grid.GridDeformation` runs stages 2-4
-on any block of output leaves, so that a cluster can share them out), the stages are:
-
-1. **Active region** (:func:`~.grid.active_region`, :mod:`.region`). The input's leaf nodes and
-   active tiles are found by probing the tree (one accessor probe per internal node, then per
-   leaf position inside the nodes that have children: work per leaf, never per voxel). The
-   corners and centres of those leaves are mapped forward by ``f``; each leaf's image box,
-   widened by a margin (1 voxel for the trilinear support, plus twice the deviation of the
-   mapped centre from the mean of the mapped corners, a measure of the map's curvature over the
-   leaf), marks the output leaves to look at. The input's content (values other than the
-   background) is read once by dense 32³ pieces (:class:`~.region.Content`): the 4³ blocks with
-   content, and a sparse mask of the voxels within ``SUPPORT_MARGIN`` (2) voxels of content.
-2. **Inverse map** (:func:`~.grid.inverse_map`, :mod:`.newton`). On a lattice of every 4th voxel
-   of those output leaves, ``x`` is found by Newton's method with the exact Jacobians (the
-   gradients of the rest-cage coordinates at ``x``), from the first guess "coordinates of ``y``
-   w.r.t. the posed cage, applied to the rest cage". Lattice cells whose rest-space image (the
-   box of their nodes' ``x`` widened by one voxel) touches no 4³ input block with content are
-   dropped; in the others, ``x`` is interpolated trilinearly from the cell's nodes and voxels
-   whose interpolated ``x`` is not near content (the mask) are dropped too (all keep the
-   background). The remaining voxels are refined by Newton steps: with exact Jacobians from the
-   first step where ``J`` is used later (``preserve_mass`` fog, vec3s grids: so det J and J v
-   are exact at each voxel's converged ``x``), else with the interpolated inverse Jacobian
-   (exact after ``CHORD_STEPS``). MVC is evaluated through
-   :func:`~spacedeform.coordinates.mvc.mean_value_weight_chunks` (one kernel set-up, weights and
-   gradients used chunk by chunk). A voxel is converged when its residual ``|f(x) - y|``,
-   measured in output voxels, is below ``tolerance`` (default 0.01 voxel). Voxels that do not
-   converge within ``max_iterations``, and voxels whose ``x`` lies outside the rest cage
-   (:func:`~.inside.inside_rest_cage`, tested only where the value differs from the background),
-   get the background and are counted in the report (:class:`~.report.GridReport`).
-3. **Sampling** (:func:`~.grid.sample`, :mod:`.sampling`): trilinear in the input's index space
-   (OpenVDB's ``BoxSampler``: voxel centres at integer index coordinates, values of active and
-   inactive voxels and tiles alike), from dense blocks of 32³ (+1) voxels copied out of the tree
-   only where samples fall.
-4. **Values** (:func:`~.grid.carried_values`): fog with ``preserve_mass=True`` is divided by
-   ``det J`` of the forward map; vec3s grids are transformed by ``J`` (``J^-T``, normalised where
-   asked, for covariant vector types).
-5. **Output grid** (:func:`~.grid.output_grid`): output voxels are active where their value
-   differs from the background; the tree is pruned. Level sets (:mod:`.level_set`) are rebuilt
-   as narrow bands with the input's half width and class: the warped values are
-   sign-flood-filled, meshed at the zero crossing and the mesh converted back into a signed
-   distance field (OpenVDB's mesh round trip).
-
-Names, grid classes, vector types, transforms, per-grid and file metadata survive.
+Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
