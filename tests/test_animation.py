@@ -227,6 +227,37 @@ def test_volume_frames_equal_one_pose_deformations(smoke_scene, engine):
         assert_same_grid(sd.read(folder / f"fog_{frame:04d}.vdb")["density"], expected)
 
 
+def test_volume_frames_into_usd(smoke_scene, engine):
+    """A volume animated into a USD file: its .vdb frames beside it, named by the time-sampled filePath of a
+    UsdVolVolume's field that other tools (and read_poses' pairing) read back; resume keeps the frames done."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdVol
+
+    folder, grid, cage, poses = smoke_scene
+    sd.write(folder / "fog.vdb", sd.Volume([grid]))
+    records = list(animate(str(folder / "fog.vdb"), str(folder / "fog.usda"), str(folder / "cage_####.obj"),
+                           cage=str(folder / "rest.obj"), frames="1-2", device=engine, progress=False))
+    assert [r.path for r in records] == [str(folder / "fog_0001.vdb"), str(folder / "fog_0002.vdb")]
+    stage = Usd.Stage.Open(str(folder / "fog.usda"))
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1, 2)
+    volume = UsdVol.Volume(stage.GetPrimAtPath("/Geometry"))
+    assert list(volume.GetFieldPaths()) == ["density"] and len(volume.GetExtentAttr().GetTimeSamples()) == 2
+    again = list(animate(str(folder / "fog.vdb"), str(folder / "fog.usda"), str(folder / "cage_####.obj"),
+                         cage=str(folder / "rest.obj"), resume=True, device=engine, progress=False))
+    assert [r.skipped for r in again] == [True, True, False]
+    source = sd.read(folder / "fog.vdb")
+    for frame, posed in poses:
+        expected = sd.deform(source, cage, posed, device=engine, progress=False)["density"]
+        assert_same_grid(sd.read(folder / "fog.usda", time=frame)["density"], expected)
+    other = folder / "frames" / "smoke_%03d.vdb"
+    list(animate(str(folder / "fog.usda"), str(folder / "again.usdc"), str(folder / "cage_####.obj"),
+                 cage=str(folder / "rest.obj"), frames="3", volume_files=str(other), device=engine, progress=False))
+    assert (folder / "frames" / "smoke_003.vdb").is_file()    # a sequence in, its frames paired with the poses
+    with pytest.raises(ValueError, match="volume_files applies to a volume written to a USD output only"):
+        list(animate(str(folder / "fog.vdb"), str(folder / "o_####.vdb"), str(folder / "cage_####.obj"),
+                     cage=cage, volume_files=str(other)))
+
+
 def test_vdb_sequence_pairs_frames_with_poses(smoke_scene, engine):
     from spacedeform.datasets import fog_sphere
 

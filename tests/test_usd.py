@@ -195,8 +195,14 @@ def test_volume_through_openvdb_assets(tmp_path):
     entries = volume_files(tmp_path / "smoke.usda")
     assert [time for time, _ in entries] == [1.0, 2.0]
     assert [list(files) for _, files in entries] == [[str(tmp_path / "fog_1.vdb")], [str(tmp_path / "fog_2.vdb")]]
-    with pytest.raises(TypeError, match="Volume"):
-        sd.write(tmp_path / "out.usda", read)
+    sd.write(tmp_path / "out.usda", read)         # the grids into out.vdb beside it, which a volume prim names
+    again = sd.read(tmp_path / "out.usda")
+    assert again.source == str(tmp_path / "out.vdb") and again.names == ["density"]
+    assert again["density"].activeVoxelCount() == expected.activeVoxelCount()
+    written = Usd.Stage.Open(str(tmp_path / "out.usda"))
+    field = UsdVol.OpenVDBAsset(written.GetPrimAtPath("/Geometry/density"))
+    assert (field.GetFieldClassAttr().Get(), field.GetFieldDataTypeAttr().Get()) == ("fogVolume", "float")
+    assert field.GetFilePathAttr().Get().path == "./out.vdb"
 
 
 def test_broken_and_ambiguous_files_refused(tmp_path):

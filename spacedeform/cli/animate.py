@@ -27,12 +27,16 @@ def add_animate_arguments(parser):
     parser.add_argument("--grids", type=lambda text: [name for name in text.split(",") if name], default=None,
                         metavar="NAMES", help="volumes: comma-separated grids to deform (default: all)")
     parser.add_argument("--preserve-mass", action="store_true", help="volumes: divide fog density by det J")
+    parser.add_argument("--volume-files", default=None, metavar="PATTERN",
+                        help="a volume into a USD output: the frames' .vdb files (default: OUTPUT's name with "
+                             "_####.vdb, beside it)")
     parser.add_argument("input", metavar="INPUT",
                         help="geometry file (PLY, PCD, XYZ, LAS, LAZ, OBJ, OFF, STL, VDB, USD) or a VDB sequence "
                              "(smoke_####.vdb)")
     parser.add_argument("output", metavar="OUTPUT",
                         help="frame pattern (out_####.ply, fog_####.vdb: one file per frame, numbered by the "
-                             "pose's frame) or a .usd/.usda/.usdc file (one prim with time samples)")
+                             "pose's frame) or a .usd/.usda/.usdc file (one prim with time samples; a volume's "
+                             "fields name its .vdb frames)")
 
 
 def run_animate(args, options):
@@ -41,7 +45,8 @@ def run_animate(args, options):
     records = animate(args.input, args.output, args.poses, cage=args.cage, binding=args.binding, prim=args.prim,
                       input_prim=args.input_prim, method=args.method, frames=args.frames, resume=args.resume,
                       dtype=args.precision, device=args.device, progress=not args.quiet, vectors=args.vectors,
-                      distortion=args.distortion, grids=args.grids, preserve_mass=args.preserve_mass, **options)
+                      distortion=args.distortion, grids=args.grids, preserve_mass=args.preserve_mass,
+                      volume_files=args.volume_files, **options)
     written = skipped = 0
     for record in records:
         written += not record.skipped

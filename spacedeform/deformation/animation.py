@@ -9,7 +9,9 @@ import time as clock
 
 from ..geometry.volume import Volume
 from ..io import read, write
-from ..io.usd import USD_EXTENSIONS, AnimationWriter, animated_points, prim_kind, stage_metadata, volume_files
+from ..io.usd import (USD_EXTENSIONS, AnimationWriter, VolumeAnimationWriter, animated_points, prim_of,
+                      stage_metadata)
+from ..io.usd import volume_files as usd_volume_files
 from ..mesh.cage import Cage, CageError, posed_positions
 from .binding import Binding, bind
 from .volume import deform_volume
@@ -161,9 +163,9 @@ def _volume_sequence(source, prim):
     """``{frame: path}`` of a VDB sequence: a pattern of .vdb files, or a USD volume with a time-sampled
     ``filePath`` (one file per time); None for a single volume."""
     if _is_usd(source):
-        if prim_kind(source, prim=prim) != "volume":
+        if prim_of(source, prim=prim)[1] != "volume":
             return None
-        entries = volume_files(source, prim=prim)
+        entries = usd_volume_files(source, prim=prim)
         if len(entries) == 1 and entries[0][0] is None:
             return None
         sequence = {}
@@ -183,7 +185,7 @@ def _volume_sequence(source, prim):
 
 def animate(input, output, poses, *, cage=None, binding=None, prim=None, input_prim=None, method="mvc",
             frames=None, resume=False, dtype="float32", device=None, progress=True, vectors=(), distortion=False,
-            grids=None, preserve_mass=False, **options):
+            grids=None, preserve_mass=False, volume_files=None, **options):
     """Deform ``input`` by every pose of ``poses`` and write the frames: a generator of :class:`FrameRecord`.
 
     Parameters
@@ -193,7 +195,8 @@ def animate(input, output, poses, *, cage=None, binding=None, prim=None, input_p
         or a USD volume with a time-sampled ``filePath``), whose frames pair with the poses' by number.
     output : str
         A frame pattern (``out_####.ply``, ``fog_%04d.vdb``: one file per frame, numbered by the pose's
-        frame) or a ``.usd``/``.usda``/``.usdc`` file (one prim with a time sample per frame; not volumes).
+        frame) or a ``.usd``/``.usda``/``.usdc`` file (one prim with a time sample per frame; for a volume,
+        a ``UsdVolVolume`` whose fields name the frame's .vdb file, written by ``volume_files``).
     poses : str
         Pose source of :func:`read_poses`.
     cage : str or Cage, optional
@@ -211,7 +214,10 @@ def animate(input, output, poses, *, cage=None, binding=None, prim=None, input_p
         ``--frames`` selection (:func:`parse_frames`).
     resume : bool
         Skip frames already written: pattern outputs whose file exists, USD output time samples (the
-        existing file's frames are kept, the others added).
+        existing file's frames are kept, the others added; a volume's: its .vdb files that exist).
+    volume_files : str, optional
+        A volume into a USD output: the frame pattern of its .vdb files (default: the USD file's name with
+        ``_####.vdb``, beside it).
 
     Yields
     ------
@@ -255,11 +261,22 @@ def animate(input, output, poses, *, cage=None, binding=None, prim=None, input_p
         except CageError as error:
             raise CageError(f"{poses}, the pose at time {time:g}: {error}") from None
     volume = sequence is not None or isinstance(geometry, Volume)
-    if volume and usd_output:
-        raise ValueError(f"{output}: volumes are written as a .vdb frame pattern (fog_####.vdb), not USD")
+    if volume_files is not None and not (volume and usd_output):
+        raise ValueError("volume_files applies to a volume written to a USD output only")
 
     done, writer = set(), None
-    if usd_output:
+    if volume and usd_output:
+        pattern = FramePattern(volume_files if volume_files is not None
+                               else os.path.splitext(os.fspath(output))[0] + "_####.vdb")
+        writer = VolumeAnimationWriter(output, metadata=_output_metadata(input, poses),
+                                       prim=_volume_prim(input, input_prim))
+        if resume:
+            done = {float(frame) for frame in pattern.existing()}
+            if os.path.exists(output):    # frames of an earlier run kept
+                for time, files in usd_volume_files(output):
+                    if time is not None and len(files) == 1:
+                        writer.add(next(iter(files)), time)
+    elif usd_output:
         writer = AnimationWriter(output, metadata=_output_metadata(input, poses))
         if resume and os.path.exists(output):
             times, _ = animated_points(output)
@@ -269,8 +286,10 @@ def animate(input, output, poses, *, cage=None, binding=None, prim=None, input_p
     elif resume:
         done = {float(frame) for frame in pattern.existing()}
 
+    if pattern is not None and pattern.folder:
+        os.makedirs(pattern.folder, exist_ok=True)
     if volume:
-        yield from _volume_frames(geometry, sequence, rest, chosen, done, pattern, method, engine,
+        yield from _volume_frames(geometry, sequence, rest, chosen, done, pattern, writer, method, engine,
                                   dict(options, grids=grids, preserve_mass=preserve_mass))
         return
     todo = [(time, vertices) for time, vertices in chosen if float(time) not in done]
@@ -309,17 +328,33 @@ def _output_metadata(input, poses):
     return metadata
 
 
-def _volume_frames(volume, sequence, rest, chosen, done, pattern, method, engine, options):
+def _volume_prim(input, input_prim):
+    """The volume prim of a USD output: the input's, when it is a USD volume."""
+    if _is_usd(input):
+        path, kind = prim_of(input, prim=input_prim)
+        if kind == "volume":
+            return path
+    return None
+
+
+def _volume_frames(volume, sequence, rest, chosen, done, pattern, writer, method, engine, options):
     """The frames of a volume (or VDB sequence): inverse mapping per pose, the rest-side work of each grid
-    done once (for a sequence, once per frame's grids)."""
+    done once (for a sequence, once per frame's grids); each frame's .vdb file named in ``writer`` (a
+    :class:`~spacedeform.io.usd.VolumeAnimationWriter`, or None)."""
     rest_work = {}
     for time, vertices in chosen:
         path = pattern.path(frame_number(time))
         if float(time) in done:
+            if writer is not None:
+                writer.add(path, time)
             yield FrameRecord(time, path, 0.0, skipped=True)
             continue
         start = clock.perf_counter()
         frame = volume if sequence is None else read(sequence[time])
         result = deform_volume(frame, rest, vertices, method, rest_work=rest_work, **engine, **options)
         write(path, result)
+        if writer is not None:
+            writer.add(path, time)
         yield FrameRecord(time, path, clock.perf_counter() - start, report=result.report)
+    if writer is not None:
+        writer.close()

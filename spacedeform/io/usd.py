@@ -9,12 +9,13 @@ import tempfile
 import numpy as np
 
 from ..geometry import GeometryError, PointCloud, TriangleMesh, Volume, face_normals, vertex_normals
+from ..geometry.volume import import_openvdb
 from .atomic import atomic_output
 from .errors import GeometryFileError
-from .vdb import read as read_vdb
+from .vdb import read as read_vdb, write as write_vdb
 
-__all__ = ["AnimationWriter", "USD_EXTENSIONS", "UsdSource", "animated_points", "import_pxr", "prim_kind", "read",
-           "stage_metadata", "volume_files", "write"]
+__all__ = ["AnimationWriter", "USD_EXTENSIONS", "UsdSource", "VolumeAnimationWriter", "animated_points", "import_pxr",
+           "prim_of", "read", "stage_metadata", "volume_files", "write"]
 
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 #: The prim path of geometry that did not come from a USD stage.
@@ -64,14 +65,18 @@ class UsdSource:
 
 
 def open_stage(path):
-    """The stage of the USD file ``path``; a GeometryFileError for a file USD cannot open (truncated,
-    not USD, a broken layer)."""
-    Usd, _, _, _, Tf = import_pxr()
+    """The stage of the USD file ``path`` as it is on disk now (layers that USD holds open from before are
+    reloaded where their files changed); a GeometryFileError for a file USD cannot open (truncated, not USD,
+    a broken layer)."""
+    Usd, _, _, Sdf, Tf = import_pxr()
     name = os.fspath(path)
     if not os.path.exists(name):
         raise FileNotFoundError(f"{name}: no such file")
     try:
+        held = Sdf.Layer.Find(name) is not None
         stage = Usd.Stage.Open(name, Usd.Stage.LoadAll)
+        if stage is not None and held:
+            stage.Reload()
     except Tf.ErrorException as error:
         raise GeometryFileError(name, f"USD cannot open it: {_usd_message(error)}") from None
     if stage is None:
@@ -116,11 +121,12 @@ def geometry_prim(stage, name, prim=None, kinds=("mesh", "points", "volume")):
     return candidates[0]
 
 
-def prim_kind(path, *, prim=None):
-    """``"mesh"``, ``"points"`` or ``"volume"``: the kind of the prim :func:`read` would read."""
+def prim_of(path, *, prim=None):
+    """``(prim path, kind)`` of the prim :func:`read` would read (kind: ``"mesh"``, ``"points"`` or ``"volume"``)."""
     name = os.fspath(path)
     stage = open_stage(name)      # held: a prim expires with its stage
-    return _kind(geometry_prim(stage, name, prim))
+    found = geometry_prim(stage, name, prim)
+    return str(found.GetPath()), _kind(found)
 
 
 def _time_code(time):
@@ -533,36 +539,139 @@ class AnimationWriter:
         """Set the stage metadata and write the file atomically."""
         if self.prim is None:
             raise GeometryError(f"{self.path}: no frame was added")
-        _, UsdGeom, _, _, _ = import_pxr()
-        metadata = dict(self.metadata or {})
-        UsdGeom.SetStageUpAxis(self.stage, metadata.get("upAxis", "Y"))
-        UsdGeom.SetStageMetersPerUnit(self.stage, metadata.get("metersPerUnit", 0.01))
-        for key in ("timeCodesPerSecond", "framesPerSecond"):
-            if key in metadata:
-                getattr(self.stage, f"Set{key[0].upper()}{key[1:]}")(metadata[key])
-        times = [t for t in self.times if t is not None]
-        if times or "startTimeCode" in metadata:
-            self.stage.SetStartTimeCode(metadata.get("startTimeCode", min(times, default=0.0)))
-            self.stage.SetEndTimeCode(metadata.get("endTimeCode", max(times, default=0.0)))
-        layer = self.stage.GetRootLayer()
+        _save_stage(self.stage, self.path, self.metadata, self.times)
+
+
+def _save_stage(stage, path, metadata, times):
+    """Set ``stage``'s metadata (``metadata``: :func:`stage_metadata`'s keys; up axis, units and the frames'
+    range ``times`` by default) and write it to ``path`` atomically."""
+    _, UsdGeom, _, _, _ = import_pxr()
+    metadata = dict(metadata or {})
+    UsdGeom.SetStageUpAxis(stage, metadata.get("upAxis", "Y"))
+    UsdGeom.SetStageMetersPerUnit(stage, metadata.get("metersPerUnit", 0.01))
+    for key in ("timeCodesPerSecond", "framesPerSecond"):
+        if key in metadata:
+            getattr(stage, f"Set{key[0].upper()}{key[1:]}")(metadata[key])
+    times = [t for t in times if t is not None]
+    if times or "startTimeCode" in metadata:
+        stage.SetStartTimeCode(metadata.get("startTimeCode", min(times, default=0.0)))
+        stage.SetEndTimeCode(metadata.get("endTimeCode", max(times, default=0.0)))
+    layer = stage.GetRootLayer()
+    folder = os.path.dirname(os.path.abspath(path))
+    with atomic_output(path) as handle:
+        fd, scratch = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=os.path.splitext(path)[1],
+                                       dir=folder)
+        os.close(fd)
+        try:
+            if not layer.Export(scratch):
+                raise OSError(f"{path}: USD could not write the stage")
+            with open(scratch, "rb") as written:
+                shutil.copyfileobj(written, handle, 1 << 22)
+        finally:
+            os.unlink(scratch)
+
+
+#: UsdVol's ``fieldClass`` of each OpenVDB grid class, and ``vectorDataRoleHint`` of each vector type.
+_FIELD_CLASSES = {"fog volume": "fogVolume", "level set": "levelSet", "staggered": "staggered"}
+_VECTOR_ROLES = {"covariant": "Normal", "covariant normalize": "Normal", "contravariant relative": "Vector",
+                 "contravariant absolute": "Point"}
+
+
+class VolumeAnimationWriter:
+    """A ``UsdVolVolume`` prim written frame by frame: one ``OpenVDBAsset`` field per grid, whose
+    ``filePath`` names a .vdb file per time sample (relative to the USD file), as Houdini and Blender
+    write VDB sequences; written atomically when closed. The .vdb files are written by the caller.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``.usd`` (binary crate), ``.usdc`` or ``.usda``.
+    metadata : dict, optional
+        Stage metadata (:func:`stage_metadata`) to keep.
+    prim : str, optional
+        The volume prim's path (default ``/Geometry``).
+
+    Use as a context manager, or call :meth:`close`; a block that raises writes nothing.
+    """
+
+    def __init__(self, path, *, metadata=None, prim=None):
+        import_pxr()
+        self.path = os.fspath(path)
+        if os.path.splitext(self.path)[1].lower() not in USD_EXTENSIONS:
+            raise GeometryFileError(self.path, f"a USD file is named {', '.join(USD_EXTENSIONS)}")
+        self.metadata, self.prim = metadata, prim or DEFAULT_PRIM
+        self.frames = {}      # time -> (file, [(grid name, class, value type, vector type)], world box)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, trace):
+        if kind is None:
+            self.close()
+
+    def add(self, file, time=None):
+        """Name the .vdb ``file`` (already written) at ``time`` (a time code; None: the default time); its
+        grids' names, classes, types and bounding box are read from its metadata."""
+        vdb = import_openvdb()
+        try:
+            grids = vdb.readAllGridMetadata(os.fspath(file))
+        except Exception as error:  # noqa: B902 - whatever OpenVDB raises
+            raise GeometryFileError(os.fspath(file), f"OpenVDB could not read its grids ({error})") from None
+        fields, corners = [], []
+        for grid in grids:
+            meta = dict(grid.metadata)
+            fields.append((grid.name, grid.gridClass, meta.get("value_type", "float"), meta.get("vector_type")))
+            if "file_bbox_min" in meta and meta.get("file_voxel_count", 1):
+                lo, hi = np.array(meta["file_bbox_min"]) - 0.5, np.array(meta["file_bbox_max"]) + 0.5
+                corners += [grid.transform.indexToWorld(tuple(float(v) for v in np.where(c, hi, lo)))
+                            for c in np.ndindex(2, 2, 2)]
+        box = (np.min(corners, axis=0), np.max(corners, axis=0)) if corners else (np.zeros(3), np.zeros(3))
+        self.frames[time] = (os.path.abspath(file), fields, box)
+
+    def close(self):
+        """Define the prim and its fields, set the stage metadata and write the file atomically."""
+        if not self.frames:
+            raise GeometryError(f"{self.path}: no frame was added")
+        Usd, _, UsdVol, Sdf, Tf = import_pxr()
+        stage = Usd.Stage.CreateInMemory()
+        path = Sdf.Path(self.prim)
+        for ancestor in path.GetPrefixes()[:-1]:
+            stage.DefinePrim(ancestor, "Xform")
+        volume = UsdVol.Volume.Define(stage, path)
+        stage.SetDefaultPrim(stage.GetPrimAtPath(path.GetPrefixes()[0]))
         folder = os.path.dirname(os.path.abspath(self.path))
-        with atomic_output(self.path) as handle:
-            fd, scratch = tempfile.mkstemp(prefix="." + os.path.basename(self.path) + ".",
-                                           suffix=os.path.splitext(self.path)[1], dir=folder)
-            os.close(fd)
-            try:
-                if not layer.Export(scratch):
-                    raise OSError(f"{self.path}: USD could not write the stage")
-                with open(scratch, "rb") as written:
-                    shutil.copyfileobj(written, handle, 1 << 22)
-            finally:
-                os.unlink(scratch)
+        fields = {}
+        for time in sorted(self.frames, key=lambda t: -np.inf if t is None else t):
+            file, grids, box = self.frames[time]
+            code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(float(time))
+            asset = Sdf.AssetPath("./" + os.path.relpath(file, folder).replace(os.sep, "/"))
+            volume.CreateExtentAttr().Set(_vt(Sdf.ValueTypeNames.Float3Array, np.stack(box)), code)
+            for name, grid_class, value_type, vector_type in grids:
+                if name not in fields:
+                    identifier = Tf.MakeValidIdentifier(name or "grid")
+                    field = UsdVol.OpenVDBAsset.Define(stage, path.AppendChild(identifier))
+                    field.CreateFieldNameAttr().Set(name)
+                    field.CreateFieldDataTypeAttr().Set("float3" if value_type == "vec3s" else "float")
+                    field.CreateFieldClassAttr().Set(_FIELD_CLASSES.get(grid_class, "unknown"))
+                    if value_type == "vec3s":
+                        field.CreateVectorDataRoleHintAttr().Set(_VECTOR_ROLES.get(vector_type, "None"))
+                    volume.CreateFieldRelationship(identifier, field.GetPath())
+                    fields[name] = field
+                fields[name].GetFilePathAttr().Set(asset, code)
+        _save_stage(stage, self.path, self.metadata, list(self.frames))
 
 
 def write(path, geometry, *, metadata=None):
-    """Write ``geometry`` (PointCloud or TriangleMesh) to a USD file atomically, one prim at the default time."""
+    """Write ``geometry`` (PointCloud or TriangleMesh) to a USD file atomically, one prim at the default time;
+    a Volume's grids go to a .vdb file of the same name beside it, which a volume prim names."""
+    if isinstance(geometry, Volume):
+        file = os.path.splitext(os.fspath(path))[0] + ".vdb"
+        write_vdb(file, geometry)
+        with VolumeAnimationWriter(path, metadata=metadata) as writer:
+            writer.add(file)
+        return
     with AnimationWriter(path, metadata=metadata) as writer:
         writer.add(geometry)
 
 
-WRITES = (PointCloud, TriangleMesh)
+WRITES = (PointCloud, TriangleMesh, Volume)
