@@ -290,6 +290,42 @@ print("RESULT " + json.dumps(info))
 """
 
 
+ARMATURE_CAGE = PRELUDE + """
+bpy.ops.mesh.primitive_cylinder_add(vertices=12, radius=0.3, depth=1.8)
+bar = bpy.context.active_object; bar.name = "Bar"
+bpy.ops.object.modifier_add(type="SUBSURF")       # more points than the cage's rings
+bpy.ops.object.modifier_apply(modifier=bar.modifiers[0].name)
+bpy.ops.mesh.primitive_cylinder_add(vertices=8, radius=0.5, depth=2.4)
+cage = bpy.context.active_object; cage.name = "Cage"
+bpy.ops.object.mode_set(mode="EDIT"); bpy.ops.mesh.loopcut_slide(MESH_OT_loopcut={"number_cuts": 3, "edge_index": 1})
+bpy.ops.mesh.quads_convert_to_tris(); bpy.ops.object.mode_set(mode="OBJECT")
+armature = bpy.data.objects.new("Rig", bpy.data.armatures.new("Rig")); scene.collection.objects.link(armature)
+activate(armature); bpy.ops.object.mode_set(mode="EDIT")
+lower = armature.data.edit_bones.new("Lower"); lower.head, lower.tail = (0, 0, -1.2), (0, 0, 0)
+upper = armature.data.edit_bones.new("Upper"); upper.head, upper.tail = (0, 0, 0), (0, 0, 1.2)
+upper.parent = lower; upper.use_connect = True
+bpy.ops.object.mode_set(mode="OBJECT")
+groups = {name: cage.vertex_groups.new(name=name) for name in ("Lower", "Upper")}
+for vertex in cage.data.vertices:          # a soft elbow: weights blend over the middle of the cage
+    t = min(1.0, max(0.0, (vertex.co.z + 0.4) / 0.8))
+    groups["Lower"].add([vertex.index], 1.0 - t, "REPLACE"); groups["Upper"].add([vertex.index], t, "REPLACE")
+rig = cage.modifiers.new("Armature", "ARMATURE"); rig.object = armature
+bone = armature.pose.bones["Upper"]; bone.rotation_mode = "XYZ"
+bone.rotation_euler = (0, 0, 0); bone.keyframe_insert("rotation_euler", frame=1)
+bone.rotation_euler = (0.7, 0, 0); bone.keyframe_insert("rotation_euler", frame=6)
+scene.frame_set(1)
+out = {"rest": world(bar), "cage_rest": world(cage), "cage_triangles": triangles(cage)}
+activate(bar)
+bpy.ops.object.spacedeform_bind(cage="Cage", method="mvc")
+for frame in range(1, 7):
+    scene.frame_set(frame)
+    if frame in (4, 6):
+        out[f"posed{frame}"], out[f"moved{frame}"] = world(cage), world(bar)
+np.savez(os.path.join(args["folder"], "out.npz"), **out)
+print("RESULT " + json.dumps({"bones": [b.name for b in armature.pose.bones]}))
+"""
+
+
 def run_in_blender(script, folder, **args):
     """Run ``script`` with the Blender venv's Python (the add-on installed from a fresh zip into a
     scratch user folder); returns its RESULT JSON and the arrays it saved."""
@@ -328,6 +364,19 @@ def test_bound_mesh_and_cloud_follow_the_evaluated_cage_through_undo_save_and_re
     np.testing.assert_allclose(out["unbound"], out["rest"], atol=1e-6)
     np.testing.assert_allclose(out["unbound8"], out["rest"], atol=1e-6)     # no longer follows the cage
     assert not info["rest_attribute_left"]
+
+
+@needs_blender
+def test_bound_mesh_follows_a_cage_posed_by_an_armature(tmp_path, engine):
+    """A cage deformed by an Armature modifier (a two-bone chain keyframed to bend at the elbow)."""
+    info, out = run_in_blender(ARMATURE_CAGE, tmp_path)
+    assert info["bones"] == ["Lower", "Upper"]
+    cage = sd.Cage(out["cage_rest"], out["cage_triangles"])
+    for frame in (4, 6):
+        assert np.abs(out[f"posed{frame}"] - out["cage_rest"]).max() > 0.3      # the bones did bend the cage
+        expected = sd.deform(out["rest"], cage, out[f"posed{frame}"], method="mvc", device=engine, progress=False)
+        np.testing.assert_allclose(out[f"moved{frame}"], expected, atol=2e-4)
+    assert out["moved6"][:, 1].min() < out["rest"][:, 1].min() - 0.2            # the bar bent with it
 
 
 @needs_blender
