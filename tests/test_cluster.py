@@ -56,15 +56,17 @@ def _single(source, target):
     sd.deform_file(source, target, cage, posed, chunk_points=CHUNK, progress=False)
 
 
-@pytest.mark.parametrize("name", ["scan.las", "scan.laz", "scan.ply"])
-def test_cluster_output_is_the_single_process_output(client, files, tmp_path, name, engine):
+@pytest.mark.parametrize("name, output", [("scan.las", "out.las"), ("scan.laz", "out.laz"), ("scan.ply", "out.ply"),
+                                          ("scan.laz", "out.ply"), ("scan.las", "out.laz")])
+def test_cluster_output_is_the_single_process_output(client, files, tmp_path, name, output, engine):
+    """LAS/LAZ into LAS/LAZ: the workers encode the output records; into another format: the points."""
     cage, posed = SCENE
-    _single(files / name, tmp_path / ("single_" + name))
-    report = sd.deform_file(files / name, tmp_path / name, cage, posed, chunk_points=CHUNK, client=client,
+    _single(files / name, tmp_path / ("single_" + output))
+    report = sd.deform_file(files / name, tmp_path / output, cage, posed, chunk_points=CHUNK, client=client,
                             progress=False)
     assert report["parts"] == N // CHUNK and report["skipped"] == 0
-    assert filecmp.cmp(tmp_path / ("single_" + name), tmp_path / name, shallow=False)
-    assert not os.path.exists(tmp_path / (name + ".parts"))          # parts removed once assembled
+    assert filecmp.cmp(tmp_path / ("single_" + output), tmp_path / output, shallow=False)
+    assert not os.path.exists(tmp_path / (output + ".parts"))          # parts removed once assembled
 
 
 def test_cluster_directory_of_tiles(client, files, tmp_path, engine):

@@ -14,7 +14,8 @@ from ..backend.progress import progress_bar
 from ..geometry.volume import Volume, import_openvdb
 from ..io import read, write
 from ..io.atomic import atomic_output
-from ..io.chunks import RANGE_EXTENSIONS, LasChunks, chunk_writer, open_chunks
+from ..io.chunks import (RANGE_EXTENSIONS, LasChunks, LasWriter, chunk_writer, las_output_header, las_records,
+                         open_chunks)
 from ..mesh.cage import as_cage, posed_positions
 from .volume import deform_volume
 from .volume.cage_map import CageMap
@@ -67,16 +68,20 @@ def _part_arrays(result, deformer):
     return arrays
 
 
-def deform_part(key, deformer, input, start, stop, part):
-    """Task: deform points ``start:stop`` of ``input`` and write them to ``part`` (.npz) atomically."""
+def deform_part(key, deformer, input, start, stop, part, las_output=False):
+    """Task: deform points ``start:stop`` of ``input`` and write them to ``part`` (.npz) atomically; a LAS/LAZ
+    input into a LAS/LAZ output (``las_output``) as its output point records, which the client only appends."""
     if _load_part(part, stop - start) is not None:      # done before its worker was lost
         return stop - start
     deformer = _deformer(key, deformer)
     with open_chunks(input) as reader:
         cloud = reader.read(start, stop)
-    arrays = _part_arrays(deformer(cloud), deformer)
-    if isinstance(reader, LasChunks):       # the records too: the client then decodes no LAZ again
-        arrays["records"] = cloud.source["raw"]
+        if las_output and isinstance(reader, LasChunks):
+            arrays = {"las_records": las_records(deformer(cloud), las_output_header(reader)).array}
+        else:
+            arrays = _part_arrays(deformer(cloud), deformer)
+            if isinstance(reader, LasChunks):       # the records too: the client then decodes no LAZ again
+                arrays["records"] = cloud.source["raw"]
     with atomic_output(part, "wb") as out:
         np.savez(out, **arrays)
     return stop - start
@@ -100,7 +105,8 @@ def _load_part(path, count):
     """The arrays of the part at ``path`` if it is complete for ``count`` points, else None."""
     try:
         with np.load(path, allow_pickle=False) as part:
-            if part["points"].shape == (count, 3):
+            first = part["las_records" if "las_records" in part.files else "points"]
+            if len(first) == count and first.shape[1:] in ((), (3,)):
                 return {name: part[name] for name in part.files}
     except (OSError, ValueError, KeyError):
         pass
@@ -161,8 +167,9 @@ def deform_on_cluster(input, output, deformer, tiles, *, client, chunk_points, r
     ranges = [(start, min(start + size, count)) for start in range(0, count, size)]
     parts = [os.path.join(folder, f"part-{start:012d}-{stop:012d}.npz") for start, stop in ranges]
     done = [skip and _load_part(p, r[1] - r[0]) is not None for r, p in zip(ranges, parts)]
-    futures = {client.submit(deform_part, key, deformer, os.path.abspath(input), start, stop, part, pure=False,
-                             retries=RETRIES): index
+    las_output = os.path.splitext(os.fspath(output))[1].lower() in (".las", ".laz")
+    futures = {client.submit(deform_part, key, deformer, os.path.abspath(input), start, stop, part, las_output,
+                             pure=False, retries=RETRIES): index
                for index, ((start, stop), part) in enumerate(zip(ranges, parts)) if not done[index]}
     skipped, written = sum(done), 0
     with open_chunks(input) as reader, chunk_writer(output, reader) as write, \
@@ -187,6 +194,9 @@ def _assemble(write, reader, points, part):
     arrays = _load_part(part, stop - start)
     if arrays is None:
         raise RuntimeError(f"{part}: the part of points {start}:{stop} is missing or incomplete")
+    if "las_records" in arrays and isinstance(write, LasWriter):
+        write.write_records(arrays["las_records"])
+        return
     cloud = reader.cloud_of(arrays.pop("records")) if "records" in arrays else reader.read(start, stop)
     write(_rebuilt(cloud, arrays))
 

@@ -456,32 +456,21 @@ class LasWriter(_Writer):
 
     def __enter__(self):
         super().__enter__()
-        # the header as spacedeform.io.las.write hands it to laspy (LasData syncs it to the point format)
-        self.header = laspy.LasData(copy.deepcopy(self.reader.header)).header
+        self.header = las_output_header(self.reader)
         self._las = laspy.LasWriter(self.out, self.header, do_compress=_extension(self.path) == ".laz",
                                     closefd=False)
         return self
 
     def __call__(self, cloud):
-        source = cloud.source if isinstance(cloud.source, dict) else {}
-        raw = source.get("raw")
-        if raw is None or len(raw) != len(cloud):
-            raise GeometryError("a streamed LAS chunk must keep the records it was read with (cloud.source['raw'])")
-        record = laspy.ScaleAwarePointRecord(raw.copy(), self.header.point_format, self.header.scales,
-                                             self.header.offsets)
-        array = record.array
-        for name, value in cloud.attributes.items():
-            if name in array.dtype.names:
-                array[name] = value
-            elif name in record.point_format.dimension_names:
-                record[name] = value
-        xyz = _quantise(cloud.points, np.asarray(self.header.scales), np.asarray(self.header.offsets))
-        for i, axis in enumerate(_XYZ):
-            array[axis] = xyz[:, i]
-        self._las.write_points(record)
+        self.write_records(las_records(cloud, self.header).array)
+
+    def write_records(self, records):
+        """Append output point records (a structured array of :func:`las_records`, in this header's format)."""
+        self._las.write_points(laspy.ScaleAwarePointRecord(records, self.header.point_format, self.header.scales,
+                                                           self.header.offsets))
         if self.written == 0:
             self._first = copy.deepcopy(self._las.header.vlrs.get("ExtraBytesVlr"))
-        self.written += len(cloud)
+        self.written += len(records)
 
     def finish(self):
         # laspy grows an extra-bytes field's min / max with ``points[..., 0]`` per write: for a
@@ -495,6 +484,33 @@ class LasWriter(_Writer):
         if self.header.version.minor >= 4 and self.header.evlrs is not None:
             self._las.write_evlrs(self.header.evlrs)
         self._las.close()
+
+
+def las_output_header(reader):
+    """The header that LAS/LAZ output of ``reader``'s points (a :class:`LasChunks`) is written with: the input's,
+    as spacedeform.io.las.write hands it to laspy (LasData syncs it to the point format)."""
+    return laspy.LasData(copy.deepcopy(reader.header)).header
+
+
+def las_records(cloud, header):
+    """The output point records (a laspy ``ScaleAwarePointRecord`` in ``header``'s format) of a deformed LAS
+    chunk ``cloud``: the records it was read with (``cloud.source['raw']``), its attributes set, its points
+    quantised by the header's scales and offsets."""
+    source = cloud.source if isinstance(cloud.source, dict) else {}
+    raw = source.get("raw")
+    if raw is None or len(raw) != len(cloud):
+        raise GeometryError("a streamed LAS chunk must keep the records it was read with (cloud.source['raw'])")
+    record = laspy.ScaleAwarePointRecord(raw.copy(), header.point_format, header.scales, header.offsets)
+    array = record.array
+    for name, value in cloud.attributes.items():
+        if name in array.dtype.names:
+            array[name] = value
+        elif name in record.point_format.dimension_names:
+            record[name] = value
+    xyz = _quantise(cloud.points, np.asarray(header.scales), np.asarray(header.offsets))
+    for i, axis in enumerate(_XYZ):
+        array[axis] = xyz[:, i]
+    return record
 
 
 class ScratchWriter(_Writer):
