@@ -4,7 +4,9 @@
 // Build options: -DREAL=float|double -DLANES=<vector width>.
 // One work-item evaluates LANES consecutive points held as explicit vectors (realv), so every
 // arithmetic operation works on LANES points at once and every weight load/store is contiguous.
-// Weights are stored vertex-major: weights[v * weight_stride + column_offset + point].
+// Weights are stored vertex-major: weights[v * weight_stride + column_offset + point]. The
+// positions kernels store no weights: each triangle's three weights times the posed cage's offsets
+// are summed in registers, and the deformed point sum_i w_i o_i / sum_i w_i is written (x, y, z planes).
 //
 // Per triangle, with unit vectors u_i from the point to its corners and distances d_i, and per
 // edge k (opposite corner k) the angle theta_k between u_{k+1} and u_{k+2}, the paper's weight
@@ -124,19 +126,21 @@ inline realv asin_ratio(realv z, realv m)
     const realv px = vloadv(g, points);                                                \
     const realv py = vloadv(g, points + n_padded);                                     \
     const realv pz = vloadv(g, points + 2 * (size_t)n_padded);                         \
-    __global REAL *w = weights + column_offset + g * LANES;                            \
-    const size_t stride = (size_t)weight_stride;                                       \
     realv total = (realv)(REAL)0;                                                      \
     realv roundoff = (realv)(REAL)0;                                                   \
     realv smallest_gap = (realv)(REAL)10;                                              \
     realv nearest2 = (realv)(REAL)1e30;
 
+// The weight rows of this work-item's points (after BEGIN_POINTS).
+#define WEIGHT_ROWS                                                                    \
+    __global REAL *w = weights + column_offset + g * LANES;                            \
+    const size_t stride = (size_t)weight_stride;
+
 // One triangle's contribution from its corners (u, 1/d), its edges (theta, q, q - 1, G, L; edge
 // k opposite corner k) and its normal n (n.w = |n|): det = n . u_a / (d_b d_c). The rounding
 // estimate adds the numerators' terms and the relative error of det, |n| / |n . u_a| (large
 // near the triangle's plane).
-#define ADD_TRIANGLE(normal)                                                           \
-    {                                                                                  \
+#define TRIANGLE_WEIGHTS(normal)                                                       \
         const real4 n = (normal);                                                      \
         const realv nu = n.x * ax + n.y * ay + n.z * az;                               \
         const realv det = nu * idb * idc;                                              \
@@ -149,11 +153,26 @@ inline realv asin_ratio(realv z, realv m)
         w0 *= ida * inv_det; w1 *= idb * inv_det; w2 *= idc * inv_det;                 \
         total += w0 + w1 + w2;                                                         \
         roundoff += (e0 * ida + e1 * idb + e2 * idc) * fabs(inv_det) +                 \
-                    (fabs(w0) + fabs(w1) + fabs(w2)) * n.w * fabs(inv_det) * inv_bc;   \
+                    (fabs(w0) + fabs(w1) + fabs(w2)) * n.w * fabs(inv_det) * inv_bc;
+
+// The weights added to the rows of the triangle's corners.
+#define ADD_TRIANGLE(normal)                                                           \
+    {                                                                                  \
+        TRIANGLE_WEIGHTS(normal)                                                       \
         __global REAL *wa = w + ia * stride, *wb = w + ib * stride, *wc = w + ic * stride; \
         vstorev(vloadv(0, wa) + w0, 0, wa);                                            \
         vstorev(vloadv(0, wb) + w1, 0, wb);                                            \
         vstorev(vloadv(0, wc) + w2, 0, wc);                                            \
+    }
+
+// The weights times the corners' posed offsets (``offsets``: (n_vertices, 4)), summed.
+#define ADD_TRIANGLE_POSITIONS(normal)                                                 \
+    {                                                                                  \
+        TRIANGLE_WEIGHTS(normal)                                                       \
+        const real4 oa = vload4(ia, offsets), ob = vload4(ib, offsets), oc = vload4(ic, offsets); \
+        mx += w0 * oa.x + w1 * ob.x + w2 * oc.x;                                       \
+        my += w0 * oa.y + w1 * ob.y + w2 * oc.y;                                       \
+        mz += w0 * oa.z + w1 * ob.z + w2 * oc.z;                                       \
     }
 
 // The paper's numerator theta_i - c_j theta_k - c_k theta_j, times sin(theta_i), is
@@ -177,6 +196,14 @@ inline realv asin_ratio(realv z, realv m)
         vstorev(vloadv(0, w + v * stride) * inv_total, 0, w + v * stride);             \
     FLAG_POINTS
 
+// The deformed points (offsets from the cage's centre) into their x, y and z planes, then the flags.
+#define END_POSITIONS                                                                  \
+    const realv inv_total = (REAL)1 / total;                                           \
+    vstorev(mx * inv_total, g, positions);                                             \
+    vstorev(my * inv_total, g, positions + n_padded);                                  \
+    vstorev(mz * inv_total, g, positions + 2 * (size_t)n_padded);                      \
+    FLAG_POINTS
+
 #define FLAG_POINTS                                                                    \
     const REAL nearest_tol2 = (REAL)NEAR_TOLERANCE * (REAL)NEAR_TOLERANCE;             \
     const REAL farthest_tol2 = (REAL)FAR_TOLERANCE * (REAL)FAR_TOLERANCE;              \
@@ -192,79 +219,114 @@ inline realv asin_ratio(realv z, realv m)
                                    (near2[k] < nearest_tol2) || (near2[k] > farthest_tol2) || \
                                    !(fabs(tot[k]) > (REAL)1e-20) || !(err[k] <= ok[k]);
 
-// Any device: every triangle computes its own corners and edges.
-__kernel void mean_value_weights(__global const REAL *points,  // x[n_padded], y[n_padded], z[n_padded]
-                                 __global const REAL *vertices,  // (n_vertices, 4)
-                                 __global const int *triangles,  // (n_triangles, 4)
-                                 __global const REAL *normals,   // (n_triangles, 4): (v1 - v0) x (v2 - v0), its norm
-                                 __global const REAL *triangle_edge_vectors, // (n_triangles, 3, 4): v1 - v2, v2 - v0, v0 - v1
-                                 const int n_vertices, const int n_triangles,
-                                 const int n_padded,
+// Any device: every triangle computes its own corners and edges, and adds its weights by ADD.
+#define EVERY_TRIANGLE(ADD)                                                            \
+    for (int t = 0; t < n_triangles; ++t) {                                            \
+        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2]; \
+        realv ax, ay, az, ida, da, bx, by, bz, idb, db, cx, cy, cz, idc, dc;           \
+        CORNER(vload4(ia, vertices), ax, ay, az, ida, da);                             \
+        CORNER(vload4(ib, vertices), bx, by, bz, idb, db);                             \
+        CORNER(vload4(ic, vertices), cx, cy, cz, idc, dc);                             \
+        realv t0, q0, qm1_0, G0, L0, t1, q1, qm1_1, G1, L1, t2, q2, qm1_2, G2, L2;     \
+        EDGE(bx, by, bz, db, idb, cx, cy, cz, dc, vload4(3 * t, triangle_edge_vectors), t0, q0, qm1_0, G0, L0);     \
+        EDGE(cx, cy, cz, dc, idc, ax, ay, az, da, vload4(3 * t + 1, triangle_edge_vectors), t1, q1, qm1_1, G1, L1); \
+        EDGE(ax, ay, az, da, ida, bx, by, bz, db, vload4(3 * t + 2, triangle_edge_vectors), t2, q2, qm1_2, G2, L2); \
+        ADD(vload4(t, normals))                                                        \
+    }
+
+// CPUs (one work-item per work-group, large local memory): corners and edges are computed once
+// each into local memory, then every triangle reads its three of each and adds its weights by ADD.
+// Per triangle this does half a corner and one and a half edges instead of three of each.
+#define SHARED_TRIANGLES(ADD)                                                          \
+    SHARED_CORNERS                                                                     \
+    for (int e = 0; e < n_edges; ++e) {                                                \
+        const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];           \
+        const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];       \
+        __local realv *data = edge_data + EDGE_VALUES * e;                             \
+        EDGE(j[0], j[1], j[2], j[4], j[3], k[0], k[1], k[2], k[4], vload4(e, edge_vectors), \
+             data[0], data[1], data[2], data[3], data[4]);                             \
+    }                                                                                  \
+    for (int t = 0; t < n_triangles; ++t) {                                            \
+        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2]; \
+        const __local realv *A = corner_data + CORNER_VALUES * ia;                     \
+        const __local realv *B = corner_data + CORNER_VALUES * ib;                     \
+        const __local realv *C = corner_data + CORNER_VALUES * ic;                     \
+        const realv ax = A[0], ay = A[1], az = A[2], ida = A[3];                       \
+        const realv idb = B[3], idc = C[3];                                            \
+        const __local realv *E0 = edge_data + EDGE_VALUES * triangle_edges[4 * t];     \
+        const __local realv *E1 = edge_data + EDGE_VALUES * triangle_edges[4 * t + 1]; \
+        const __local realv *E2 = edge_data + EDGE_VALUES * triangle_edges[4 * t + 2]; \
+        const realv t0 = E0[0], q0 = E0[1], qm1_0 = E0[2], G0 = E0[3], L0 = E0[4];     \
+        const realv t1 = E1[0], q1 = E1[1], qm1_1 = E1[2], G1 = E1[3], L1 = E1[4];     \
+        const realv t2 = E2[0], q2 = E2[1], qm1_2 = E2[2], G2 = E2[3], L2 = E2[4];     \
+        ADD(vload4(t, normals))                                                        \
+    }
+
+#define ANY_DEVICE_INPUTS                                                              \
+    __global const REAL *points,                 /* x[n_padded], y[n_padded], z[n_padded] */ \
+    __global const REAL *vertices,               /* (n_vertices, 4) */                 \
+    __global const int *triangles,               /* (n_triangles, 4) */                \
+    __global const REAL *normals,                /* (n_triangles, 4): (v1 - v0) x (v2 - v0), its norm */ \
+    __global const REAL *triangle_edge_vectors,  /* (n_triangles, 3, 4): v1 - v2, v2 - v0, v0 - v1 */ \
+    const int n_vertices, const int n_triangles, const int n_padded
+
+#define SHARED_INPUTS                                                                  \
+    __global const REAL *points, __global const REAL *vertices,                        \
+    __global const int *triangles,               /* (n_triangles, 4): corners */       \
+    __global const REAL *normals,                                                      \
+    __global const int *edges,                   /* (n_edges, 2): corners j, k */      \
+    __global const REAL *edge_vectors,           /* (n_edges, 4): v_j - v_k */         \
+    __global const int *triangle_edges,          /* (n_triangles, 4): edge opposite each corner */ \
+    const int n_vertices, const int n_triangles, const int n_edges, const int n_padded
+
+#define SHARED_SCRATCH                                                                 \
+    __local realv *corner_data,                  /* (n_vertices, CORNER_VALUES) */     \
+    __local realv *edge_data                     /* (n_edges, EDGE_VALUES) */
+
+__kernel void mean_value_weights(ANY_DEVICE_INPUTS,
                                  __global REAL *weights,         // (n_vertices, weight_stride)
                                  const int weight_stride, const int column_offset,
                                  __global int *near_cage)        // (n_padded)
 {
     BEGIN_POINTS
+    WEIGHT_ROWS
     ZERO_WEIGHTS
-    for (int t = 0; t < n_triangles; ++t) {
-        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
-        realv ax, ay, az, ida, da, bx, by, bz, idb, db, cx, cy, cz, idc, dc;
-        CORNER(vload4(ia, vertices), ax, ay, az, ida, da);
-        CORNER(vload4(ib, vertices), bx, by, bz, idb, db);
-        CORNER(vload4(ic, vertices), cx, cy, cz, idc, dc);
-        realv t0, q0, qm1_0, G0, L0, t1, q1, qm1_1, G1, L1, t2, q2, qm1_2, G2, L2;
-        EDGE(bx, by, bz, db, idb, cx, cy, cz, dc, vload4(3 * t, triangle_edge_vectors), t0, q0, qm1_0, G0, L0);
-        EDGE(cx, cy, cz, dc, idc, ax, ay, az, da, vload4(3 * t + 1, triangle_edge_vectors), t1, q1, qm1_1, G1, L1);
-        EDGE(ax, ay, az, da, ida, bx, by, bz, db, vload4(3 * t + 2, triangle_edge_vectors), t2, q2, qm1_2, G2, L2);
-        ADD_TRIANGLE(vload4(t, normals))
-    }
+    EVERY_TRIANGLE(ADD_TRIANGLE)
     END_POINTS
 }
 
-// CPUs (one work-item per work-group, large local memory): corners and edges are computed once
-// each into local memory, then every triangle reads its three of each. Per triangle this does
-// half a corner and one and a half edges instead of three of each.
-__kernel void mean_value_weights_shared(__global const REAL *points,
-                                        __global const REAL *vertices,      // (n_vertices, 4)
-                                        __global const int *triangles,      // (n_triangles, 4): corners
-                                        __global const REAL *normals,       // (n_triangles, 4)
-                                        __global const int *edges,          // (n_edges, 2): corners j, k
-                                        __global const REAL *edge_vectors,  // (n_edges, 4): v_j - v_k
-                                        __global const int *triangle_edges, // (n_triangles, 4): edge opposite each corner
-                                        const int n_vertices, const int n_triangles, const int n_edges,
-                                        const int n_padded,
-                                        __global REAL *weights,
+__kernel void mean_value_weights_shared(SHARED_INPUTS, __global REAL *weights,
                                         const int weight_stride, const int column_offset,
-                                        __global int *near_cage,
-                                        __local realv *corner_data,         // (n_vertices, CORNER_VALUES)
-                                        __local realv *edge_data)           // (n_edges, EDGE_VALUES)
+                                        __global int *near_cage, SHARED_SCRATCH)
 {
     BEGIN_POINTS
+    WEIGHT_ROWS
     ZERO_WEIGHTS
-    SHARED_CORNERS
-    for (int e = 0; e < n_edges; ++e) {
-        const __local realv *j = corner_data + CORNER_VALUES * edges[2 * e];
-        const __local realv *k = corner_data + CORNER_VALUES * edges[2 * e + 1];
-        __local realv *data = edge_data + EDGE_VALUES * e;
-        EDGE(j[0], j[1], j[2], j[4], j[3], k[0], k[1], k[2], k[4], vload4(e, edge_vectors),
-             data[0], data[1], data[2], data[3], data[4]);
-    }
-    for (int t = 0; t < n_triangles; ++t) {
-        const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
-        const __local realv *A = corner_data + CORNER_VALUES * ia;
-        const __local realv *B = corner_data + CORNER_VALUES * ib;
-        const __local realv *C = corner_data + CORNER_VALUES * ic;
-        const realv ax = A[0], ay = A[1], az = A[2], ida = A[3];
-        const realv idb = B[3], idc = C[3];
-        const __local realv *E0 = edge_data + EDGE_VALUES * triangle_edges[4 * t];
-        const __local realv *E1 = edge_data + EDGE_VALUES * triangle_edges[4 * t + 1];
-        const __local realv *E2 = edge_data + EDGE_VALUES * triangle_edges[4 * t + 2];
-        const realv t0 = E0[0], q0 = E0[1], qm1_0 = E0[2], G0 = E0[3], L0 = E0[4];
-        const realv t1 = E1[0], q1 = E1[1], qm1_1 = E1[2], G1 = E1[3], L1 = E1[4];
-        const realv t2 = E2[0], q2 = E2[1], qm1_2 = E2[2], G2 = E2[3], L2 = E2[4];
-        ADD_TRIANGLE(vload4(t, normals))
-    }
+    SHARED_TRIANGLES(ADD_TRIANGLE)
     END_POINTS
+}
+
+// The deformed points without weights: ``offsets`` (n_vertices, 4) are the posed cage's vertices
+// minus the rest cage's centre, ``positions`` x[n_padded], y[n_padded], z[n_padded] the result
+// (minus the centre), ``near_cage`` the same flags as the weight kernels'.
+#define BEGIN_POSITIONS realv mx = (realv)(REAL)0, my = (realv)(REAL)0, mz = (realv)(REAL)0;
+
+__kernel void mean_value_positions(ANY_DEVICE_INPUTS, __global const REAL *offsets, __global REAL *positions,
+                                   __global int *near_cage)
+{
+    BEGIN_POINTS
+    BEGIN_POSITIONS
+    EVERY_TRIANGLE(ADD_TRIANGLE_POSITIONS)
+    END_POSITIONS
+}
+
+__kernel void mean_value_positions_shared(SHARED_INPUTS, __global const REAL *offsets, __global REAL *positions,
+                                          __global int *near_cage, SHARED_SCRATCH)
+{
+    BEGIN_POINTS
+    BEGIN_POSITIONS
+    SHARED_TRIANGLES(ADD_TRIANGLE_POSITIONS)
+    END_POSITIONS
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -452,6 +514,7 @@ __kernel void mean_value_weights_gradients(
     __local realv *acc)      // (4 n_vertices) with LOCAL_ACCUMULATE
 {
     BEGIN_POINTS
+    WEIGHT_ROWS
     BEGIN_GRADIENTS
     for (int t = 0; t < n_triangles; ++t) {
         const int ia = triangles[4 * t], ib = triangles[4 * t + 1], ic = triangles[4 * t + 2];
@@ -497,6 +560,7 @@ __kernel void mean_value_weights_gradients_shared(
     realv totals[POINT_VECTORS][4];    // per vector: 1 / total, and the total's gradient
     for (int j = 0; j <= last; ++j) {
         BEGIN_POINTS_AT(first_vector + j)
+        WEIGHT_ROWS
         __local realv *acc = accumulators + j * 4 * n_vertices;
         BEGIN_GRADIENTS
         SHARED_CORNERS

@@ -36,11 +36,16 @@ def test_bind_apply_equals_one_shot_deform(cage, scan):
 def test_deform_is_chunked_and_matches_full_coordinates(cage, monkeypatch):
     import spacedeform.backend.engine as engine
 
+    """``deform`` through MVC's positions kernel (no weights), in chunks of 256 points: each point the same
+    as in one chunk, and the deformation of the full coordinates to float32 rounding."""
     points = synthetic_scan(3000, seed=4).points
     posed = posed_cage(cage.vertices)
     expected = sd.mean_value_coordinates(points, cage, progress=False).deform(posed)
-    monkeypatch.setattr(engine, "CHUNK_BYTES", 256 * (len(cage.vertices) + 4) * 4)
-    np.testing.assert_allclose(sd.deform(points, cage, posed, progress=False), expected, atol=1e-9)
+    whole = sd.deform(points, cage, posed, progress=False)
+    monkeypatch.setattr(engine, "CHUNK_BYTES", 256 * 28)
+    chunked = sd.deform(points, cage, posed, progress=False)
+    assert np.array_equal(chunked, whole)
+    np.testing.assert_allclose(chunked, expected, atol=1e-5 * cage.scale)
 
 
 def test_normals_follow_the_deformation(cage):

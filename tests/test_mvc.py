@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import concave_cage, ico_cage, inside_points, random_affine, shared_data
+from conftest import concave_cage, ico_cage, inside_points, random_affine, shared_data, shared_data_dir
 from spacedeform import Cage, mean_value_coordinates
 from spacedeform.datasets import icosphere, posed_cage, uniform_ball
 from spacedeform.coordinates.mvc import MeanValueKernel, mean_value_weights_numpy, weight_storage
@@ -229,3 +229,50 @@ def test_points_in_the_plane_of_a_face_outside_it(device, dtype, atol):
     coordinates = mean_value_coordinates(points, cage, dtype=dtype, device=device, progress=False)
     np.testing.assert_allclose(coordinates.deform(cage.vertices), points, atol=atol * cage.scale)
     np.testing.assert_allclose(coordinates.weights.sum(axis=1), 1.0, atol=atol)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("dtype,atol", [("float32", FLOAT32_ATOL), ("float64", 1e-10)])
+def test_positions_kernel_matches_the_weights_and_the_twin(shared, dtype, atol, cpu_engine):
+    """The positions kernels (no weights stored) against the twin's weights times the posed cage, on
+    points inside and outside a concave cage, on its vertices, edges and faces (flagged, re-evaluated)."""
+    from spacedeform.coordinates.mvc import MeanValueTwin
+
+    cage = concave_cage()
+    rng = np.random.default_rng(7)
+    corners = cage.vertices[cage.triangles[:20]]
+    on_cage = np.vstack([cage.vertices[:10], corners.mean(axis=1), 0.5 * (corners[:, 0] + corners[:, 1])])
+    points = np.vstack([inside_points(cage, 300, rng), rng.normal(size=(60, 3)) * 4, on_cage])
+    posed = posed_cage(cage.vertices, bend=40.0, twist=30.0)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    offsets = posed - cage.centre
+    kernel = MeanValueKernel(cpu_engine, local_vertices, cage.triangles, dtype, shared=shared)
+    assert kernel.shared == shared
+    expected = twin(points, cage) @ offsets
+    np.testing.assert_allclose(kernel.positions(local_points, offsets), expected, atol=atol * cage.scale)
+    host = MeanValueTwin(local_vertices, cage.triangles, gradients=False, scale=cage.scale)
+    np.testing.assert_allclose(host.positions(local_points, offsets), expected, atol=1e-12 * cage.scale)
+
+
+@pytest.mark.parametrize("device,dtype,atol", [("numpy", "float64", 1e-10), (None, "float64", 1e-10),
+                                               (None, "float32", FLOAT32_ATOL)])
+def test_positions_reproduce_the_rest_cage_and_affine_maps(device, dtype, atol, engine):
+    """``mean_value_positions``: the rest pose gives the points back, an affine pose their affine image
+    (linear precision), on random points in and around a concave cage and on a real one."""
+    from spacedeform.coordinates.mvc import mean_value_positions
+
+    rng = np.random.default_rng(8)
+    device = engine if device is None else device
+    real = [Cage.load(shared_data(REAL_CAGES["horse"]))] if shared_data_dir() is not None else []
+    for cage in [concave_cage()] + real:
+        points = np.vstack([inside_points(cage, 400, rng), cage.centre + rng.normal(size=(80, 3)) * 2 * cage.scale])
+        moved = mean_value_positions(points, cage, cage.vertices, dtype=dtype, device=device, progress=False)
+        np.testing.assert_allclose(moved, points, atol=atol * cage.scale)
+        matrix, shift = random_affine(rng)
+        moved = mean_value_positions(points, cage, cage.vertices @ matrix.T + shift, dtype=dtype, device=device,
+                                     progress=False)
+        np.testing.assert_allclose(moved, points @ matrix.T + shift, atol=10 * atol * cage.scale)
+        posed = posed_cage(cage.vertices, bend=30.0, twist=20.0)
+        expected = mean_value_coordinates(points, cage, device="numpy", progress=False).deform(posed)
+        np.testing.assert_allclose(mean_value_positions(points, cage, posed, dtype=dtype, device=device,
+                                                        progress=False), expected, atol=atol * cage.scale)

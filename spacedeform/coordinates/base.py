@@ -127,10 +127,29 @@ def _check_shape(name, matrix, shape):
         raise ValueError(f"{name} must have shape {shape}, got {matrix.shape}")
 
 
+def vertex_major(matrix):
+    """Whether an ``(n, V)`` dense matrix is a transposed view of ``(V, n)`` storage (as the kernels write it)."""
+    return isinstance(matrix, np.ndarray) and matrix.flags.f_contiguous and not matrix.flags.c_contiguous
+
+
+def product(matrix, vectors, out=None):
+    """``matrix @ vectors`` ``(n, 3)`` in the matrix's precision (dense or sparse ``(n, V)``, ``vectors``
+    ``(V, 3)``). A vertex-major matrix is multiplied as ``vectors.T @ matrix.T``, about 4x faster; ``out``,
+    reused storage: ``(3, n)`` for a vertex-major matrix, else ``(n, 3)`` (the result is then a view)."""
+    vectors = vectors.astype(matrix.dtype)
+    if vertex_major(matrix):
+        return np.matmul(vectors.T, matrix.T, out=out).T
+    if not isinstance(matrix, np.ndarray):      # sparse
+        if out is None:
+            return matrix @ vectors
+        out[...] = matrix @ vectors
+        return out
+    return np.matmul(matrix, vectors, out=out)
+
+
 def _product(matrix, vectors):
-    """``matrix @ vectors`` in the matrix's precision, returned as float64."""
-    result = matrix @ vectors.astype(matrix.dtype)
-    return np.asarray(result, dtype=np.float64)
+    """:func:`product`, returned as float64."""
+    return np.asarray(product(matrix, vectors), dtype=np.float64)
 
 
 def jacobians_from_gradients(gradients, cage, posed_vertices, face_gradients=None, face_vectors=None):

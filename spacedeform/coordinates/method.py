@@ -53,6 +53,9 @@ class Method:
     weight_chunks : callable or None
         A generator of weight chunks ``(start, stop, weights, gradients)`` with the coordinate
         function's signature (no options), for a one-pass deformation in bounded memory.
+    positions : callable or None
+        ``(points, cage, posed, *, dtype, device, progress) -> (n, 3)``: the deformed points without the
+        weights (no options), for one-pass deformations that need no Jacobian.
     reusable_storage : callable or None
         ``(n_points, cage, *, dtype, device, gradients) -> storage`` that the coordinate function
         writes into when passed as ``out=``: callers evaluating many chunks reuse one.
@@ -69,6 +72,7 @@ class Method:
     face_weights: bool
     storage: str
     weight_chunks: Optional[Callable] = None
+    positions: Optional[Callable] = None
     reusable_storage: Optional[Callable] = None
     options: Tuple[Option, ...] = ()
 

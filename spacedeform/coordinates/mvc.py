@@ -302,6 +302,45 @@ def mean_value_coordinates(points, cage, *, dtype="float32", device=None, progre
     return Coordinates(weights, cage, "mvc", parameters, gradients=derivatives)
 
 
+def mean_value_positions(points, cage, posed, *, dtype="float32", device=None, progress=True):
+    """``points`` deformed from ``cage`` to the posed vertices ``posed`` by their mean value coordinates,
+    without the weights: each triangle's three weights times the posed offsets are summed in the kernel
+    (``mean_value_positions``), chunk by chunk, in the same float32 tolerance as the weights (points the
+    kernel flags are re-evaluated in float64). The same deformation as
+    ``mean_value_coordinates(points, cage).deform(posed)``, in a fraction of the memory and time.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float64
+    cage : Cage
+    posed : (V, 3) array_like of float64
+        The posed cage's vertices.
+    dtype, device, progress
+        As for :func:`mean_value_coordinates`.
+
+    Returns
+    -------
+    (n, 3) ndarray of float64
+    """
+    points = as_query_points(points)
+    dtype = canonical_dtype(dtype)
+    engine = resolve_device(device)
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    offsets = np.asarray(posed, dtype=np.float64) - cage.centre
+    if engine == NUMPY:
+        host = MeanValueTwin(local_vertices, cage.triangles, gradients=False, scale=cage.scale)
+    else:
+        host = MeanValueKernel(engine, local_vertices, cage.triangles, dtype, scale=cage.scale)
+    moved = np.empty((len(points), 3))
+    with progress_bar(len(points), "mean value coordinates", progress) as bar:
+        for start in range(0, len(points), host.position_chunk_points):
+            rows = slice(start, min(start + host.position_chunk_points, len(points)))
+            moved[rows] = host.positions(local_points[rows], offsets)
+            bar.update(rows.stop - rows.start)
+    moved += cage.centre
+    return moved
+
+
 class MeanValueKernel(KernelHost):
     """The mean value kernel (``kernels/mvc.cl``) bound to one cage on one device."""
 
@@ -371,6 +410,49 @@ class MeanValueKernel(KernelHost):
             self.kernel = cl.Kernel(self.program, name)
             self.triangle_edge_vectors_buffer = self.constant(triangle_edge_vectors, self.real, 4)
         self.output = KernelOutput(engine)
+        # positions: the points, their three results and a flag each
+        self.position_chunk_points = engine.chunk_points(6 * itemsize + 4, self.dtype)
+        self._positions_kernel = None
+
+    def positions(self, local_points, offsets):
+        """Normalized points deformed by the posed ``offsets`` ``(V, 3)`` (posed vertices minus the rest
+        cage's centre): ``(m, 3)`` float64, minus the centre (the ``mean_value_positions`` kernel, the points
+        it flags re-evaluated in float64). Weight kernels only (``gradients=False``)."""
+        import pyopencl as cl
+
+        count = len(local_points)
+        padded = lane_padded(count, self.lanes)
+        context, queue = self.engine.context, self.engine.queue
+        mf = cl.mem_flags
+        if self._positions_kernel is None:
+            self._positions_kernel = cl.Kernel(self.program, "mean_value_positions_shared" if self.shared
+                                               else "mean_value_positions")
+        points_buffer = cl.Buffer(context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                  hostbuf=points_soa(local_points, self.lanes, self.real))
+        offsets_buffer = self.constant(offsets, self.real, 4)
+        moved = np.empty((3, padded), dtype=self.real)
+        moved_buffer = cl.Buffer(context, mf.WRITE_ONLY, moved.nbytes)
+        flags_buffer = cl.Buffer(context, mf.WRITE_ONLY, padded * 4)
+        counts = (np.int32(self.n_vertices), np.int32(len(self.triangles)))
+        if self.shared:
+            self._positions_kernel(queue, (padded // self.lanes,), (1,), points_buffer, self.vertices_buffer,
+                                   self.triangles_buffer, self.normals_buffer, self.edges_buffer,
+                                   self.edge_vectors_buffer, self.triangle_edges_buffer, *counts,
+                                   np.int32(self.n_edges), np.int32(padded), offsets_buffer, moved_buffer,
+                                   flags_buffer, cl.LocalMemory(self.local_bytes[0]),
+                                   cl.LocalMemory(self.local_bytes[1]))
+        else:
+            self._positions_kernel(queue, (padded // self.lanes,), None, points_buffer, self.vertices_buffer,
+                                   self.triangles_buffer, self.normals_buffer, self.triangle_edge_vectors_buffer,
+                                   *counts, np.int32(padded), offsets_buffer, moved_buffer, flags_buffer)
+        flags = np.empty(padded, dtype=np.int32)
+        cl.enqueue_copy(queue, moved, moved_buffer)
+        cl.enqueue_copy(queue, flags, flags_buffer)
+        result = moved[:, :count].T.astype(np.float64)
+        flagged = np.flatnonzero(flags[:count])
+        if flagged.size:
+            result[flagged] = _rows_times(self.reevaluate(local_points[flagged]), offsets)
+        return result
 
     def evaluate(self, local_points, out, column):
         """Weights of normalized points into columns ``column:column + m`` of ``out``: ``(V, ncols)``,
@@ -450,7 +532,7 @@ class MeanValueTwin:
     def __init__(self, local_vertices, triangles, *, gradients, scale):
         self.local_vertices, self.triangles = local_vertices, triangles
         self.gradients, self.scale = gradients, scale
-        self.chunk_points = max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
+        self.chunk_points = self.position_chunk_points = max(1, 8 * TWIN_BLOCK // max(len(triangles), 1))
 
     def evaluate(self, local_points, out, column):
         """Weights of normalized points into columns ``column:column + m`` of ``out``."""
@@ -458,7 +540,18 @@ class MeanValueTwin:
             local_points, self.local_vertices, self.triangles, self.gradients, self.scale)
         return 0
 
+    def positions(self, local_points, offsets):
+        """Normalized points deformed by the posed ``offsets`` (:meth:`MeanValueKernel.positions`)."""
+        return _rows_times(mean_value_rows(local_points, self.local_vertices, self.triangles, False, self.scale),
+                           offsets)
+
+
+def _rows_times(rows, offsets):
+    """``rows.T @ offsets`` ``(m, 3)`` for weight rows ``(V, m)``, each point's sum in the same order whatever
+    ``m`` (BLAS may sum differently for other shapes: a point must not depend on its chunk)."""
+    return np.einsum("vm,vd->md", rows, offsets)
+
 
 METHOD = Method(name="mvc", title="mean value coordinates", reference="Ju, Schaefer, Warren, SIGGRAPH 2005",
                 coordinates=mean_value_coordinates, domain="everywhere", gradients=True, face_weights=False,
-                storage="vertex-major", weight_chunks=mean_value_weight_chunks)
+                storage="vertex-major", weight_chunks=mean_value_weight_chunks, positions=mean_value_positions)

@@ -4,7 +4,7 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from .base import Coordinates, apply_weights
+from .base import Coordinates, _product, apply_weights
 from .mvc import mean_value_coordinates
 
 OUTSIDE_POLICIES = ("error", "fixed", "mvc")
@@ -74,15 +74,11 @@ def deformed_points(coordinates, posed, points):
         return coordinates.deform(posed)
     points = np.asarray(points, dtype=np.float64)
     if coordinates.parameters.get("form") == "displacement":
-        return points + _displacement(coordinates.weights, posed - cage.vertices)
+        return points + _product(coordinates.weights, posed - cage.vertices)
     moved = apply_weights(coordinates.weights, cage, posed)
     fixed = ~np.asarray(coordinates.inside, dtype=bool)
     moved[fixed] = points[fixed]
     return moved
-
-
-def _displacement(weights, offsets):
-    return np.asarray(weights @ offsets.astype(weights.dtype), dtype=np.float64)
 
 
 class AnchoredCoordinates(Coordinates):

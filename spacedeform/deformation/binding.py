@@ -10,7 +10,7 @@ import zipfile
 import numpy as np
 from scipy import sparse
 
-from ..coordinates.base import Coordinates
+from ..coordinates.base import Coordinates, product, vertex_major
 from ..coordinates.footprint import check_dense_weights
 from ..coordinates.outside import deformed_points, needs_rest_points
 from ..backend.memory import ResourceError, check_memory
@@ -253,12 +253,12 @@ class _Frames:
         binding = self.binding
         c, centre = binding.coordinates, binding.cage.centre
         offsets = posed_positions(binding.cage, pose) - centre
-        moved = _product_into(c.weights, offsets, self.buffer) + centre
+        moved = product(c.weights, offsets, self.buffer) + centre
         target = getattr(self.result, "points", self.result)
         target[self.keep] = moved
         if self.derived.needed:
             for axis, gradient in enumerate(c.gradients):
-                self.jacobians[:, :, axis] = _product_into(gradient, offsets, self.buffer)
+                self.jacobians[:, :, axis] = product(gradient, offsets, self.buffer)
             self.derived.add(slice(None), self.jacobians)
             if self.derived.new_normals is not None:
                 self.result.normals[self.keep] = self.derived.new_normals
@@ -281,25 +281,10 @@ class _Frames:
             return
         missing = getattr(binding.geometry, "missing", None)
         self.keep = slice(None) if missing is None or not missing.any() else ~missing
-        self.buffer = np.empty((3, len(binding)) if _vertex_major(c.weights) else (len(binding), 3),
+        self.buffer = np.empty((3, len(binding)) if vertex_major(c.weights) else (len(binding), 3),
                                dtype=c.weights.dtype)
         # entry-major (each J_ia a contiguous row), the layout transformed_normals reads fastest
         self.jacobians = np.empty((3, 3, len(binding))).transpose(2, 0, 1) if self.derived.needed else None
-
-
-def _vertex_major(matrix):
-    """Whether an ``(n, V)`` matrix is a transposed view of ``(V, n)`` storage (as the kernels write it)."""
-    return matrix.flags.f_contiguous and not matrix.flags.c_contiguous
-
-
-def _product_into(matrix, offsets, out):
-    """``matrix @ offsets`` ``(n, 3)`` in the matrix's precision, computed into ``out``: ``(3, n)`` for a
-    vertex-major matrix, whose transposed product ``offsets.T @ matrix.T`` is about 4x faster; returns an
-    ``(n, 3)`` view."""
-    offsets = offsets.astype(matrix.dtype)
-    if _vertex_major(matrix):
-        return np.matmul(offsets.T, matrix.T, out=out).T
-    return np.matmul(matrix, offsets, out=out)
 
 
 #: Header keys of a binding file and their types.

@@ -22,7 +22,8 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
 
     For methods with weight chunks (``Method.weight_chunks``: ``"mvc"``), bind and apply are fused chunk by chunk: each
     chunk's weights are used and dropped, so peak memory is bounded by the chunk size whatever the
-    point count. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
+    point count; where no Jacobian is needed, the method's positions kernel (``Method.positions``) deforms
+    the points without weights at all. Returns the same kind of geometry (an ``(n, 3)`` array for an array input), every
     attribute kept. Point-cloud normals, ``vectors`` (names of (n, 3) attributes transformed by
     the Jacobian) and ``distortion`` (adds ``jacobian_det`` and ``distortion``) come from the exact
     Jacobian where the method has gradients; mesh normals are recomputed from the faces.
@@ -90,6 +91,9 @@ def deform(geometry, cage, posed_cage, method="mvc", *, dtype="float32", device=
         if with_gradients:
             derived.add(slice(None), coordinates.jacobians(posed))
         return derived.moved(geometry, coordinates.deform(posed), exact_normals=with_gradients)
+    if spec.positions is not None and not with_gradients and not options:
+        moved = spec.positions(points, cage, posed, dtype=dtype, device=device, progress=progress)
+        return derived.moved(geometry, moved, exact_normals=False)
     moved = np.empty_like(points)
     for chunk in spec.weight_chunks(points, cage, dtype=dtype, device=device, progress=progress, **options):
         rows = slice(chunk.start, chunk.stop)

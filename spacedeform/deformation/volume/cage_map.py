@@ -1,6 +1,7 @@
 """The deformation ``f`` of a cage method, evaluated chunk by chunk, with its Jacobians."""
 import numpy as np
 
+from ...coordinates.base import product
 from ...coordinates.registry import method_named
 from ...mesh.cage import Cage, CageError
 
@@ -53,7 +54,11 @@ class CageMap:
             return (moved, result) if jacobians else moved
         exact = jacobians and self.has_gradients
         if self._chunked:
-            self._mvc_chunks(points, moved, result if exact else None)
+            if exact or self.method.positions is None:
+                self._mvc_chunks(points, moved, result if exact else None)
+            else:       # no weights at all (MVC's positions kernel)
+                moved[:] = self.method.positions(points, self.cage, self.posed, dtype=self.dtype,
+                                                 device=self.device, progress=False)
             return (moved, result) if jacobians else moved
         step = GRADIENT_CHUNK if exact else CHUNK
         for start in range(0, n, step):
@@ -73,11 +78,11 @@ class CageMap:
                                               progress=False, gradients=jacobians is not None):
             offsets = self._offsets.astype(chunk.weights.dtype)
             rows = slice(chunk.start, chunk.stop)
-            moved[rows] = chunk.weights @ offsets
+            moved[rows] = product(chunk.weights, offsets)
             moved[rows] += self.cage.centre
             if jacobians is not None:
                 for axis, gradient in enumerate(chunk.gradients):
-                    jacobians[rows, :, axis] = gradient @ offsets
+                    jacobians[rows, :, axis] = product(gradient, offsets)
 
     def _finite_difference_jacobians(self, points):
         """Central differences, for methods without gradients (1e-4 cage sizes)."""
