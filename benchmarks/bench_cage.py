@@ -5,12 +5,14 @@ cloud and volumes, at about 100 and 300 cage vertices.
 
 Inputs (skipped without ../shared/data): the bunny and armadillo scans, the LiDAR tile
 autzen_trim.laz, the bunny point cloud bunny.pcd, and the smoke.vdb and sphere.vdb volumes;
-``--quick``: the bunny scan only. Every figure is measured here, independently of make_cage's own
-check and notes. The enclosure and margin use libigl's winding numbers and point-to-mesh distances
-over every input point, and self-intersecting triangle pairs are counted by libigl's exact
-predicates. The volume ratio is the cage's volume over the shape's: the scan's enclosed volume,
-the grid's active voxels or the inside of the level set's zero isosurface, or for the point sets
-the fine alpha wrap that make_cage measures against (as its notes say). lazy_cage
+``--quick``: the bunny scan only. Every figure of the cages is measured here, independently of
+make_cage's own check and notes. The enclosure and margin use libigl's winding numbers and
+point-to-mesh distances over every input point, and self-intersecting triangle pairs are counted by
+libigl's exact predicates. The volume ratio is the cage's volume over the shape's: the scan's
+enclosed volume, the grid's active voxels or the inside of the level set's zero isosurface, or for
+the point sets the fine alpha wrap that make_cage measures against (as its notes say). Only the
+columns "wrap" (the alpha wrap's volume ratio before make_cage pulled it in) and "pull s" (the
+seconds that took) are read from make_cage's notes. lazy_cage
 (``grid_size=50``, ``num_faces`` = 2 V - 4) runs on the meshes only, since it needs faces. A table is
 printed and JSON written to benchmarks/results/.
 """
@@ -73,14 +75,25 @@ def shape_volume_of(cage):
     return float(line.rsplit("volume ", 1)[1].rstrip(")")), line.split("(shape: ", 1)[1].split(",")[0]
 
 
+def pulled_in_of(cage):
+    """``(wrap's volume ratio, seconds)`` of the pulling in, from make_cage's notes (None, None when
+    the wrap was kept)."""
+    line = next((note for note in cage.notes if note.startswith("pulled in")), None)
+    if line is None:
+        return None, None
+    return float(line.split("volume from ", 1)[1].split()[0]), float(line.split(", in ", 1)[1].split()[0])
+
+
 def run_ours(geometry, points, size):
     start = time.perf_counter()
     cage = sd.make_cage(geometry, vertices=size)
     seconds = time.perf_counter() - start
     shape_volume, shape = shape_volume_of(cage)
     margin = make_cage_module.DEFAULT_MARGIN * float(np.linalg.norm(np.ptp(points, axis=0)))
+    wrap_ratio, pull_in_seconds = pulled_in_of(cage)
     row = {"seconds": seconds, "margin": margin, "shape": shape, "shape_volume": shape_volume,
-           "repairs": sum(note.startswith("repair") for note in cage.notes), "notes": list(cage.notes)}
+           "repairs": sum(note.startswith("repair") for note in cage.notes), "wrap_volume_ratio": wrap_ratio,
+           "pull_in_seconds": pull_in_seconds, "notes": list(cage.notes)}
     row.update(measure(cage.vertices, cage.triangles, points, margin, shape_volume))
     return row
 
@@ -106,7 +119,7 @@ def main():
     engine = resolve_device(None)
     rows = []
     print(f"{'input':17} {'points':>9} {'asked':>5} {'V':>5} {'s':>6} {'inside':>7} {'margin':>7} {'self-x':>6} "
-          f"{'ratio':>6} {'repairs':>7} | {'lazy V':>6} {'lazy s':>6} {'inside':>7} {'self-x':>6} {'ratio':>6} "
+          f"{'ratio':>6} {'wrap':>5} {'pull s':>6} {'repairs':>7} | {'lazy V':>6} {'lazy s':>6} {'inside':>7} {'self-x':>6} {'ratio':>6} "
           f"{'ours ÷ lazy':>11}")
     for name, relative, geometry in inputs(args.quick):
         points = np.ascontiguousarray(make_cage_module._input_of(geometry)[0])
@@ -126,7 +139,8 @@ def main():
                     f"{row['ratio_over_lazy_cage']:11.2f}") if theirs else f"{'–':>6} {'':6} {'':7} {'':6} {'':6} {'':11}"
             print(f"{name:17} {len(points):9,} {size:5} {ours['cage_vertices']:5} {ours['seconds']:6.2f} "
                   f"{ours['inside']:7.2%} {ours['inside_by_margin']:7.2%} {ours['self_intersecting_pairs']:6} "
-                  f"{ours['volume_ratio']:6.2f} {ours['repairs']:7} | {lazy}", flush=True)
+                  f"{ours['volume_ratio']:6.2f} {ours['wrap_volume_ratio'] or float('nan'):5.2f} "
+                  f"{ours['pull_in_seconds'] or float('nan'):6.2f} {ours['repairs']:7} | {lazy}", flush=True)
     result = {"benchmark": "bench_cage", "started": datetime.datetime.now().isoformat(timespec="seconds"),
               "machine": machine_info(), "device": engine.name, "versions": versions(engine, False, ("pymeshlab", "gpytoolbox", "libigl")),
               "default_margin_of_diagonal": make_cage_module.DEFAULT_MARGIN,

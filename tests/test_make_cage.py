@@ -195,6 +195,67 @@ def test_a_self_intersecting_wrap_is_refused(monkeypatch):
         sd.make_cage(sphere_mesh(), vertices=60)
 
 
+def pulled_in_from_to(cage):
+    """The cage/shape volume ratios before and after make_cage pulled the wrap in, from its note."""
+    line = note(cage, "pulled in by")
+    before, after = line.split("volume from ")[1].split(" times")[0].split(" to ")
+    return float(before), float(after)
+
+
+def test_the_wrap_is_pulled_in_keeping_the_margin_and_the_vertex_count(monkeypatch):
+    points = ellipsoid_points()
+    cage = sd.make_cage(points, vertices=120)
+    before, after = pulled_in_from_to(cage)
+    assert after < 0.95 * before
+    assert_encloses(cage, points, default_margin(points))
+    monkeypatch.setattr(make_cage_module, "SHRINK_SECONDS", 0.0)
+    wrap = sd.make_cage(points, vertices=120)
+    assert "not pulled in: no time left" in wrap.notes
+    assert_encloses(wrap, points, default_margin(points))
+    assert cage.n_vertices == wrap.n_vertices
+    assert cage.signed_volume() < 0.95 * wrap.signed_volume()
+    assert before == pytest.approx(float(note(wrap, "cage/shape volume ratio").split("ratio ")[1].split()[0]), rel=0.01)
+
+
+def test_a_pulled_in_cage_cut_short_by_its_time_still_encloses(monkeypatch):
+    monkeypatch.setattr(make_cage_module, "SHRINK_SECONDS", 0.02)
+    mesh = sphere_mesh()
+    cage = sd.make_cage(mesh, vertices=80)
+    assert "pulled in by" in " ".join(cage.notes)
+    assert_encloses(cage, mesh.vertices, default_margin(mesh.vertices))
+
+
+def test_a_pulled_in_cage_that_fails_the_check_gives_way_to_the_wrap(monkeypatch):
+    def halved(vertices, triangles, points, lower, keep, *, seconds):
+        return 0.5 * (vertices - vertices.mean(axis=0)) + vertices.mean(axis=0), triangles, 3, 0
+
+    monkeypatch.setattr(make_cage_module, "shrink_cage", halved)
+    points = ellipsoid_points(500)
+    cage = sd.make_cage(points, vertices=60)
+    assert any(line.startswith("not pulled in: the cage after 3 steps") and line.endswith("failed the check")
+               for line in cage.notes), cage.notes
+    assert_encloses(cage, points, default_margin(points))
+
+
+def test_shrink_cage_keeps_every_point_inside_with_the_distance():
+    """A loose icosphere about a sparse ellipsoid of points: the flow and the flips bring it much
+    closer, and the points stay inside (the flips may not sweep over a point), at least ``keep``
+    from the cage, which stays closed, manifold, of genus 0 and free of self-intersections."""
+    from spacedeform.mesh.cage_shrink import shrink_cage
+
+    points = uniform_ball(60, seed=0) * (1.0, 0.6, 0.3)
+    vertices, triangles = icosphere(2)
+    vertices = 1.5 * vertices
+    lower = np.sqrt(igl.point_mesh_squared_distance(points, vertices, triangles)[0])
+    moved, flipped, steps, flips = shrink_cage(vertices, triangles, points, lower, 0.02, seconds=30.0)
+    assert steps > 10 and flips > 0
+    cage = sd.Cage(moved, flipped)
+    assert cage.n_vertices == len(vertices) and cage.n_triangles == len(triangles)
+    assert cage.n_vertices - len(flipped) * 3 // 2 + cage.n_triangles == 2
+    assert_encloses(cage, points, 0.02)
+    assert cage.signed_volume() < 0.1 * sd.Cage(vertices, triangles).signed_volume()
+
+
 @pytest.mark.parametrize("geometry, keywords, error, message", [
     (np.zeros((0, 3)), {}, sd.GeometryError, "has no points"),
     (np.array([[0, 0, 0], [1, 0, 0], [0, np.nan, 0], [0, 0, 1.0]]), {}, sd.GeometryError, "non-finite"),

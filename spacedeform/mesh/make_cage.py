@@ -1,8 +1,11 @@
 """Automatic enclosing cages: an alpha wrap of any geometry (MeshLab's, through pymeshlab), its
-vertex count searched, its enclosure of every input point checked exactly and repaired.
+vertex count searched, its enclosure of every input point checked exactly and repaired, then pulled
+in towards the points (:mod:`.cage_shrink`) and checked again.
 
 Implementation notes: ``docs/guide/implementation.md``.
 """
+import time
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -12,6 +15,7 @@ from ..geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh, Vol
 from ..geometry.foreign import from_foreign
 from ..geometry.volume import affine_of, import_openvdb
 from .cage import Cage
+from .cage_shrink import shrink_cage
 from .queries import triangle_distances, winding_numbers
 from .validation import plural, signed_volume
 
@@ -53,6 +57,10 @@ NEIGHBOURS = 8
 REFERENCE_ALPHA = 0.02
 REFERENCE_OFFSET = 0.05
 REFERENCE_POINTS = 150_000
+#: Seconds the pulling in of the enclosing wrap may take (:func:`.cage_shrink.shrink_cage`), at most,
+#: and at most what is left of this many seconds since make_cage began, less the time of a check.
+SHRINK_SECONDS = 3.0
+SHRINK_DEADLINE = 7.5
 
 
 def make_cage(geometry, *, vertices=200, margin=None, method="wrap"):
@@ -65,7 +73,11 @@ def make_cage(geometry, *, vertices=200, margin=None, method="wrap"):
     icosahedra that hold the margin (see the module's text). Alpha is searched to give about
     ``vertices`` vertices, with an offset of alpha / 5. Every input point is then checked to lie
     inside, at least ``margin`` from the cage. Any that fail get guards of their own and the wrap is
-    done again. ``cage.notes`` says what was done and what was measured.
+    done again. The enclosing wrap is then pulled in towards the points, keeping the margin and the
+    vertex count (:func:`.cage_shrink.shrink_cage`: a flow down the gradient of its volume and edge
+    flips, after Sacht et al., "Nested Cages", 2015), and checked again; a pulled-in cage that
+    failed the check would give way to the wrap. ``cage.notes`` says what was done and what was
+    measured.
 
     Parameters
     ----------
@@ -113,6 +125,7 @@ def make_cage(geometry, *, vertices=200, margin=None, method="wrap"):
         raise ValueError(f"method must be one of {', '.join(MAKE_CAGE_METHODS)}, not {method!r}")
     if isinstance(vertices, bool) or not isinstance(vertices, (int, np.integer)) or vertices < 4:
         raise ValueError(f"vertices must be an integer of at least 4, not {vertices!r}")
+    start = time.perf_counter()
     points, triangles, what, grids_volume = _input_of(geometry)
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre, diagonal = (lo + hi) / 2.0, float(np.linalg.norm(hi - lo))
@@ -151,6 +164,7 @@ def make_cage(geometry, *, vertices=200, margin=None, method="wrap"):
         notes.append(f"repair {round_ + 1}: {plural(int(failing.sum()), 'point')} closer than the margin to the cage "
                      f"({int((~check.inside).sum())} outside it): wrapped again with a guard of inradius "
                      f"{radius.min():.4g} to {radius.max():.4g} around each")
+    cage, check = _pulled_in(pymeshlab, cage, check, points, margin, diagonal, shape_volume, start, notes)
     count = f"{len(cage.vertices)} vertices, {len(cage.triangles)} triangles (asked for {vertices} vertices"
     count += ")" if abs(len(cage.vertices) - vertices) <= VERTEX_TOLERANCE * vertices else (
         f"; the nearest of {wrapper.last_search} wraps)")
@@ -163,6 +177,35 @@ def make_cage(geometry, *, vertices=200, margin=None, method="wrap"):
                  f"volume {shape_volume:.4g})")
     cage.notes.extend(notes)
     return cage
+
+
+def _pulled_in(pymeshlab, cage, check, points, margin, diagonal, shape_volume, start, notes):
+    """``(cage, check)``: the enclosing ``cage`` pulled in by :func:`.cage_shrink.shrink_cage`,
+    keeping the margin (and at least :data:`GUARD_CELL_FLOOR` of the diagonal where the margin is
+    smaller and the cage already keeps that), and its exact check. The given ones when the pulled-in
+    cage fails that check (a note says so)."""
+    keep = min(max(margin + DISTANCE_SLACK * diagonal, GUARD_CELL_FLOOR * diagonal), check.smallest)
+    seconds = min(SHRINK_SECONDS, SHRINK_DEADLINE - (time.perf_counter() - start) - check.seconds)
+    if keep <= 2.0 * DISTANCE_SLACK * diagonal or seconds <= 0:
+        notes.append("not pulled in: " + ("no time left" if seconds <= 0 else "the wrap touches the points"))
+        return cage, check
+    began = time.perf_counter()
+    lower = check.distance - DISTANCE_SLACK * diagonal
+    vertices, triangles, steps, flips = shrink_cage(cage.vertices, cage.triangles, points, lower, keep,
+                                                    seconds=seconds)
+    took = time.perf_counter() - began
+    pulled = Cage.oriented(vertices, triangles)
+    pulled_check = _Enclosure(pymeshlab, points, pulled, margin, diagonal)
+    done = (f"{steps} steps of the vertices down the volume's gradient and {plural(flips, 'edge flip')}, "
+            f"each undone where it came closer than {keep:.4g} to a point or made the cage meet itself "
+            f"(after Sacht et al. 2015, libigl)")
+    if len(pulled.self_intersections) or not pulled_check.ok:
+        notes.append(f"not pulled in: the cage after {done} failed the check")
+        return cage, check
+    notes.append(f"pulled in by {done}, in {took:.2f} s: the cage's volume from "
+                 f"{cage.signed_volume() / shape_volume:.3g} to {pulled.signed_volume() / shape_volume:.3g} "
+                 f"times the shape's")
+    return pulled, pulled_check
 
 
 def _input_of(geometry):
@@ -392,11 +435,13 @@ class _Enclosure:
     and the sum bounds it from above. Exact distances are taken only where the bounds leave the
     margin, the smallest or the largest distance in doubt.
 
-    ``inside`` and ``passed`` per point; ``distance``, exact where it decides; ``smallest`` and
-    ``largest``; ``groups``, the winding numbers taken; ``ok`` when every point passed.
+    ``inside`` and ``passed`` per point; ``distance``, exact where it decides and a lower bound
+    elsewhere; ``smallest`` and ``largest``; ``groups``, the winding numbers taken; ``ok`` when every
+    point passed; ``seconds``, the time the check took.
     """
 
     def __init__(self, pymeshlab, points, cage, margin, diagonal):
+        began = time.perf_counter()
         self._meshes = pymeshlab.MeshSet()
         self._meshes.add_mesh(pymeshlab.Mesh(np.asarray(cage.vertices), np.asarray(cage.triangles, dtype=np.int32)))
         self._pymeshlab, self._reach = pymeshlab, 4.0 * (diagonal + 2.0 * cage.scale)
@@ -419,6 +464,7 @@ class _Enclosure:
                                    centre_distance)
         self.passed = self.inside & (distance >= margin)
         self.ok = bool(self.passed.all())
+        self.seconds = time.perf_counter() - began
 
     def _distances(self, points):
         """Distances from ``points`` to the cage, by MeshLab (within :data:`DISTANCE_SLACK` of the
