@@ -36,16 +36,27 @@ BLOCK_LEAVES = 512
 _DEFORMERS = {}
 
 
+#: Dask settings of the local clusters started here, for CPU-bound tasks on the machine's own cores: no
+#: statistical profiler (a stack sample every 10 ms), the system and memory monitors every 2 s and 1 s, and
+#: the event loop's tick every 200 ms. Measured idle on 2 cores: workers, nannies and client (with its
+#: scheduler) 1.54 CPU seconds per 10 s with Dask's defaults, 0.30 with these.
+QUIET_DASK = {"distributed.worker.profile.enabled": False, "distributed.admin.system-monitor.interval": "2s",
+              "distributed.worker.memory.monitor-interval": "1s", "distributed.admin.tick.interval": "200ms"}
+
+
 def local_cluster(workers, *, threads_per_worker=1):
     """A ``distributed.Client`` of a new local cluster of ``workers`` processes on 127.0.0.1, each with
     ``threads_per_worker`` threads: task threads, and PoCL's and the BLAS's threads alike (so that
-    ``workers * threads_per_worker`` cores are used, not that many times every core)."""
+    ``workers * threads_per_worker`` cores are used, not that many times every core), with the settings
+    of :data:`QUIET_DASK`."""
+    import dask
     from distributed import Client, LocalCluster
 
     threads = str(int(threads_per_worker))
     env = {"POCL_MAX_PTHREAD_COUNT": threads, "OMP_NUM_THREADS": threads, "OPENBLAS_NUM_THREADS": threads}
-    cluster = LocalCluster(n_workers=int(workers), threads_per_worker=int(threads_per_worker), processes=True,
-                           host="127.0.0.1", dashboard_address=None, env=env)
+    with dask.config.set(QUIET_DASK):
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=int(threads_per_worker), processes=True,
+                               host="127.0.0.1", dashboard_address=None, env=env)
     return Client(cluster)
 
 
