@@ -277,3 +277,70 @@ def test_arap_on_the_numpy_twin_matches_the_kernel(sphere, engine):
     kernel = sd.ARAP((v, t), HANDLES, device=engine).solve(targets)
     twin = sd.ARAP((v, t), HANDLES, device="numpy").solve(targets)
     np.testing.assert_allclose(kernel, twin, atol=1e-12)
+
+
+def _tet_block():
+    """A jittered 3 x 3 x 3 block of Kuhn tetrahedra (some volume cotangents negative, clamped)."""
+    from test_tets import kuhn_grid
+
+    vertices, tets = kuhn_grid(3)
+    return vertices + np.random.default_rng(8).uniform(-0.05, 0.05, vertices.shape), tets
+
+
+@pytest.mark.parametrize("energy", ["spokes", "spokes_and_rims", "elements", "volume"])
+def test_local_global_kernel_matches_its_numpy_twin(sphere, engine, energy):
+    """kernels/rotations.cl's arap_local_step + arap_rhs (covariances, rotations and right-hand side
+    on the device) against RigidityEnergy.step's sparse products with the SVD, at bent positions."""
+    from spacedeform.editing.arap import RigidityEnergy
+    from spacedeform.editing.rotations import RotationKernel
+
+    if not engine.has_float64:
+        pytest.skip("device without float64")
+    v, cells = _tet_block() if energy == "volume" else sphere
+    energy = "elements" if energy == "volume" else energy
+    positions = v + 0.1 * np.sin(3.0 * v[:, [1, 2, 0]])
+    on_device = RigidityEnergy(v, cells, energy=energy, local_step=RotationKernel(engine))
+    twin = RigidityEnergy(v, cells, energy=energy)
+    assert on_device.kernel is not None and twin.kernel is None
+    rhs, stretch, roughness = on_device.step(positions)
+    twin_rhs, twin_stretch, twin_roughness = twin.step(positions)
+    scale = np.abs(twin_rhs).max()
+    np.testing.assert_allclose(rhs, twin_rhs, rtol=0, atol=1e-13 * scale)
+    assert stretch == pytest.approx(twin_stretch, rel=1e-13) and roughness == twin_roughness == 0.0
+    only, stretch_only, _ = on_device.step(positions, rotate=False)
+    assert only is None and stretch_only == stretch
+    # the stretch is p^T L p, and p . rhs the sum of trace(R^T S) over the rotations
+    assert stretch == pytest.approx(float(np.sum(positions * (twin.matrix @ positions))), rel=1e-13)
+    turned = np.einsum("rij,rij->", twin.rotations(positions), twin.covariances(positions).transpose(0, 2, 1))
+    assert float(np.sum(positions * rhs)) == pytest.approx(turned, rel=1e-12)
+
+
+def test_energy_history_is_the_arap_energy(sphere, engine):
+    """The history's energy (from the fused step's stretch and p . rhs) is
+    sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2 evaluated term by term, for one iteration from a
+    bent start whose rotations are known."""
+    from spacedeform.mesh.operators import cell_edges, half_edge_weights
+
+    v, t = sphere
+    start = v + 0.1 * np.sin(3.0 * v[:, [1, 2, 0]])
+    arap = sd.ARAP((v, t), HANDLES, energy="elements", device=engine)
+    moved = arap.solve(start[HANDLES], iterations=1, initial=start)
+    rotations = arap.rigidity.rotations(start)                    # (F, 3, 3) of the one local step
+    edges, w = cell_edges(t), half_edge_weights(v, t, "cotangent")   # (F, 3, 2), (F, 3)
+    current = moved[edges[..., 0]] - moved[edges[..., 1]]
+    rest = np.einsum("fij,fkj->fki", rotations, v[edges[..., 0]] - v[edges[..., 1]])
+    direct = float(np.sum(np.clip(w, 0, None) * np.sum((current - rest) ** 2, axis=-1)))
+    assert arap.rigidity.kernel is not None
+    assert arap.energy_history == [pytest.approx(direct, rel=1e-10)]
+
+
+def test_rotation_kernel_takes_counts_off_the_lanes(engine):
+    """The kernel takes LANES rotations a work-item: counts that are not a multiple leave the rest alone."""
+    from spacedeform.editing.rotations import RotationKernel
+
+    if not engine.has_float64:
+        pytest.skip("device without float64")
+    kernel = RotationKernel(engine)
+    covariances = np.random.default_rng(2).normal(size=(kernel.lanes + 3, 3, 3))
+    for count in (1, kernel.lanes - 1, kernel.lanes + 3):
+        np.testing.assert_allclose(kernel(covariances[:count]), best_rotations(covariances[:count]), atol=1e-9)

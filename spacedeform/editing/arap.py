@@ -10,7 +10,7 @@ from scipy.sparse.csgraph import connected_components
 from ..geometry.tets import TetMesh
 from ..mesh.operators import cell_edges, half_edge_weights, incidence, mesh_arrays, tet_edge_weights
 from .cholesky import NotPositiveDefinite, SparseCholesky
-from .rotations import best_rotations, rotation_solver
+from .rotations import LocalGlobalKernel, RotationKernel, best_rotations, rotation_solver
 
 #: The rigidity energies of :class:`ARAP`.
 ENERGIES = ("spokes", "spokes_and_rims", "elements", "smooth_rotations")
@@ -69,6 +69,7 @@ class PoissonSystem:
         matrix = sparse.csr_matrix(matrix)
         self.free_free = matrix[self.free][:, self.free].tocsc()
         self.free_fixed = matrix[self.free][:, self.fixed].tocsr()
+        self.unstack = np.argsort(np.concatenate([self.free, self.fixed]))   # free then fixed -> vertex order
         self.factorizations = 0
         self.factor = self._factorise()
 
@@ -85,10 +86,9 @@ class PoissonSystem:
 
     def solve(self, rhs, fixed_values):
         """Positions ``(n, 3)``: the fixed vertices at ``fixed_values``, the free ones solving the system."""
-        out = np.empty((len(self.free) + len(self.fixed), 3))
-        out[self.fixed] = fixed_values
-        out[self.free] = self.factor.solve(rhs[self.free] - self.free_fixed @ fixed_values)
-        return out
+        # np.take rather than fancy indexing: 4x faster on rows of three (0.2 against 0.8 ms at 41k)
+        free = self.factor.solve(np.take(rhs, self.free, axis=0) - self.free_fixed @ fixed_values)
+        return np.take(np.concatenate([free, fixed_values]), self.unstack, axis=0)
 
 
 def rigid_fit(rest, targets):
@@ -123,7 +123,9 @@ class RigidityEnergy:
     pose) and right-hand side (:meth:`rhs`), and the energy. ``cells`` are triangles ``(F, 3)`` or
     tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
     per tetrahedron, its six edges with the volume cotangent weights). ``scale`` multiplies every
-    term's weight."""
+    term's weight. ``local_step`` takes the covariances to the rotations (:mod:`.rotations`); a
+    float64 :class:`~.rotations.RotationKernel` without the smooth-rotation term gets the whole of
+    :meth:`step` on its device (:class:`~.rotations.LocalGlobalKernel`)."""
 
     def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None,
                  scale=1.0, local_step=best_rotations):
@@ -169,6 +171,10 @@ class RigidityEnergy:
         self.edges_to_rotations.sum_duplicates()
         self.rest_energy = float(np.dot(term_weights, np.einsum("ti,ti->t", rest_edges, rest_edges)))
         self.local_step = local_step
+        self.kernel = None
+        if isinstance(local_step, RotationKernel) and local_step.dtype == "float64" and energy != "smooth_rotations":
+            self.kernel = LocalGlobalKernel(local_step.engine, owner, term_edges, rest_edges, term_weights,
+                                            self.edges_to_rotations)
         self.coupling = None
         if energy == "smooth_rotations":
             smoothness = SMOOTHNESS if smoothness is None else float(smoothness)
@@ -223,16 +229,20 @@ class RigidityEnergy:
         ``R_r^T`` of :meth:`rotations_for`."""
         return self.edges_to_rotations @ rotations.reshape(-1, 3)
 
-    def total(self, positions, rotations, covariance):
-        """``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` for ``positions`` (their transposed
-        covariances ``covariance``) and the transposed ``rotations``, as ``p^T L p - 2 sum_r trace(R_r^T S_r) + sum w ||rest_a -
-        rest_b||^2``, plus the smooth-rotation term where there is one."""
-        stretched = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
-        turned = float(np.einsum("rij,rij->", rotations, covariance))
-        energy = max(stretched - 2.0 * turned + self.rest_energy, 0.0)
-        if self.coupling is not None:
-            energy += self.roughness(rotations)
-        return energy
+    def step(self, positions, rotate=True):
+        """The local step for ``positions`` ``(V, 3)`` and what the energy and the next global step
+        need: ``(rhs, stretch, roughness)``, the right-hand side ``(V, 3)`` of the rotations (None
+        without ``rotate``: then no rotation is computed), ``sum w ||p_a - p_b||^2`` (``p^T L p``)
+        and the smooth-rotation term of the rotations (0 without one). On the device of
+        :attr:`kernel` where there is one; these sparse products are its NumPy twin."""
+        if self.kernel is not None:
+            rhs, stretch = self.kernel(positions, rotate)
+            return rhs, stretch, 0.0
+        stretch = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
+        if not rotate:
+            return None, stretch, 0.0
+        rotations = self.rotations_for(self.covariances(positions))
+        return self.rhs(rotations), stretch, self.roughness(rotations)
 
     def roughness(self, rotations):
         """The smooth-rotation term ``smoothness A sum_i sum_j w_ij ||R_i - R_j||_F^2`` (0 without one)."""
@@ -251,19 +261,23 @@ def check_iterations(iterations):
 
 def alternate(rigidity, positions, global_step, extra_energy, iterations, tolerance, history):
     """The local/global alternation from ``positions``: rotations, then ``global_step(rhs)`` for the
-    positions; appends ``rigidity.total + extra_energy(positions)`` to ``history`` after each
-    iteration, and stops early below ``tolerance`` (relative decrease). Returns the positions. The
-    covariances of each iteration's positions serve its energy and the next local step."""
-    covariance = rigidity.covariances(positions)
-    for _ in range(iterations):
-        rotations = rigidity.rotations_for(covariance)
-        positions = global_step(rigidity.rhs(rotations))
-        covariance = rigidity.covariances(positions)
-        energy = rigidity.total(positions, rotations, covariance) + extra_energy(positions)
+    positions; appends the energy ``sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2`` (plus the
+    smooth-rotation term) ``+ extra_energy(positions)`` to ``history`` after each iteration, and
+    stops early below ``tolerance`` (relative decrease). Returns the positions. The energy is
+    ``p^T L p - 2 p . rhs + sum w ||rest_a - rest_b||^2`` (``p . rhs = sum_r trace(R_r^T S_r)``),
+    its ``p^T L p`` from the next local step (:meth:`RigidityEnergy.step`), which runs once per
+    iteration."""
+    rhs, _, roughness = rigidity.step(positions)
+    for iteration in range(iterations):
+        positions = global_step(rhs)
+        turned = float(np.einsum("vi,vi->", positions, rhs))
+        next_rhs, stretch, next_roughness = rigidity.step(positions, rotate=iteration + 1 < iterations)
+        energy = max(stretch - 2.0 * turned + rigidity.rest_energy, 0.0) + roughness + extra_energy(positions)
         previous = history[-1] if history else None
         history.append(energy)
         if tolerance is not None and previous is not None and previous - energy <= tolerance * previous:
             break
+        rhs, roughness = next_rhs, next_roughness
     return positions
 
 

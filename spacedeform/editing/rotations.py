@@ -3,12 +3,14 @@
 Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ..backend.engine import NUMPY, resolve_device
 from ..backend.kernel_host import KernelHost
 
 #: The most Newton steps of the kernel's eigenvalue (it stops at rounding: 1 for a scaled rotation,
-#: about 5-10 for a random covariance).
+#: 7-8 for ARAP's covariances on a surface, near rank 2, about 5-10 for a random covariance).
 NEWTON_STEPS = 50
 
 
@@ -24,7 +26,7 @@ def best_rotations(covariances):
 
 class RotationKernel(KernelHost):
     """The local step on an OpenCL device: ``kernel(covariances)`` gives the rotations ``(n, 3, 3)``
-    float64 (computed in the kernel's ``dtype``)."""
+    float64 (computed in the kernel's ``dtype``, ``lanes`` rotations a work-item)."""
 
     def __init__(self, engine, dtype="float64"):
         import pyopencl as cl
@@ -49,7 +51,7 @@ class RotationKernel(KernelHost):
             else:
                 source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=part)
                 target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY, part.nbytes)
-            self.kernel(queue, (len(part),), None, source, target, np.int32(len(part)))
+            self.kernel(queue, (-(-len(part) // self.lanes),), None, source, target, np.int32(len(part)))
             if host:
                 mapped, _ = cl.enqueue_map_buffer(queue, target, cl.map_flags.READ, 0, into.shape, into.dtype)
                 del mapped      # unmapping makes the kernel's writes visible in the host array
@@ -57,6 +59,104 @@ class RotationKernel(KernelHost):
                 cl.enqueue_copy(queue, into, target)
         queue.finish()
         return out.reshape(-1, 3, 3).astype(np.float64, copy=False)
+
+
+class LocalGlobalKernel(KernelHost):
+    """ARAP's local step with the products around it on an OpenCL device, in float64:
+    ``kernel(positions)`` gives the global step's right-hand side ``(V, 3)`` and the stretch
+    ``sum w |p_a - p_b|^2`` for ``positions`` ``(V, 3)``. Per rotation it sums its terms'
+    covariance, takes the closest rotation (:class:`RotationKernel`'s code, ``lanes`` rotations a
+    work-item) and keeps it on the device; per vertex it sums the right-hand side from them, so the
+    host sees neither the covariances nor the rotations. Both run in the reverse Cuthill-McKee order
+    of the vertices (SciPy's; rotations by their first vertex in it), so that neighbouring
+    work-items read neighbouring memory: on the shared bunny, whose file order is scattered, the
+    step takes 40-50 % less time than in the file's order. The NumPy twin is :meth:`RigidityEnergy.step
+    <spacedeform.editing.arap.RigidityEnergy.step>` with :func:`best_rotations`.
+
+    Parameters
+    ----------
+    engine
+        A device with float64.
+    owner : (T,) int
+        The rotation of each term.
+    ends : (T, 2) int
+        Each term's edge ``(a, b)``.
+    rest_edges : (T, 3) float64
+        Each term's ``rest_a - rest_b``.
+    weights : (T,) float64
+        Each term's weight ``w``.
+    edges_to_rotations : (V, 3 R) scipy.sparse.csr_matrix
+        The right-hand side's matrix (rows sorted), as :class:`~spacedeform.editing.arap.RigidityEnergy` builds it.
+    """
+
+    def __init__(self, engine, owner, ends, rest_edges, weights, edges_to_rotations):
+        import pyopencl as cl
+
+        super().__init__(engine, "float64")
+        program = engine.program("rotations", self.dtype, NEWTON_STEPS=NEWTON_STEPS)
+        self.local_step, self.rhs_step = cl.Kernel(program, "arap_local_step"), cl.Kernel(program, "arap_rhs")
+        self.n_vertices, width = edges_to_rotations.shape
+        self.n_rotations = width // 3
+        # the vertices in reverse Cuthill-McKee order (order[i]: the vertex in place i), the
+        # rotations by the place of one of their terms' vertices
+        graph = sparse.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
+                                  shape=(self.n_vertices, self.n_vertices)).tocsr()
+        self.order = reverse_cuthill_mckee(graph + graph.T, symmetric_mode=True).astype(np.int64)
+        place = np.empty_like(self.order)
+        place[self.order] = np.arange(self.n_vertices)
+        anchor = np.full(self.n_rotations, self.n_vertices)
+        anchor[owner] = place[ends[:, 0]]
+        rotation_place = np.empty(self.n_rotations, dtype=np.int64)
+        rotation_place[np.argsort(anchor, kind="stable")] = np.arange(self.n_rotations)
+        owner, ends = rotation_place[owner], place[ends]
+        # the terms of one rotation on one edge (a spoke in two triangles) as one, summing their
+        # weights, each edge from its lower end (w e (p_a - p_b)^T is the same from either end):
+        # half the terms of "spokes" to read
+        flip = ends[:, 0] > ends[:, 1]
+        ends = np.where(flip[:, None], ends[:, ::-1], ends)
+        rest_edges = np.where(flip[:, None], -rest_edges, rest_edges)
+        order = np.lexsort((ends[:, 1], owner * self.n_vertices + ends[:, 0]))
+        key = np.column_stack([owner, ends])[order]
+        first = np.flatnonzero(np.concatenate([[True], (key[1:] != key[:-1]).any(axis=1)]))
+        merged = np.add.reduceat(weights[order], first)
+        rest = np.column_stack([merged[:, None] * rest_edges[order[first]], merged])
+        term_start = np.searchsorted(key[first, 0], np.arange(self.n_rotations + 1)).astype(np.int32)
+        # the right-hand side's matrix by blocks: (place, rotation) and the three coefficients
+        rows = place[np.repeat(np.arange(self.n_vertices), np.diff(edges_to_rotations.indptr))]
+        columns = rotation_place[edges_to_rotations.indices // 3]
+        block, index = np.unique(rows * self.n_rotations + columns, return_inverse=True)
+        coefficients = np.zeros((len(block), 4))
+        coefficients[index, edges_to_rotations.indices % 3] = edges_to_rotations.data
+        row_start = np.searchsorted(block // self.n_rotations, np.arange(self.n_vertices + 1)).astype(np.int32)
+        self.buffers = [self.constant(term_start), self.constant(key[first, 1:], np.int32), self.constant(rest),
+                        self.constant(row_start), self.constant(block % self.n_rotations, np.int32),
+                        self.constant(coefficients), self.constant(self.order, np.int32)]
+        flags = cl.mem_flags.READ_WRITE
+        self.positions = cl.Buffer(engine.context, flags, 24 * self.n_vertices)
+        self.rotations = cl.Buffer(engine.context, flags, 72 * max(1, self.n_rotations))
+        self.stretch = cl.Buffer(engine.context, flags, 8 * max(1, self.n_rotations))
+        self.rhs = cl.Buffer(engine.context, flags, 24 * self.n_vertices)
+
+    def __call__(self, positions, rotate=True):
+        """``(rhs, stretch)``: the right-hand side ``(V, 3)`` float64 (None without ``rotate``) and
+        the stretch (float) for ``positions`` ``(V, 3)``."""
+        import pyopencl as cl
+
+        queue = self.engine.queue
+        term_start, ends, rest, row_start, block_rotation, coefficients, vertex = self.buffers
+        cl.enqueue_copy(queue, self.positions, np.take(np.asarray(positions, dtype=np.float64), self.order, axis=0))
+        self.local_step(queue, (-(-self.n_rotations // self.lanes),), None, term_start, ends, rest, self.positions,
+                        self.rotations, self.stretch, np.int32(self.n_rotations), np.int32(rotate))
+        stretch = np.empty(self.n_rotations)
+        cl.enqueue_copy(queue, stretch, self.stretch)
+        rhs = None
+        if rotate:
+            self.rhs_step(queue, (self.n_vertices,), None, row_start, block_rotation, coefficients, vertex,
+                          self.rotations, self.rhs, np.int32(self.n_vertices))
+            rhs = np.empty((self.n_vertices, 3))
+            cl.enqueue_copy(queue, rhs, self.rhs)
+        queue.finish()
+        return rhs, float(stretch.sum())
 
 
 def rotation_solver(device=None, dtype="float64"):
