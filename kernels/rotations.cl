@@ -97,7 +97,7 @@ inline void best_rotation_lanes(const realv *m, realv *r)
 }
 
 // The rotations of the LANES covariances in lanes[k * LANES + l] (entry k of lane l), written to
-// rotations[9 * (first + l) + k] for the lanes below n.
+// rotations[9 * (first + l) + k] for the lanes below n, and left in `lanes` in the same layout.
 inline void store_rotations(REAL *lanes, __global REAL *rotations, const int first, const int n)
 {
     realv m[9], r[9];
@@ -124,12 +124,33 @@ __kernel void best_rotations(__global const REAL *covariances, __global REAL *ro
     store_rotations(lanes, rotations, first, n);
 }
 
+// The covariance m[0..8] = sum w e (p_a - p_b)^T of rotation k over its terms term_start[k] ..
+// term_start[k + 1] (edge ends (a, b), rest (w e, w)), vertices by their places in the host's order
+// (positions[3 * place + axis]); returns the stretch sum w |p_a - p_b|^2.
+inline REAL term_covariance(const int k, __global const int *term_start, __global const int2 *ends,
+                            __global const real4 *rest, __global const REAL *positions, REAL *m)
+{
+    REAL stretched = 0;
+    for (int i = 0; i < 9; ++i)
+        m[i] = 0;
+    const int last = term_start[k + 1];
+    for (int t = term_start[k]; t < last; ++t) {
+        const int2 end = ends[t];
+        const real4 e = rest[t];
+        __global const REAL *pa = positions + 3 * (size_t)end.x, *pb = positions + 3 * (size_t)end.y;
+        const REAL dx = pa[0] - pb[0], dy = pa[1] - pb[1], dz = pa[2] - pb[2];
+        stretched += e.w * (dx * dx + dy * dy + dz * dz);
+        m[0] += e.x * dx; m[1] += e.x * dy; m[2] += e.x * dz;
+        m[3] += e.y * dx; m[4] += e.y * dy; m[5] += e.y * dz;
+        m[6] += e.z * dx; m[7] += e.z * dy; m[8] += e.z * dz;
+    }
+    return stretched;
+}
+
 // ARAP's local step fused with the covariances it needs (spacedeform.editing.rotations.LocalGlobalKernel;
 // its NumPy twin is RigidityEnergy.step's sparse products with best_rotations), LANES rotations a
-// work-item; vertices by their places in the host's order (positions[3 * place + axis]). For
-// rotation k, over its terms term_start[k] .. term_start[k + 1] (edge ends (a, b), rest (w e, w)):
-// the covariance m = sum w e (p_a - p_b)^T, the rotation closest to it (when `rotate`), and the
-// stretch sum w |p_a - p_b|^2 (the energy's p^T L p, summed on the host).
+// work-item: for rotation k, the covariance of its terms (term_covariance), the rotation closest to
+// it (when `rotate`), and the stretch (the energy's p^T L p, summed on the host).
 __kernel void arap_local_step(__global const int *term_start, __global const int2 *ends,
                               __global const real4 *rest, __global const REAL *positions,
                               __global REAL *rotations, __global REAL *stretch, const int n, const int rotate)
@@ -139,26 +160,71 @@ __kernel void arap_local_step(__global const int *term_start, __global const int
         return;
     REAL lanes[9 * LANES];
     for (int l = 0; l < LANES; ++l) {
-        REAL m[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, stretched = 0;
-        if (first + l < n) {
-            const int last = term_start[first + l + 1];
-            for (int t = term_start[first + l]; t < last; ++t) {
-                const int2 end = ends[t];
-                const real4 e = rest[t];
-                __global const REAL *pa = positions + 3 * (size_t)end.x, *pb = positions + 3 * (size_t)end.y;
-                const REAL dx = pa[0] - pb[0], dy = pa[1] - pb[1], dz = pa[2] - pb[2];
-                stretched += e.w * (dx * dx + dy * dy + dz * dz);
-                m[0] += e.x * dx; m[1] += e.x * dy; m[2] += e.x * dz;
-                m[3] += e.y * dx; m[4] += e.y * dy; m[5] += e.y * dz;
-                m[6] += e.z * dx; m[7] += e.z * dy; m[8] += e.z * dz;
-            }
-            stretch[first + l] = stretched;
-        }
+        REAL m[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+        if (first + l < n)
+            stretch[first + l] = term_covariance(first + l, term_start, ends, rest, positions, m);
         for (int k = 0; k < 9; ++k)
             lanes[k * LANES + l] = m[k];
     }
     if (rotate)
         store_rotations(lanes, rotations, first, n);
+}
+
+// The smooth-rotation local step (Levi & Gotsman 2015) for one colour class, the rotations
+// begin .. end (no two of them coupled; the classes before it below begin), LANES a work-item: for
+// rotation k, the covariance of its terms plus the pull 2 sum_j c_kj R_j of its coupled rotations
+// (the CSR row coupling_start[k] .. coupling_start[k + 1] of rotation indices and weights c, read from
+// `rotations`: this sweep's for the classes before, the last sweep's for those after), the closest
+// rotation, written in place; its stretch; and roughness[k] = 2 sum_j c_kj |R_k - R_j|_F^2 over the
+// classes before (final by then), so that the sum over k, once every class has run, is the
+// smooth-rotation term sum_k sum_j c_kj |R_k - R_j|^2 (c symmetric). The NumPy twin is
+// RigidityEnergy.rotations_for's colour loop and RigidityEnergy.roughness.
+__kernel void arap_smooth_local_step(__global const int *term_start, __global const int2 *ends,
+                                     __global const real4 *rest, __global const REAL *positions,
+                                     __global const int *coupling_start, __global const int *coupling_rotation,
+                                     __global const REAL *coupling_weight, __global REAL *rotations,
+                                     __global REAL *stretch, __global REAL *roughness, const int begin,
+                                     const int end)
+{
+    const int first = begin + get_global_id(0) * LANES;
+    if (first >= end)
+        return;
+    REAL lanes[9 * LANES];
+    for (int l = 0; l < LANES; ++l) {
+        REAL m[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+        const int k = first + l;
+        if (k < end) {
+            stretch[k] = term_covariance(k, term_start, ends, rest, positions, m);
+            const int last = coupling_start[k + 1];
+            for (int c = coupling_start[k]; c < last; ++c) {
+                const REAL pull = (REAL)2 * coupling_weight[c];
+                __global const REAL *r = rotations + 9 * (size_t)coupling_rotation[c];
+                for (int i = 0; i < 9; ++i)
+                    m[i] += pull * r[i];
+            }
+        }
+        for (int i = 0; i < 9; ++i)
+            lanes[i * LANES + l] = m[i];
+    }
+    store_rotations(lanes, rotations, first, end);
+    for (int l = 0; l < LANES && first + l < end; ++l) {
+        const int k = first + l;
+        REAL sum = 0;
+        const int last = coupling_start[k + 1];
+        for (int c = coupling_start[k]; c < last; ++c) {
+            const int j = coupling_rotation[c];
+            if (j < begin) {
+                __global const REAL *r = rotations + 9 * (size_t)j;
+                REAL squared = 0;
+                for (int i = 0; i < 9; ++i) {
+                    const REAL d = lanes[i * LANES + l] - r[i];
+                    squared += d * d;
+                }
+                sum += coupling_weight[c] * squared;
+            }
+        }
+        roughness[k] = (REAL)2 * sum;
+    }
 }
 
 // The global step's right-hand side from the rotations of arap_local_step: for the vertex in place

@@ -315,6 +315,59 @@ def test_local_global_kernel_matches_its_numpy_twin(sphere, engine, energy):
     assert float(np.sum(positions * rhs)) == pytest.approx(turned, rel=1e-12)
 
 
+@pytest.mark.parametrize("smoothness", [None, 0.5])
+def test_smooth_rotation_kernel_matches_its_numpy_twin(sphere, engine, smoothness):
+    """kernels/rotations.cl's arap_smooth_local_step (one colour class after another, the rotations
+    kept on the device), arap_roughness and arap_rhs against RigidityEnergy.step's colour loop of
+    sparse products with the SVD: rotations, right-hand side, stretch and roughness, over two sweeps
+    from a rotated start, then a stretch-only pass that leaves the rotations alone."""
+    from spacedeform.editing.arap import RigidityEnergy
+    from spacedeform.editing.rotations import RotationKernel
+
+    if not engine.has_float64:
+        pytest.skip("device without float64")
+    v, t = sphere
+    on_device = RigidityEnergy(v, t, energy="smooth_rotations", smoothness=smoothness,
+                               local_step=RotationKernel(engine))
+    twin = RigidityEnergy(v, t, energy="smooth_rotations", smoothness=smoothness)
+    assert on_device.kernel is not None and twin.kernel is None and len(twin.colours) > 2
+    start = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
+    on_device.start(start)
+    twin.start(start)
+    np.testing.assert_array_equal(on_device.previous, twin.previous)
+    for sweep in range(2):
+        positions = v @ start.T + (0.1 + 0.05 * sweep) * np.sin(3.0 * v[:, [1, 2, 0]])
+        rhs, stretch, roughness = on_device.step(positions)
+        twin_rhs, twin_stretch, twin_roughness = twin.step(positions)
+        np.testing.assert_allclose(on_device.previous, twin.previous, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rhs, twin_rhs, rtol=0, atol=1e-12 * np.abs(twin_rhs).max())
+        assert stretch == pytest.approx(twin_stretch, rel=1e-13)
+        assert roughness > 0 and roughness == pytest.approx(twin_roughness, rel=1e-10)
+        assert roughness == pytest.approx(twin.roughness(on_device.previous), rel=1e-10)
+    rotations = on_device.previous
+    only, stretch_only, rough_only = on_device.step(positions, rotate=False)
+    assert only is None and stretch_only == pytest.approx(twin_stretch, rel=1e-13) and rough_only == 0.0
+    np.testing.assert_array_equal(on_device.previous, rotations)
+
+
+def test_smooth_rotations_on_the_device_match_the_numpy_twin(sphere, engine):
+    """A whole smooth-rotation ARAP solve on the device against device="numpy": the same positions and
+    energy history to rounding, the energy never increasing, and a second pose starting afresh."""
+    if not engine.has_float64:
+        pytest.skip("device without float64")
+    v, t = sphere
+    kernel = sd.ARAP((v, t), HANDLES, energy="smooth_rotations", device=engine)
+    twin = sd.ARAP((v, t), HANDLES, energy="smooth_rotations", device="numpy")
+    assert kernel.rigidity.kernel is not None and twin.rigidity.kernel is None
+    other = v[HANDLES] + [[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    for targets in (bent_targets(v, HANDLES), other):
+        moved, twin_moved = kernel.solve(targets, iterations=15), twin.solve(targets, iterations=15)
+        np.testing.assert_allclose(moved, twin_moved, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(kernel.energy_history, twin.energy_history, rtol=1e-10)
+        history = np.array(kernel.energy_history)
+        assert np.all(np.diff(history) <= 1e-12 * history[0])
+
+
 def test_energy_history_is_the_arap_energy(sphere, engine):
     """The history's energy (from the fused step's stretch and p . rhs) is
     sum w ||(p_a - p_b) - R (rest_a - rest_b)||^2 evaluated term by term, for one iteration from a

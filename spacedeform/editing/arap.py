@@ -124,8 +124,8 @@ class RigidityEnergy:
     tetrahedra ``(T, 4)``; the latter take ``energy="elements"`` only (volume ARAP: one rotation
     per tetrahedron, its six edges with the volume cotangent weights). ``scale`` multiplies every
     term's weight. ``local_step`` takes the covariances to the rotations (:mod:`.rotations`); a
-    float64 :class:`~.rotations.RotationKernel` without the smooth-rotation term gets the whole of
-    :meth:`step` on its device (:class:`~.rotations.LocalGlobalKernel`)."""
+    float64 :class:`~.rotations.RotationKernel` gets the whole of :meth:`step` on its device
+    (:class:`~.rotations.LocalGlobalKernel`, the smooth-rotation term's colour classes included)."""
 
     def __init__(self, vertices, cells, *, energy="spokes", weights="cotangent", smoothness=None,
                  scale=1.0, local_step=best_rotations):
@@ -172,10 +172,7 @@ class RigidityEnergy:
         self.rest_energy = float(np.dot(term_weights, np.einsum("ti,ti->t", rest_edges, rest_edges)))
         self.local_step = local_step
         self.kernel = None
-        if isinstance(local_step, RotationKernel) and local_step.dtype == "float64" and energy != "smooth_rotations":
-            self.kernel = LocalGlobalKernel(local_step.engine, owner, term_edges, rest_edges, term_weights,
-                                            self.edges_to_rotations)
-        self.coupling = None
+        self.coupling, colour = None, None
         if energy == "smooth_rotations":
             smoothness = SMOOTHNESS if smoothness is None else float(smoothness)
             if not (np.isfinite(smoothness) and smoothness >= 0):
@@ -194,12 +191,28 @@ class RigidityEnergy:
             colour = greedy_colours(coupling)
             self.colours = [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
             self.colour_coupling = [self.coupling[members] for members in self.colours]
-            self.previous = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+            self._previous = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        if isinstance(local_step, RotationKernel) and local_step.dtype == "float64":
+            self.kernel = LocalGlobalKernel(local_step.engine, owner, term_edges, rest_edges, term_weights,
+                                            self.edges_to_rotations, self.coupling, colour)
+
+    @property
+    def previous(self):
+        """``(V, 3, 3)`` the smooth-rotation term's last rotations, transposed (``R_r^T``), where
+        its local step starts from: on the device of :attr:`kernel` where there is one."""
+        return self._previous if self.kernel is None else self.kernel.read_rotations()
+
+    @previous.setter
+    def previous(self, rotations):
+        if self.kernel is None:
+            self._previous = rotations
+        else:
+            self.kernel.write_rotations(rotations)
 
     def start(self, rotation):
         """Before a solve: the smooth-rotation term's rotations all set to ``rotation`` (the start's)."""
         if self.coupling is not None:
-            self.previous = np.broadcast_to(rotation.T, self.previous.shape).copy()
+            self.previous = np.broadcast_to(rotation.T, (self.n_rotations, 3, 3)).copy()
 
     def rotations(self, positions):
         """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
@@ -236,8 +249,7 @@ class RigidityEnergy:
         and the smooth-rotation term of the rotations (0 without one). On the device of
         :attr:`kernel` where there is one; these sparse products are its NumPy twin."""
         if self.kernel is not None:
-            rhs, stretch = self.kernel(positions, rotate)
-            return rhs, stretch, 0.0
+            return self.kernel(positions, rotate)
         stretch = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
         if not rotate:
             return None, stretch, 0.0

@@ -7,11 +7,14 @@ from scipy import sparse
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ..backend.engine import NUMPY, resolve_device
-from ..backend.kernel_host import KernelHost
+from ..backend.kernel_host import KernelHost, lane_padded
 
 #: The most Newton steps of the kernel's eigenvalue (it stops at rounding: 1 for a scaled rotation,
 #: 7-8 for ARAP's covariances on a surface, near rank 2, about 5-10 for a random covariance).
 NEWTON_STEPS = 50
+#: Work-items a work-group in :class:`LocalGlobalKernel` (global sizes padded to it): left to PoCL,
+#: sizes like 40,962 got groups of their small divisors and the kernels took 1.5-2x as long.
+GROUP = 32
 
 
 def best_rotations(covariances):
@@ -63,15 +66,22 @@ class RotationKernel(KernelHost):
 
 class LocalGlobalKernel(KernelHost):
     """ARAP's local step with the products around it on an OpenCL device, in float64:
-    ``kernel(positions)`` gives the global step's right-hand side ``(V, 3)`` and the stretch
-    ``sum w |p_a - p_b|^2`` for ``positions`` ``(V, 3)``. Per rotation it sums its terms'
-    covariance, takes the closest rotation (:class:`RotationKernel`'s code, ``lanes`` rotations a
-    work-item) and keeps it on the device; per vertex it sums the right-hand side from them, so the
-    host sees neither the covariances nor the rotations. Both run in the reverse Cuthill-McKee order
-    of the vertices (SciPy's; rotations by their first vertex in it), so that neighbouring
-    work-items read neighbouring memory: on the shared bunny, whose file order is scattered, the
-    step takes 40-50 % less time than in the file's order. The NumPy twin is :meth:`RigidityEnergy.step
-    <spacedeform.editing.arap.RigidityEnergy.step>` with :func:`best_rotations`.
+    ``kernel(positions)`` gives the global step's right-hand side ``(V, 3)``, the stretch
+    ``sum w |p_a - p_b|^2`` for ``positions`` ``(V, 3)`` and the smooth-rotation term. Per
+    rotation it sums its terms' covariance, takes the closest rotation (:class:`RotationKernel`'s
+    code, ``lanes`` rotations a work-item) and keeps it on the device; per vertex it sums the
+    right-hand side from them, so the host sees neither the covariances nor the rotations. Both
+    run in the reverse Cuthill-McKee order of the vertices (SciPy's; rotations by their first
+    vertex in it), so that neighbouring work-items read neighbouring memory: on the shared bunny,
+    whose file order is scattered, the step takes 40-50 % less time than in the file's order.
+
+    With a ``coupling`` (Levi & Gotsman's smooth-rotation term) the rotations stay on the device
+    across calls and the local step goes one colour class after another (the rotations ordered by
+    class, by place within one), each rotation the closest to its covariance plus the pull
+    ``2 sum_j c_ij R_j`` of its coupled rotations, written in place, with its share of the term
+    ``sum c_ij |R_i - R_j|^2`` (its pairs with the classes before). The NumPy twin is
+    :meth:`RigidityEnergy.step <spacedeform.editing.arap.RigidityEnergy.step>` with
+    :func:`best_rotations`.
 
     Parameters
     ----------
@@ -87,18 +97,27 @@ class LocalGlobalKernel(KernelHost):
         Each term's weight ``w``.
     edges_to_rotations : (V, 3 R) scipy.sparse.csr_matrix
         The right-hand side's matrix (rows sorted), as :class:`~spacedeform.editing.arap.RigidityEnergy` builds it.
+    coupling : (R, R) scipy.sparse.csr_matrix, optional
+        The smooth-rotation term's weights ``c_ij`` (symmetric, no diagonal).
+    colour : (R,) int, optional
+        With ``coupling``: each rotation's colour class (no two coupled rotations in one), the
+        classes updated in increasing colour.
     """
 
-    def __init__(self, engine, owner, ends, rest_edges, weights, edges_to_rotations):
+    def __init__(self, engine, owner, ends, rest_edges, weights, edges_to_rotations, coupling=None, colour=None):
         import pyopencl as cl
 
         super().__init__(engine, "float64")
         program = engine.program("rotations", self.dtype, NEWTON_STEPS=NEWTON_STEPS)
         self.local_step, self.rhs_step = cl.Kernel(program, "arap_local_step"), cl.Kernel(program, "arap_rhs")
+        self.smooth_step = cl.Kernel(program, "arap_smooth_local_step")
+        self.group = min([GROUP] + [kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
+                                                               engine.device)
+                                    for kernel in (self.local_step, self.rhs_step, self.smooth_step)])
         self.n_vertices, width = edges_to_rotations.shape
         self.n_rotations = width // 3
         # the vertices in reverse Cuthill-McKee order (order[i]: the vertex in place i), the
-        # rotations by the place of one of their terms' vertices
+        # rotations by colour class, then by the place of one of their terms' vertices
         graph = sparse.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
                                   shape=(self.n_vertices, self.n_vertices)).tocsr()
         self.order = reverse_cuthill_mckee(graph + graph.T, symmetric_mode=True).astype(np.int64)
@@ -106,8 +125,11 @@ class LocalGlobalKernel(KernelHost):
         place[self.order] = np.arange(self.n_vertices)
         anchor = np.full(self.n_rotations, self.n_vertices)
         anchor[owner] = place[ends[:, 0]]
-        rotation_place = np.empty(self.n_rotations, dtype=np.int64)
-        rotation_place[np.argsort(anchor, kind="stable")] = np.arange(self.n_rotations)
+        colour = np.zeros(self.n_rotations, dtype=np.int64) if coupling is None else np.asarray(colour)
+        rotation_order = np.lexsort((anchor, colour))
+        self.rotation_place = np.empty(self.n_rotations, dtype=np.int64)
+        self.rotation_place[rotation_order] = np.arange(self.n_rotations)
+        rotation_place = self.rotation_place
         owner, ends = rotation_place[owner], place[ends]
         # the terms of one rotation on one edge (a spoke in two triangles) as one, summing their
         # weights, each edge from its lower end (w e (p_a - p_b)^T is the same from either end):
@@ -136,27 +158,75 @@ class LocalGlobalKernel(KernelHost):
         self.rotations = cl.Buffer(engine.context, flags, 72 * max(1, self.n_rotations))
         self.stretch = cl.Buffer(engine.context, flags, 8 * max(1, self.n_rotations))
         self.rhs = cl.Buffer(engine.context, flags, 24 * self.n_vertices)
+        self.coupling = None
+        if coupling is not None:
+            # the coupling's rows and columns in the rotations' order, and each class's range of them
+            ordered = sparse.csr_matrix(coupling)[rotation_order][:, rotation_order]
+            ordered.sort_indices()
+            self.class_start = np.searchsorted(colour[rotation_order], np.arange(colour.max() + 2)).tolist()
+            # (one more entry at the end, unread: no empty buffer where nothing is coupled)
+            self.coupling = [self.constant(ordered.indptr, np.int32),
+                             self.constant(np.append(ordered.indices, 0), np.int32),
+                             self.constant(np.append(ordered.data, 0.0))]
+            self.roughness = cl.Buffer(engine.context, flags, 8 * max(1, self.n_rotations))
+            self.write_rotations(np.broadcast_to(np.eye(3), (self.n_rotations, 3, 3)))
+
+    def read_rotations(self):
+        """``(R, 3, 3)`` float64: the rotations on the device (as the local step leaves them, the
+        transposes ``R_r^T``), in the caller's order."""
+        import pyopencl as cl
+
+        rotations = np.empty((self.n_rotations, 3, 3))
+        cl.enqueue_copy(self.engine.queue, rotations, self.rotations)
+        return np.take(rotations, self.rotation_place, axis=0)
+
+    def write_rotations(self, rotations):
+        """Put ``rotations`` ``(R, 3, 3)`` (in the caller's order) on the device, where the
+        smooth-rotation local step starts from them."""
+        import pyopencl as cl
+
+        ordered = np.empty((self.n_rotations, 3, 3))
+        ordered[self.rotation_place] = rotations
+        cl.enqueue_copy(self.engine.queue, self.rotations, ordered)
+        self.engine.queue.finish()
+
+    def launch(self, kernel, items, *args):
+        """Run ``kernel`` on ``items`` work-items (padded to whole groups of :attr:`group`: the
+        kernels leave the padding alone)."""
+        kernel(self.engine.queue, (lane_padded(items, self.group),), (self.group,), *args)
 
     def __call__(self, positions, rotate=True):
-        """``(rhs, stretch)``: the right-hand side ``(V, 3)`` float64 (None without ``rotate``) and
-        the stretch (float) for ``positions`` ``(V, 3)``."""
+        """``(rhs, stretch, roughness)``: the right-hand side ``(V, 3)`` float64 (None without
+        ``rotate``), the stretch (float) for ``positions`` ``(V, 3)`` and the smooth-rotation term
+        of the new rotations (0.0 without a coupling or without ``rotate``)."""
         import pyopencl as cl
 
         queue = self.engine.queue
         term_start, ends, rest, row_start, block_rotation, coefficients, vertex = self.buffers
         cl.enqueue_copy(queue, self.positions, np.take(np.asarray(positions, dtype=np.float64), self.order, axis=0))
-        self.local_step(queue, (-(-self.n_rotations // self.lanes),), None, term_start, ends, rest, self.positions,
+        if rotate and self.coupling is not None:
+            for begin, end in zip(self.class_start[:-1], self.class_start[1:]):
+                if end > begin:
+                    self.launch(self.smooth_step, -(-(end - begin) // self.lanes), term_start, ends, rest,
+                                self.positions, *self.coupling, self.rotations, self.stretch, self.roughness,
+                                np.int32(begin), np.int32(end))
+        else:
+            self.launch(self.local_step, -(-self.n_rotations // self.lanes), term_start, ends, rest, self.positions,
                         self.rotations, self.stretch, np.int32(self.n_rotations), np.int32(rotate))
         stretch = np.empty(self.n_rotations)
         cl.enqueue_copy(queue, stretch, self.stretch)
-        rhs = None
+        rhs, roughness = None, 0.0
+        if rotate and self.coupling is not None:
+            per_rotation = np.empty(self.n_rotations)
+            cl.enqueue_copy(queue, per_rotation, self.roughness)
+            roughness = float(per_rotation.sum())
         if rotate:
-            self.rhs_step(queue, (self.n_vertices,), None, row_start, block_rotation, coefficients, vertex,
-                          self.rotations, self.rhs, np.int32(self.n_vertices))
+            self.launch(self.rhs_step, self.n_vertices, row_start, block_rotation, coefficients, vertex,
+                        self.rotations, self.rhs, np.int32(self.n_vertices))
             rhs = np.empty((self.n_vertices, 3))
             cl.enqueue_copy(queue, rhs, self.rhs)
         queue.finish()
-        return rhs, float(stretch.sum())
+        return rhs, float(stretch.sum()), roughness
 
 
 def rotation_solver(device=None, dtype="float64"):
