@@ -572,43 +572,61 @@ class ScratchWriter(_Writer):
 
 class E57Writer(_Writer):
     """E57 output: one scan per input scan (its name and pose), points in the scan's own frame (the
-    pose undone), written through pye57 to a scratch file when the scan's last chunk arrives, then
-    copied into the atomic output. Memory: one scan (libE57 takes a scan's points in one call)."""
+    pose undone). Each scan's rows go to scratch files on disk, beside the output, as their chunks
+    arrive; once its last chunk is in, they are memory-mapped and written through pye57 (which copies
+    them to libE57 in blocks of 5 million points), so the process's own memory stays bounded by the
+    chunk and those blocks whatever the scan's size. The E57 file itself is written beside the output,
+    then copied into the atomic output."""
 
     def __enter__(self):
         import pye57
 
         super().__enter__()
-        self._scratch = _scratch_dir()
+        self._scratch = tempfile.mkdtemp(prefix=".spacedeform-e57-", dir=os.path.dirname(os.path.abspath(self.path)))
         self._scratch_file = os.path.join(self._scratch, "out.e57")
         self._e57 = pye57.E57(self._scratch_file, mode="w")
-        self._pending, self._scan = [], 0
+        self._scan, self._rows, self._dtypes = 0, 0, {}
         return self
 
     def __call__(self, cloud):
-        self._pending.append(cloud)
         self.written += len(cloud)
         scans = np.asarray(cloud.attributes["scan"])
-        while self._scan < len(self.reader.scans) and len(scans) and scans[-1] > self._scan:
-            self._write_scan()
+        for index in np.unique(scans):          # the chunks come in scan order
+            while self._scan < index:
+                self._write_scan()
+            self._append(cloud, scans == index)
+
+    def _append(self, cloud, rows):
+        """The rows ``rows`` of ``cloud`` (of the current scan) appended to the scan's scratch files."""
+        header, _ = self.reader.scans[self._scan]
+        rotation = np.asarray(header.rotation_matrix, np.float64)
+        offset = cloud.points[rows] - np.asarray(header.translation, np.float64)
+        data = {axis: offset[:, 0] * rotation[0, k] + offset[:, 1] * rotation[1, k] + offset[:, 2] * rotation[2, k]
+                for k, axis in enumerate(("cartesianX", "cartesianY", "cartesianZ"))}
+        for field, name in E57_FIELDS.items():
+            if name in cloud.attributes:
+                data[field] = np.asarray(cloud.attributes[name])[rows]
+        for field, values in data.items():
+            self._dtypes.setdefault(field, values.dtype)
+            with open(os.path.join(self._scratch, field), "ab") as handle:
+                handle.write(np.ascontiguousarray(values, dtype=self._dtypes[field]).tobytes())
+        self._rows += int(rows.sum())
 
     def _write_scan(self):
-        index = self._scan
-        header, _ = self.reader.scans[index]
-        rows = [(c.points[c.attributes["scan"] == index],
-                 {k: v[c.attributes["scan"] == index] for k, v in c.attributes.items()}) for c in self._pending]
-        self._pending = [c for c in self._pending if (c.attributes["scan"] > index).any()]
-        points = np.vstack([p for p, _ in rows]) if rows else np.zeros((0, 3))
-        rotation = np.asarray(header.rotation_matrix, np.float64)
-        offset = points - np.asarray(header.translation, np.float64)
-        local = np.column_stack([offset[:, 0] * rotation[0, k] + offset[:, 1] * rotation[1, k]
-                                 + offset[:, 2] * rotation[2, k] for k in range(3)])
-        data = {axis: local[:, i] for i, axis in enumerate(("cartesianX", "cartesianY", "cartesianZ"))}
-        for field, name in E57_FIELDS.items():
-            if rows and name in rows[0][1]:
-                data[field] = np.concatenate([a[name] for _, a in rows])
+        header, _ = self.reader.scans[self._scan]
+        data = {}
+        for field, dtype in self._dtypes.items():
+            path = os.path.join(self._scratch, field)
+            data[field] = (np.memmap(path, dtype=dtype, mode="r", shape=(self._rows,)) if self._rows
+                           else np.zeros(0, dtype=dtype))
+        if not data:
+            data = {axis: np.zeros(0) for axis in ("cartesianX", "cartesianY", "cartesianZ")}
         self._e57.write_scan_raw(data, name=header["name"].value(), rotation=header.rotation,
                                  translation=header.translation)
+        del data
+        for field in self._dtypes:
+            os.remove(os.path.join(self._scratch, field))
+        self._dtypes, self._rows = {}, 0
         self._scan += 1
 
     def finish(self):
