@@ -224,6 +224,18 @@ def _chunk_views(storage, column, count):
     return planes[0].T, tuple(planes[k].T for k in (1, 2, 3))
 
 
+def _host(points, cage, dtype, engine, gradients):
+    """``(local_points, local_vertices, host)``: the points and cage in the cage's normalized frame, and the
+    kernel (or, for ``device="numpy"``, the twin) that evaluates them."""
+    local_points, local_vertices = normalized_cage_frame(cage, points)
+    if engine == NUMPY:
+        return local_points, local_vertices, MeanValueTwin(local_vertices, cage.triangles, gradients=gradients,
+                                                           scale=cage.scale)
+    return local_points, local_vertices, MeanValueKernel(engine, local_vertices, cage.triangles,
+                                                         canonical_dtype(dtype), gradients=gradients,
+                                                         scale=cage.scale)
+
+
 def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, progress=True, out=None,
                              gradients=False):
     """Mean value coordinates chunk by chunk: yields :data:`Chunk` ``(start, stop, weights, gradients,
@@ -240,11 +252,7 @@ def mean_value_weight_chunks(points, cage, *, dtype="float32", device=None, prog
     points = as_query_points(points)
     dtype = canonical_dtype(dtype)
     engine = resolve_device(device)
-    local_points, local_vertices = normalized_cage_frame(cage, points)
-    if engine == NUMPY:
-        host = MeanValueTwin(local_vertices, cage.triangles, gradients=gradients, scale=cage.scale)
-    else:
-        host = MeanValueKernel(engine, local_vertices, cage.triangles, dtype, gradients=gradients, scale=cage.scale)
+    local_points, local_vertices, host = _host(points, cage, dtype, engine, gradients)
     chunk = min(host.chunk_points, lane_padded(max(len(points), 1), host.lanes))       # no points: no chunk
     # Without gradients each chunk is computed into storage of its own size: a kernel writing
     # rows as long as the whole point set thrashes the TLB (measured 1.7x slower at 1e6 points),
@@ -323,14 +331,8 @@ def mean_value_positions(points, cage, posed, *, dtype="float32", device=None, p
     (n, 3) ndarray of float64
     """
     points = as_query_points(points)
-    dtype = canonical_dtype(dtype)
-    engine = resolve_device(device)
-    local_points, local_vertices = normalized_cage_frame(cage, points)
+    local_points, _, host = _host(points, cage, dtype, resolve_device(device), False)
     offsets = np.asarray(posed, dtype=np.float64) - cage.centre
-    if engine == NUMPY:
-        host = MeanValueTwin(local_vertices, cage.triangles, gradients=False, scale=cage.scale)
-    else:
-        host = MeanValueKernel(engine, local_vertices, cage.triangles, dtype, scale=cage.scale)
     moved = np.empty((len(points), 3))
     with progress_bar(len(points), "mean value coordinates", progress) as bar:
         for start in range(0, len(points), host.position_chunk_points):

@@ -375,7 +375,25 @@ def _vt(type_name, value):
     return type_name.type.pythonClass.FromNumpy(array)
 
 
-class AnimationWriter:
+class _StageWriter:
+    """What the USD writers share: the output path (a USD extension, checked), and use as a context
+    manager that writes (:meth:`close`) only when its block did not raise."""
+
+    def __init__(self, path):
+        import_pxr()
+        self.path = os.fspath(path)
+        if os.path.splitext(self.path)[1].lower() not in USD_EXTENSIONS:
+            raise GeometryFileError(self.path, f"a USD file is named {', '.join(USD_EXTENSIONS)}")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, trace):
+        if kind is None:
+            self.close()
+
+
+class AnimationWriter(_StageWriter):
     """One prim written frame by frame (time samples) into a USD file, atomically when closed.
 
     Parameters
@@ -390,23 +408,14 @@ class AnimationWriter:
     """
 
     def __init__(self, path, *, metadata=None):
-        Usd, _, _, _, _ = import_pxr()
-        self.path = os.fspath(path)
-        if os.path.splitext(self.path)[1].lower() not in USD_EXTENSIONS:
-            raise GeometryFileError(self.path, f"a USD file is named {', '.join(USD_EXTENSIONS)}")
+        super().__init__(path)
+        Usd = import_pxr()[0]
         self.metadata = None if metadata is None else dict(metadata)
         self.stage = Usd.Stage.CreateInMemory()
         self.prim = None
         self.times = []
         self._first = {}
         self._varying = set()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, error, trace):
-        if kind is None:
-            self.close()
 
     def add(self, geometry, time=None):
         """Write ``geometry`` (PointCloud or TriangleMesh) at ``time`` (a time code; None: the default time)."""
@@ -577,7 +586,7 @@ _VECTOR_ROLES = {"covariant": "Normal", "covariant normalize": "Normal", "contra
                  "contravariant absolute": "Point"}
 
 
-class VolumeAnimationWriter:
+class VolumeAnimationWriter(_StageWriter):
     """A ``UsdVolVolume`` prim written frame by frame: one ``OpenVDBAsset`` field per grid, whose
     ``filePath`` names a .vdb file per time sample (relative to the USD file), as Houdini and Blender
     write VDB sequences; written atomically when closed. The .vdb files are written by the caller.
@@ -595,19 +604,9 @@ class VolumeAnimationWriter:
     """
 
     def __init__(self, path, *, metadata=None, prim=None):
-        import_pxr()
-        self.path = os.fspath(path)
-        if os.path.splitext(self.path)[1].lower() not in USD_EXTENSIONS:
-            raise GeometryFileError(self.path, f"a USD file is named {', '.join(USD_EXTENSIONS)}")
+        super().__init__(path)
         self.metadata, self.prim = metadata, prim or DEFAULT_PRIM
         self.frames = {}      # time -> (file, [(grid name, class, value type, vector type)], world box)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, error, trace):
-        if kind is None:
-            self.close()
 
     def add(self, file, time=None):
         """Name the .vdb ``file`` (already written) at ``time`` (a time code; None: the default time); its
