@@ -96,9 +96,9 @@ inline void best_rotation_lanes(const realv *m, realv *r)
     r[6] = (REAL)2 * (x1 * z - w * y); r[7] = (REAL)2 * (y * z + w * x1); r[8] = (REAL)1 - (REAL)2 * (x1 * x1 + y * y);
 }
 
-// The rotations of the LANES covariances in lanes[k * LANES + l] (entry k of lane l), written to
-// rotations[9 * (first + l) + k] for the lanes below n, and left in `lanes` in the same layout.
-inline void store_rotations(REAL *lanes, __global REAL *rotations, const int first, const int n)
+// The rotations of the LANES covariances in lanes[k * LANES + l] (entry k of lane l), left in
+// `lanes` in the same layout.
+inline void rotate_lanes(REAL *lanes)
 {
     realv m[9], r[9];
     for (int k = 0; k < 9; ++k)
@@ -106,6 +106,12 @@ inline void store_rotations(REAL *lanes, __global REAL *rotations, const int fir
     best_rotation_lanes(m, r);
     for (int k = 0; k < 9; ++k)
         vstorev(r[k], 0, lanes + k * LANES);
+}
+
+// rotate_lanes, the rotations also written to rotations[9 * (first + l) + k] for the lanes below n.
+inline void store_rotations(REAL *lanes, __global REAL *rotations, const int first, const int n)
+{
+    rotate_lanes(lanes);
     for (int l = 0; l < LANES && first + l < n; ++l)
         for (int k = 0; k < 9; ++k)
             rotations[9 * (size_t)(first + l) + k] = lanes[k * LANES + l];
@@ -170,19 +176,22 @@ __kernel void arap_local_step(__global const int *term_start, __global const int
         store_rotations(lanes, rotations, first, n);
 }
 
-// The smooth-rotation local step (Levi & Gotsman 2015) for one colour class, the rotations
-// begin .. end (no two of them coupled; the classes before it below begin), LANES a work-item: for
-// rotation k, the covariance of its terms plus the pull 2 sum_j c_kj R_j of its coupled rotations
-// (the CSR row coupling_start[k] .. coupling_start[k + 1] of rotation indices and weights c, read from
+// The smooth-rotation local step (Levi & Gotsman 2015) for one colour class, the places
+// begin .. end of the sweep (members[i]: the rotation in place i; no two of a class coupled), LANES
+// a work-item: for place i, the covariance of its terms (stored in the sweep's order) plus the pull
+// 2 sum_j c_ij R_j of its coupled rotations (the CSR row coupling_start[i] .. coupling_start[i + 1]
+// of rotations and weights c, those of the classes before first, up to earlier_end[i]; read from
 // `rotations`: this sweep's for the classes before, the last sweep's for those after), the closest
-// rotation, written in place; its stretch; and roughness[k] = 2 sum_j c_kj |R_k - R_j|_F^2 over the
-// classes before (final by then), so that the sum over k, once every class has run, is the
-// smooth-rotation term sum_k sum_j c_kj |R_k - R_j|^2 (c symmetric). The NumPy twin is
-// RigidityEnergy.rotations_for's colour loop and RigidityEnergy.roughness.
+// rotation, written in place; its stretch; and roughness[i] = 2 sum_j c_ij |R_i - R_j|_F^2 over the
+// classes before (final by then), so that the sum, once every class has run, is the smooth-rotation
+// term sum_i sum_j c_ij |R_i - R_j|^2 (c symmetric). The rotations stay in the vertices' order, so
+// that coupled rotations, and the right-hand side's, lie near each other in memory. The NumPy twin
+// is RigidityEnergy.rotations_for's colour loop and RigidityEnergy.roughness.
 __kernel void arap_smooth_local_step(__global const int *term_start, __global const int2 *ends,
                                      __global const real4 *rest, __global const REAL *positions,
-                                     __global const int *coupling_start, __global const int *coupling_rotation,
-                                     __global const REAL *coupling_weight, __global REAL *rotations,
+                                     __global const int *coupling_start, __global const int *earlier_end,
+                                     __global const int *coupling_rotation, __global const REAL *coupling_weight,
+                                     __global const int *members, __global REAL *rotations,
                                      __global REAL *stretch, __global REAL *roughness, const int begin,
                                      const int end)
 {
@@ -192,38 +201,38 @@ __kernel void arap_smooth_local_step(__global const int *term_start, __global co
     REAL lanes[9 * LANES];
     for (int l = 0; l < LANES; ++l) {
         REAL m[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-        const int k = first + l;
-        if (k < end) {
-            stretch[k] = term_covariance(k, term_start, ends, rest, positions, m);
-            const int last = coupling_start[k + 1];
-            for (int c = coupling_start[k]; c < last; ++c) {
+        const int i = first + l;
+        if (i < end) {
+            stretch[i] = term_covariance(i, term_start, ends, rest, positions, m);
+            const int last = coupling_start[i + 1];
+            for (int c = coupling_start[i]; c < last; ++c) {
                 const REAL pull = (REAL)2 * coupling_weight[c];
                 __global const REAL *r = rotations + 9 * (size_t)coupling_rotation[c];
-                for (int i = 0; i < 9; ++i)
-                    m[i] += pull * r[i];
+                for (int e = 0; e < 9; ++e)
+                    m[e] += pull * r[e];
             }
         }
-        for (int i = 0; i < 9; ++i)
-            lanes[i * LANES + l] = m[i];
+        for (int e = 0; e < 9; ++e)
+            lanes[e * LANES + l] = m[e];
     }
-    store_rotations(lanes, rotations, first, end);
+    rotate_lanes(lanes);
     for (int l = 0; l < LANES && first + l < end; ++l) {
-        const int k = first + l;
+        const int i = first + l;
+        __global REAL *own = rotations + 9 * (size_t)members[i];
+        for (int e = 0; e < 9; ++e)
+            own[e] = lanes[e * LANES + l];
         REAL sum = 0;
-        const int last = coupling_start[k + 1];
-        for (int c = coupling_start[k]; c < last; ++c) {
-            const int j = coupling_rotation[c];
-            if (j < begin) {
-                __global const REAL *r = rotations + 9 * (size_t)j;
-                REAL squared = 0;
-                for (int i = 0; i < 9; ++i) {
-                    const REAL d = lanes[i * LANES + l] - r[i];
-                    squared += d * d;
-                }
-                sum += coupling_weight[c] * squared;
+        const int last = earlier_end[i];
+        for (int c = coupling_start[i]; c < last; ++c) {
+            __global const REAL *r = rotations + 9 * (size_t)coupling_rotation[c];
+            REAL squared = 0;
+            for (int e = 0; e < 9; ++e) {
+                const REAL d = lanes[e * LANES + l] - r[e];
+                squared += d * d;
             }
+            sum += coupling_weight[c] * squared;
         }
-        roughness[k] = (REAL)2 * sum;
+        roughness[i] = (REAL)2 * sum;
     }
 }
 

@@ -76,8 +76,8 @@ class LocalGlobalKernel(KernelHost):
     whose file order is scattered, the step takes 40-50 % less time than in the file's order.
 
     With a ``coupling`` (Levi & Gotsman's smooth-rotation term) the rotations stay on the device
-    across calls and the local step goes one colour class after another (the rotations ordered by
-    class, by place within one), each rotation the closest to its covariance plus the pull
+    across calls and the local step goes one colour class after another (its terms and coupling
+    rows stored class after class, the rotations in the vertices' order), each rotation the closest to its covariance plus the pull
     ``2 sum_j c_ij R_j`` of its coupled rotations, written in place, with its share of the term
     ``sum c_ij |R_i - R_j|^2`` (its pairs with the classes before). The NumPy twin is
     :meth:`RigidityEnergy.step <spacedeform.editing.arap.RigidityEnergy.step>` with
@@ -117,7 +117,10 @@ class LocalGlobalKernel(KernelHost):
         self.n_vertices, width = edges_to_rotations.shape
         self.n_rotations = width // 3
         # the vertices in reverse Cuthill-McKee order (order[i]: the vertex in place i), the
-        # rotations by colour class, then by the place of one of their terms' vertices
+        # rotations by the place of one of their terms' vertices; the local step sweeps them in
+        # that order, or with a coupling class after class (members[i]: the rotation in sweep
+        # place i), and its terms and coupling rows are stored in the sweep's order, read straight
+        # through
         graph = sparse.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
                                   shape=(self.n_vertices, self.n_vertices)).tocsr()
         self.order = reverse_cuthill_mckee(graph + graph.T, symmetric_mode=True).astype(np.int64)
@@ -125,12 +128,15 @@ class LocalGlobalKernel(KernelHost):
         place[self.order] = np.arange(self.n_vertices)
         anchor = np.full(self.n_rotations, self.n_vertices)
         anchor[owner] = place[ends[:, 0]]
-        colour = np.zeros(self.n_rotations, dtype=np.int64) if coupling is None else np.asarray(colour)
-        rotation_order = np.lexsort((anchor, colour))
+        rotation_order = np.argsort(anchor, kind="stable")
         self.rotation_place = np.empty(self.n_rotations, dtype=np.int64)
         self.rotation_place[rotation_order] = np.arange(self.n_rotations)
         rotation_place = self.rotation_place
-        owner, ends = rotation_place[owner], place[ends]
+        colour = np.zeros(self.n_rotations, dtype=np.int64) if coupling is None else np.asarray(colour)[rotation_order]
+        members = np.argsort(colour, kind="stable")
+        sweep_place = np.empty_like(members)
+        sweep_place[members] = np.arange(self.n_rotations)
+        owner, ends = sweep_place[rotation_place[owner]], place[ends]
         # the terms of one rotation on one edge (a spoke in two triangles) as one, summing their
         # weights, each edge from its lower end (w e (p_a - p_b)^T is the same from either end):
         # half the terms of "spokes" to read
@@ -160,14 +166,19 @@ class LocalGlobalKernel(KernelHost):
         self.rhs = cl.Buffer(engine.context, flags, 24 * self.n_vertices)
         self.coupling = None
         if coupling is not None:
-            # the coupling's rows and columns in the rotations' order, and each class's range of them
-            ordered = sparse.csr_matrix(coupling)[rotation_order][:, rotation_order]
-            ordered.sort_indices()
-            self.class_start = np.searchsorted(colour[rotation_order], np.arange(colour.max() + 2)).tolist()
+            # the coupling's rows in the sweep's order, its columns the rotations' places, each
+            # row's pairs with the classes before its own first (up to earlier_end); each class's
+            # range of the sweep
+            ordered = sparse.csr_matrix(coupling)[rotation_order][:, rotation_order][members].tocoo()
+            earlier = colour[ordered.col] < colour[members[ordered.row]]
+            by_row = np.lexsort((ordered.col, ~earlier, ordered.row))
+            row_start = np.concatenate([[0], np.cumsum(np.bincount(ordered.row, minlength=self.n_rotations))])
+            earlier_end = row_start[:-1] + np.bincount(ordered.row[earlier], minlength=self.n_rotations)
+            self.class_start = np.searchsorted(colour[members], np.arange(colour.max() + 2)).tolist()
             # (one more entry at the end, unread: no empty buffer where nothing is coupled)
-            self.coupling = [self.constant(ordered.indptr, np.int32),
-                             self.constant(np.append(ordered.indices, 0), np.int32),
-                             self.constant(np.append(ordered.data, 0.0))]
+            self.coupling = [self.constant(row_start, np.int32), self.constant(earlier_end, np.int32),
+                             self.constant(np.append(ordered.col[by_row], 0), np.int32),
+                             self.constant(np.append(ordered.data[by_row], 0.0)), self.constant(members, np.int32)]
             self.roughness = cl.Buffer(engine.context, flags, 8 * max(1, self.n_rotations))
             self.write_rotations(np.broadcast_to(np.eye(3), (self.n_rotations, 3, 3)))
 
@@ -203,7 +214,9 @@ class LocalGlobalKernel(KernelHost):
 
         queue = self.engine.queue
         term_start, ends, rest, row_start, block_rotation, coefficients, vertex = self.buffers
-        cl.enqueue_copy(queue, self.positions, np.take(np.asarray(positions, dtype=np.float64), self.order, axis=0))
+        # one wait a call: the copies do not block, and the host arrays live until queue.finish()
+        ordered = np.take(np.asarray(positions, dtype=np.float64), self.order, axis=0)
+        cl.enqueue_copy(queue, self.positions, ordered, is_blocking=False)
         if rotate and self.coupling is not None:
             for begin, end in zip(self.class_start[:-1], self.class_start[1:]):
                 if end > begin:
@@ -213,20 +226,18 @@ class LocalGlobalKernel(KernelHost):
         else:
             self.launch(self.local_step, -(-self.n_rotations // self.lanes), term_start, ends, rest, self.positions,
                         self.rotations, self.stretch, np.int32(self.n_rotations), np.int32(rotate))
-        stretch = np.empty(self.n_rotations)
-        cl.enqueue_copy(queue, stretch, self.stretch)
-        rhs, roughness = None, 0.0
-        if rotate and self.coupling is not None:
-            per_rotation = np.empty(self.n_rotations)
-            cl.enqueue_copy(queue, per_rotation, self.roughness)
-            roughness = float(per_rotation.sum())
+        stretch, rhs, per_rotation = np.empty(self.n_rotations), None, None
         if rotate:
             self.launch(self.rhs_step, self.n_vertices, row_start, block_rotation, coefficients, vertex,
                         self.rotations, self.rhs, np.int32(self.n_vertices))
             rhs = np.empty((self.n_vertices, 3))
-            cl.enqueue_copy(queue, rhs, self.rhs)
+            cl.enqueue_copy(queue, rhs, self.rhs, is_blocking=False)
+            if self.coupling is not None:
+                per_rotation = np.empty(self.n_rotations)
+                cl.enqueue_copy(queue, per_rotation, self.roughness, is_blocking=False)
+        cl.enqueue_copy(queue, stretch, self.stretch, is_blocking=False)
         queue.finish()
-        return rhs, float(stretch.sum()), roughness
+        return rhs, float(stretch.sum()), 0.0 if per_rotation is None else float(per_rotation.sum())
 
 
 def rotation_solver(device=None, dtype="float64"):
