@@ -305,3 +305,74 @@ def test_preserve_mass_uses_exact_jacobians_at_every_voxel(fog):
     coords = sd.mean_value_coordinates(x, cage, progress=False, gradients=True, dtype="float64")
     det = np.linalg.det(coords.jacobians(posed))
     np.testing.assert_allclose(b[tuple((ijk + 24).T)] * det, a[tuple((ijk + 24).T)], rtol=2e-3, atol=1e-6)
+
+
+def _inverse_maps(grid, posed_of, tolerance):
+    """The inverse map of one grid with and without the lattice interpolation (a float32 CageMap on
+    the default device), and the map."""
+    from spacedeform.deformation.volume import grid as stages
+    from spacedeform.deformation.volume.cage_map import CageMap
+
+    cage, vertices = cage_for(grid)
+    fmap = CageMap(cage, posed_of(vertices), "mvc", dtype="float32", device=None, options={})
+    deformation = stages.GridDeformation(grid, fmap, tolerance=tolerance)
+    leaves = deformation.region()
+    results = {}
+    for interpolate in (True, False):
+        report, start = stages.GridReport(grid.name, "float", "fog"), fmap.evaluations
+        results[interpolate] = stages.inverse_map(leaves, deformation.rest.content, fmap, deformation.transform,
+                                                  tolerance, 12, stages.CHORD_STEPS, report,
+                                                  interpolate=interpolate) + (report,)
+        report.evaluations = fmap.evaluations - start
+    return results, fmap, deformation.transform
+
+
+@pytest.mark.parametrize("curvature, interpolated", [(0.0, "all"), (0.006, "some"), (0.3, "none")])
+def test_interpolated_voxels_are_within_tolerance(fog, curvature, interpolated):
+    """Voxels that keep x interpolated from the lattice (their cell's edge and centre residuals bound the
+    cell's) are within the tolerance when checked one by one, as the voxels that Newton solves: under an
+    affine pose every cell is interpolated, under a strong bend none, in between some; the result is that
+    of the inverse map without interpolation, within the tolerance."""
+    tolerance = 0.01
+    bend = lambda v: v * [1.2, 0.9, 1.0] + curvature * v[:, [0]] ** 2 * [0, 0, 1] + 0.2 * v[:, [1]] * [1, 0, 0]  # noqa: E731
+    results, fmap, transform = _inverse_maps(fog, bend, tolerance)
+    (ijk, x, _, ok, report), (ijk0, x0, _, ok0, report0) = results[True], results[False]
+    np.testing.assert_array_equal(ijk, ijk0)
+    assert ok.all() and ok0.all() and report0.interpolated == 0
+    assert {"all": report.interpolated == len(ijk), "some": 0 < report.interpolated < len(ijk),
+            "none": report.interpolated == 0}[interpolated], (report.interpolated, len(ijk))
+    residual = np.linalg.norm(transform.to_index(fmap(x)) - ijk, axis=1)
+    assert residual.max() < tolerance
+    assert report.max_residual >= residual.max() * (1 - 1e-9)   # the reported bound is no lower than the truth
+    if interpolated != "none":
+        assert report.evaluations < report0.evaluations
+    np.testing.assert_array_less(np.linalg.norm(transform.to_index(x) - transform.to_index(x0), axis=1),
+                                 2 * tolerance)
+
+
+def test_interpolation_bounds_catch_a_fold_inside_a_cell():
+    """A map that bends within one lattice cell (a quadratic inverse: the edge midpoints see it) is not
+    accepted at a tolerance below its interpolation error, and is at a looser one."""
+    from spacedeform.deformation.volume.grid import interpolation_bounds
+    from spacedeform.deformation.volume.keys import CORNERS, LATTICE
+    from spacedeform.deformation.volume.transform import IndexTransform
+
+    class Quadratic:   # f^-1(y) = y + c (y_x^2, 0, 0) in index space, f its exact inverse
+        c = 0.01
+
+        def __call__(self, x):
+            u = x[:, 0]
+            y = x.copy()
+            y[:, 0] = (-1 + np.sqrt(1 + 4 * self.c * u)) / (2 * self.c)
+            return y
+
+    grid = pyopenvdb.FloatGrid()
+    transform = IndexTransform(grid)
+    cells = np.array([[0, 0, 0], [4, 8, 0], [40, 0, 4]])
+    nodes = (cells[:, None, :] + LATTICE * CORNERS[None]).reshape(-1, 3).astype(np.float64)
+    node_x = nodes + Quadratic.c * nodes[:, [0]] ** 2 * [1, 0, 0]
+    bounds = interpolation_bounds(cells, np.arange(len(nodes)).reshape(-1, 8), node_x, Quadratic(), transform)
+    # the error of interpolating c y^2 over a cell of width 4 is c * 4 = 0.04 in x at the midpoint; in y
+    # (f' = 1 / (1 + 2 c y)) it is that over 1 + 2 c y_mid
+    expected = Quadratic.c * LATTICE ** 2 / 4 / (1 + 2 * Quadratic.c * (cells[:, 0] + LATTICE / 2))
+    np.testing.assert_allclose(bounds, expected, rtol=0.05)

@@ -7,7 +7,7 @@ import numpy as np
 from ...backend.memory import check_memory
 from ...geometry.volume import grid_kind
 from .inside import inside_rest_cage
-from .keys import CELL, CORNERS, LATTICE, LEAF, box_keys, in_sorted, linear_keys
+from .keys import CELL, CORNERS, LATTICE, LEAF, box_keys, in_sorted, linear_keys, unlinear_keys
 from .level_set import rebuild_level_set
 from .newton import CHORD_STEPS, inverse, matvec, newton
 from .report import GridReport, OutsideCageWarning
@@ -20,6 +20,13 @@ from .transform import IndexTransform
 VOXEL_OFFSETS = np.stack(np.meshgrid(*(np.arange(LATTICE),) * 3, indexing="ij"), -1).reshape(-1, 3)
 VOXEL_WEIGHTS = np.prod(np.where(CORNERS[None] == 1, (VOXEL_OFFSETS / LATTICE)[:, None, :],
                                  1.0 - (VOXEL_OFFSETS / LATTICE)[:, None, :]), axis=2)
+#: The 12 edges of a lattice cell: their end nodes (indices into ``CORNERS``) and the axis each runs along.
+EDGE_ENDS = np.array([(a, b) for a in range(8) for b in range(a + 1, 8)
+                      if np.abs(CORNERS[a] - CORNERS[b]).sum() == 1])
+EDGE_AXES = np.argmax(CORNERS[EDGE_ENDS[:, 1]] != CORNERS[EDGE_ENDS[:, 0]], axis=1)
+#: A lattice cell's voxels take ``x`` interpolated from its nodes, with no evaluation of their own,
+#: where :func:`interpolation_bounds` is at most this fraction of the tolerance.
+INTERPOLATION_MARGIN = 0.5
 #: Peak bytes per output leaf of the active region and lattice stages (keys, lattice cells and nodes, their
 #: Newton state), and per voxel of the inverse map, sampling and output (measured: 460 to 570 in all).
 OUTPUT_LEAF_BYTES, VOXEL_BYTES = 16 << 10, 600
@@ -31,7 +38,7 @@ _OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
 
 #: The report's counters that stages 2-4 fill, summed over the blocks of a grid deformed block by block
 #: (lattice nodes shared by two blocks are counted in each); ``max_residual`` is their maximum.
-BLOCK_COUNTS = ("lattice_nodes", "evaluated", "converged", "not_converged", "inside_tested", "outside_cage",
+BLOCK_COUNTS = ("lattice_nodes", "evaluated", "interpolated", "converged", "not_converged", "inside_tested", "outside_cage",
                 "exact_jacobians", "evaluations")
 
 
@@ -96,7 +103,8 @@ class GridDeformation:
         # where J is used, Newton with exact Jacobians from the first step (J of the last evaluation,
         # at the converged x); otherwise chord steps with the interpolated inverse Jacobian
         ijk, x, exact_j, ok = inverse_map(out_leaves, self.rest.content, self.fmap, self.transform, self.tolerance,
-                                          self.max_iterations, 0 if self.use else CHORD_STEPS, report)
+                                          self.max_iterations, 0 if self.use else CHORD_STEPS, report,
+                                          interpolate=not self.use)
         report.timings["inverse map"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -160,31 +168,67 @@ def active_region(grid, fmap, transform, report, rest):
     return out_leaves, rest.content
 
 
-def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations, chord_steps, report):
+def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations, chord_steps, report,
+                interpolate=False):
     """Stage 2: ``x = f^-1(y)`` at the output voxels that can see content: Newton on the lattice, then at
     the voxels of the cells whose image touches content whose interpolated first guess is near content,
-    with ``chord_steps`` chord steps first. Returns the voxels ``ijk``, their ``x``, ``J`` at the last
-    exact evaluation (NaN where none) and the converged mask."""
+    with ``chord_steps`` chord steps first. With ``interpolate``, the voxels of the cells whose
+    :func:`interpolation_bounds` are within ``INTERPOLATION_MARGIN`` of the tolerance keep the
+    interpolated ``x`` (converged, no Jacobian); the others go through Newton. Returns the voxels
+    ``ijk``, their ``x``, ``J`` at the last exact evaluation (NaN where none) and the converged mask."""
     cells, node_of, node_x, node_j = lattice_map(out_leaves, fmap, transform, tolerance, max_iterations,
                                                  report)
     touches = cells_near_content(transform.to_index(node_x)[node_of], content)
     voxels = int(touches.sum()) * len(VOXEL_OFFSETS)
     check_memory(voxels * VOXEL_BYTES, f"grid {report.name!r}: the inverse map at {voxels:.3g} voxels", ADVICE)
     cells, interpolation = cells[touches], CellInterpolation(node_of[touches])
+    bounds = np.full(len(cells), np.inf)
+    if interpolate:
+        bounds = interpolation_bounds(cells, interpolation.node_of, node_x, fmap, transform)
     ijk = (cells[:, None, :] + VOXEL_OFFSETS[None]).reshape(-1, 3)
     x0 = interpolation(node_x)
     # voxels whose first guess lies near no content keep the background, unevaluated
     kept = np.flatnonzero(content.supports(transform.to_index(x0)) & np.isfinite(x0).all(axis=1))
-    ijk, x0 = ijk[kept], x0[kept]
-    targets = transform.to_world(ijk.astype(np.float64))
+    ijk, x = ijk[kept], x0[kept]
+    voxel_bound = bounds[kept // len(VOXEL_OFFSETS)]
+    held = voxel_bound <= INTERPOLATION_MARGIN * tolerance
+    solved = np.flatnonzero(~held)
+    targets = transform.to_world(ijk[solved].astype(np.float64))
     report.evaluated = len(ijk)
-    chord = InterpolatedInverse(interpolation, inverse(node_j), kept)
-    x, exact_j, ok, residual = newton(fmap, targets, x0, transform.inverse, tolerance, max_iterations,
-                                      jacobian_inverse=chord, chord_steps=chord_steps)
-    report.converged = int(ok.sum())
-    report.not_converged = int((~ok).sum())
-    report.max_residual = float(residual[ok].max()) if ok.any() else 0.0
-    return ijk, x, exact_j, ok
+    report.interpolated = int(held.sum())
+    chord = InterpolatedInverse(interpolation, inverse(node_j) if solved.size else None, kept[solved])
+    x[solved], exact_j, ok, residual = newton(fmap, targets, x[solved], transform.inverse, tolerance,
+                                              max_iterations, jacobian_inverse=chord, chord_steps=chord_steps)
+    converged = held.copy()
+    converged[solved] = ok
+    jacobians = np.full((len(ijk), 3, 3), np.nan)
+    jacobians[solved] = exact_j
+    report.converged = int(converged.sum())
+    report.not_converged = int((~converged).sum())
+    residuals = np.concatenate([voxel_bound[held], residual[ok]])
+    report.max_residual = float(residuals.max()) if residuals.size else 0.0
+    return ijk, x, jacobians, converged
+
+
+def interpolation_bounds(cells, node_of, node_x, fmap, transform):
+    """``(c,)`` an estimate, in output voxels, of the largest residual ``|f(x) - y|`` over each lattice
+    cell of ``x`` interpolated trilinearly from its nodes (``node_of`` ``(c, 8)``, ``node_x``): the
+    residuals at the midpoints of its 12 edges (each evaluated once for the cells that share it), the
+    largest of the four along each axis, summed over the three axes, and at least the residual at its
+    centre. Where the inverse map is quadratic over the cell, the interpolation's error is one parabola
+    per axis (trilinear interpolation reproduces the mixed terms), each largest at the edges' midpoints,
+    so that this sum bounds it; the nodes' own residuals are included."""
+    lower, axes = node_of[:, EDGE_ENDS[:, 0]], np.broadcast_to(EDGE_AXES, (len(cells), len(EDGE_AXES)))
+    midpoints, first, shared = np.unique((3 * lower + axes).reshape(-1), return_index=True, return_inverse=True)
+    ends = node_x[node_of[:, EDGE_ENDS].reshape(-1, 2)]                         # (c * 12, 2, 3)
+    middle = (cells[:, None, :] + LATTICE * CORNERS[EDGE_ENDS[:, 0]][None] + 0.5 * LATTICE * np.eye(3)[axes])
+    points = np.concatenate([ends[first].mean(axis=1), node_x[node_of].mean(axis=1)])
+    targets = np.concatenate([middle.reshape(-1, 3)[first], cells + LATTICE / 2.0])
+    residual = np.linalg.norm(transform.to_index(fmap(points)) - targets, axis=1)
+    edges = residual[:len(midpoints)][shared].reshape(-1, len(EDGE_ENDS))
+    bound = sum(edges[:, EDGE_AXES == axis].max(axis=1) for axis in range(3))
+    bound = np.maximum(bound, residual[len(midpoints):])
+    return np.where(np.isfinite(bound), bound, np.inf)
 
 
 def lattice_map(out_leaves, fmap, transform, tolerance, max_iterations, report):
@@ -194,7 +238,8 @@ def lattice_map(out_leaves, fmap, transform, tolerance, max_iterations, report):
     cell_offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
     cells = (out_leaves[:, None, :] + cell_offsets[None]).reshape(-1, 3)
     node_coords = (cells[:, None, :] + CORNERS[None] * LATTICE).reshape(-1, 3)
-    nodes, node_of = np.unique(node_coords, axis=0, return_inverse=True)
+    linear, node_of = np.unique(linear_keys(node_coords), return_inverse=True)   # one int64 key: 4x faster
+    nodes = unlinear_keys(linear)
     report.lattice_nodes = len(nodes)
     node_targets = transform.to_world(nodes.astype(np.float64))
     guess = fmap.posed_guess(node_targets)

@@ -20,6 +20,7 @@ class GridReport:
         self.exact_jacobians = 0
         self.lattice_nodes = 0
         self.evaluated = 0
+        self.interpolated = 0
         self.converged = 0
         self.not_converged = 0
         self.outside_cage = 0
@@ -37,8 +38,9 @@ class GridReport:
             return f"grid {self.name!r} ({self.kind}, {self.grid_class}): copied unchanged (not selected)"
         stages = ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
         return (f"grid {self.name!r} ({self.kind}, {self.grid_class}): {self.input_active:,} active voxels in, "
-                f"{self.output_active:,} out; {self.evaluated:,} voxels evaluated in {self.output_leaves:,} "
-                f"leaves ({self.lattice_nodes:,} lattice nodes), {self.converged:,} converged to "
+                f"{self.output_active:,} out; {self.evaluated:,} voxels mapped in {self.output_leaves:,} "
+                f"leaves ({self.lattice_nodes:,} lattice nodes; {self.interpolated:,} voxels interpolated from "
+                f"them, the others by Newton), {self.converged:,} converged to "
                 f"{self.tolerance:g} voxel (max residual {self.max_residual:.2g}), {self.not_converged:,} not "
                 f"converged, {self.outside_cage:,} outside the rest cage (background); "
                 f"{self.active_outside_cage:,} input active voxels outside the rest cage; {stages}")
