@@ -20,29 +20,30 @@ class BlockSampler:
         out = np.empty((n, width), dtype=np.float64)
         if n == 0:
             return out if width == 3 else out[:, 0]
-        base = np.floor(index_points).astype(np.int64)
-        frac = index_points - base
-        keys = np.floor_divide(base, BLOCK)
+        keys = np.floor_divide(np.floor(index_points).astype(np.int64), BLOCK)
         linear = linear_keys(keys)
         order = np.argsort(linear, kind="stable")
         unique, starts = np.unique(linear[order], return_index=True)
         ends = np.append(starts[1:], n)
+        points = index_points[order]            # block by block: each block's work stays in the cache
         block = np.empty(self.shape, dtype=np.float32)
+        stride = np.array([(BLOCK + 1) ** 2, BLOCK + 1, 1])
+        values = block.reshape(-1, 3) if width == 3 else block.reshape(-1)
+        sampled = np.empty((n, 3)) if width == 3 else np.empty(n)
         for s, e in zip(starts, ends):
-            rows = order[s:e]
-            origin = keys[rows[0]] * BLOCK
+            origin = keys[order[s]] * BLOCK
             self.grid.copyToArray(block, ijk=tuple(int(v) for v in origin))
             self.copies += 1
-            local = base[rows] - origin
-            f = frac[rows]
-            values = block.reshape(-1, width) if width == 3 else block.reshape(-1, 1)
-            stride = np.array([(BLOCK + 1) ** 2, BLOCK + 1, 1])
-            flat = local @ stride
-            acc = np.zeros((len(rows), width))
+            base = np.floor(points[s:e])
+            f = points[s:e] - base
+            flat = (base.astype(np.int64) - origin) @ stride
+            factors = [(1.0 - f[:, axis], f[:, axis]) for axis in range(3)]
+            acc = sampled[s:e]
+            acc[...] = 0.0
             for corner in CORNERS:
-                weight = np.prod(np.where(corner == 1, f, 1.0 - f), axis=1)
-                acc += weight[:, None] * values[flat + corner @ stride]
-            out[rows] = acc
+                weight = factors[0][corner[0]] * factors[1][corner[1]] * factors[2][corner[2]]
+                acc += (weight[:, None] if width == 3 else weight) * values[flat + corner @ stride]
+        out[order] = sampled if width == 3 else sampled[:, None]
         return out if width == 3 else out[:, 0]
 
 
