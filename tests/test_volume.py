@@ -327,7 +327,7 @@ def _inverse_maps(grid, posed_of, tolerance):
     return results, fmap, deformation.transform
 
 
-@pytest.mark.parametrize("curvature, interpolated", [(0.0, "all"), (0.006, "some"), (0.3, "none")])
+@pytest.mark.parametrize("curvature, interpolated", [(0.0, "all"), (0.008, "some"), (0.3, "none")])
 def test_interpolated_voxels_are_within_tolerance(fog, curvature, interpolated):
     """Voxels that keep x interpolated from the lattice (their cell's edge and centre residuals bound the
     cell's) are within the tolerance when checked one by one, as the voxels that Newton solves: under an

@@ -27,6 +27,10 @@ EDGE_AXES = np.argmax(CORNERS[EDGE_ENDS[:, 1]] != CORNERS[EDGE_ENDS[:, 0]], axis
 #: A lattice cell's voxels take ``x`` interpolated from its nodes, with no evaluation of their own,
 #: where :func:`interpolation_bounds` is at most this fraction of the tolerance.
 INTERPOLATION_MARGIN = 0.5
+#: The lattice nodes converge to this fraction of the tolerance: their residuals enter every voxel
+#: interpolated from them (at the tolerance itself, a near-identity pose stopped them at up to 0.01
+#: voxel and failed the bound in 40 % of smoke.vdb's cells).
+NODE_TOLERANCE = 0.1
 #: Peak bytes per output leaf of the active region and lattice stages (keys, lattice cells and nodes, their
 #: Newton state), and per voxel of the inverse map, sampling and output (measured: 460 to 570 in all).
 OUTPUT_LEAF_BYTES, VOXEL_BYTES = 16 << 10, 600
@@ -176,8 +180,8 @@ def inverse_map(out_leaves, content, fmap, transform, tolerance, max_iterations,
     :func:`interpolation_bounds` are within ``INTERPOLATION_MARGIN`` of the tolerance keep the
     interpolated ``x`` (converged, no Jacobian); the others go through Newton. Returns the voxels
     ``ijk``, their ``x``, ``J`` at the last exact evaluation (NaN where none) and the converged mask."""
-    cells, node_of, node_x, node_j = lattice_map(out_leaves, fmap, transform, tolerance, max_iterations,
-                                                 report)
+    cells, node_of, node_x, node_j = lattice_map(out_leaves, fmap, transform, NODE_TOLERANCE * tolerance,
+                                                 max_iterations, report)
     touches = cells_near_content(transform.to_index(node_x)[node_of], content)
     voxels = int(touches.sum()) * len(VOXEL_OFFSETS)
     check_memory(voxels * VOXEL_BYTES, f"grid {report.name!r}: the inverse map at {voxels:.3g} voxels", ADVICE)
