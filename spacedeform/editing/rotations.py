@@ -77,10 +77,10 @@ class LocalGlobalKernel(KernelHost):
 
     With a ``coupling`` (Levi & Gotsman's smooth-rotation term) the rotations stay on the device
     across calls and the local step goes one colour class after another (its terms and coupling
-    rows stored class after class, the rotations in the vertices' order), each rotation the closest to its covariance plus the pull
-    ``2 sum_j c_ij R_j`` of its coupled rotations, written in place, with its share of the term
-    ``sum c_ij |R_i - R_j|^2`` (its pairs with the classes before). The NumPy twin is
-    :meth:`RigidityEnergy.step <spacedeform.editing.arap.RigidityEnergy.step>` with
+    rows stored class after class, the rotations in the vertices' order), each rotation the closest
+    to its covariance plus the pull ``2 sum_j c_ij R_j`` of its coupled rotations, written in place,
+    with its share of the term ``sum c_ij |R_i - R_j|^2`` (its pairs with the classes before). The
+    NumPy twin is :meth:`RigidityEnergy.step <spacedeform.editing.arap.RigidityEnergy.step>` with
     :func:`best_rotations`.
 
     Parameters

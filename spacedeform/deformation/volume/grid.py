@@ -42,8 +42,8 @@ _OWN_METADATA = ("class", "name", "vector_type", "is_saved_as_half_float")
 
 #: The report's counters that stages 2-4 fill, summed over the blocks of a grid deformed block by block
 #: (lattice nodes shared by two blocks are counted in each); ``max_residual`` is their maximum.
-BLOCK_COUNTS = ("lattice_nodes", "evaluated", "interpolated", "converged", "not_converged", "inside_tested", "outside_cage",
-                "exact_jacobians", "evaluations")
+BLOCK_COUNTS = ("lattice_nodes", "evaluated", "interpolated", "converged", "not_converged", "inside_tested",
+                "outside_cage", "exact_jacobians", "evaluations")
 
 
 def deform_grid(grid, fmap, *, tolerance=0.01, max_iterations=12, preserve_mass=False, progress=False,
@@ -242,7 +242,8 @@ def lattice_map(out_leaves, fmap, transform, tolerance, max_iterations, report):
     cell_offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
     cells = (out_leaves[:, None, :] + cell_offsets[None]).reshape(-1, 3)
     node_coords = (cells[:, None, :] + CORNERS[None] * LATTICE).reshape(-1, 3)
-    linear, node_of = np.unique(linear_keys(node_coords), return_inverse=True)   # one int64 key: 4x faster
+    # one int64 key per node: np.unique over rows (axis=0) sorts them far more slowly
+    linear, node_of = np.unique(linear_keys(node_coords), return_inverse=True)
     nodes = unlinear_keys(linear)
     report.lattice_nodes = len(nodes)
     node_targets = transform.to_world(nodes.astype(np.float64))
@@ -282,7 +283,7 @@ class CellInterpolation:
     def __call__(self, values):
         """``values`` ``(nodes, ...)`` interpolated at every voxel of the cells."""
         gathered = values[self.node_of].reshape(len(self.node_of), 8, -1)  # (cells, 8, entries)
-        # one batched matrix product (BLAS): 8x faster than the einsum on smoke.vdb
+        # one batched matrix product (BLAS), faster than the equivalent einsum
         return np.matmul(VOXEL_WEIGHTS, gathered).reshape((-1,) + values.shape[1:])
 
     def rows(self, values, rows):
