@@ -350,9 +350,9 @@ def test_interpolated_voxels_are_within_tolerance(fog, curvature, interpolated):
                                  2 * tolerance)
 
 
-def test_interpolation_bounds_catch_a_fold_inside_a_cell():
-    """A map that bends within one lattice cell (a quadratic inverse: the edge midpoints see it) is not
-    accepted at a tolerance below its interpolation error, and is at a looser one."""
+def test_interpolation_bounds_of_a_quadratic_map_are_its_error():
+    """For an inverse map quadratic along one axis, the cell's bound is the interpolation's error at the
+    midpoints of its edges along that axis (known in closed form), on cells where the curvature differs."""
     from spacedeform.deformation.volume.grid import interpolation_bounds
     from spacedeform.deformation.volume.keys import CORNERS, LATTICE
     from spacedeform.deformation.volume.transform import IndexTransform
