@@ -76,13 +76,12 @@ class CageMap:
         weights (and gradients) used chunk by chunk and never held all at once."""
         for chunk in self.method.weight_chunks(points, self.cage, dtype=self.dtype, device=self.device,
                                               progress=False, gradients=jacobians is not None):
-            offsets = self._offsets.astype(chunk.weights.dtype)
             rows = slice(chunk.start, chunk.stop)
-            moved[rows] = product(chunk.weights, offsets)
+            moved[rows] = product(chunk.weights, self._offsets)   # in the weights' precision
             moved[rows] += self.cage.centre
             if jacobians is not None:
                 for axis, gradient in enumerate(chunk.gradients):
-                    jacobians[rows, :, axis] = product(gradient, offsets)
+                    jacobians[rows, :, axis] = product(gradient, self._offsets)
 
     def _finite_difference_jacobians(self, points):
         """Central differences, for methods without gradients (1e-4 cage sizes)."""

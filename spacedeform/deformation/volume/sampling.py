@@ -16,20 +16,19 @@ class BlockSampler:
 
     def __call__(self, index_points):
         n = len(index_points)
-        width = 3 if self.kind == "vec3s" else 1
-        out = np.empty((n, width), dtype=np.float64)
+        vector = self.kind == "vec3s"
+        sampled = np.zeros((n, 3) if vector else n)      # in block order, then put back in the points'
         if n == 0:
-            return out if width == 3 else out[:, 0]
+            return sampled
         keys = np.floor_divide(np.floor(index_points).astype(np.int64), BLOCK)
         linear = linear_keys(keys)
         order = np.argsort(linear, kind="stable")
-        unique, starts = np.unique(linear[order], return_index=True)
+        _, starts = np.unique(linear[order], return_index=True)
         ends = np.append(starts[1:], n)
         points = index_points[order]            # block by block: each block's work stays in the cache
         block = np.empty(self.shape, dtype=np.float32)
         stride = np.array([(BLOCK + 1) ** 2, BLOCK + 1, 1])
-        values = block.reshape(-1, 3) if width == 3 else block.reshape(-1)
-        sampled = np.empty((n, 3)) if width == 3 else np.empty(n)
+        values = block.reshape(-1, 3) if vector else block.reshape(-1)
         for s, e in zip(starts, ends):
             origin = keys[order[s]] * BLOCK
             self.grid.copyToArray(block, ijk=tuple(int(v) for v in origin))
@@ -39,12 +38,12 @@ class BlockSampler:
             flat = (base.astype(np.int64) - origin) @ stride
             factors = [(1.0 - f[:, axis], f[:, axis]) for axis in range(3)]
             acc = sampled[s:e]
-            acc[...] = 0.0
             for corner in CORNERS:
                 weight = factors[0][corner[0]] * factors[1][corner[1]] * factors[2][corner[2]]
-                acc += (weight[:, None] if width == 3 else weight) * values[flat + corner @ stride]
-        out[order] = sampled if width == 3 else sampled[:, None]
-        return out if width == 3 else out[:, 0]
+                acc += (weight[:, None] if vector else weight) * values[flat + corner @ stride]
+        out = np.empty_like(sampled)
+        out[order] = sampled
+        return out
 
 
 def write_blocks(grid, ijk, values, background, kind):
