@@ -50,6 +50,7 @@ docs: $(STAMP)
 	$(PY) -m sphinx -W --keep-going -b html docs docs/_build/html
 
 bench: $(STAMP) $(BLENDER_STAMP)
+	bash scripts/ensure-debian-packages.sh bench
 	$(PIP) -e '.[test,bench]'
 	$(PY) benchmarks/bench_mvc.py
 	$(PY) benchmarks/bench_green.py
@@ -57,6 +58,7 @@ bench: $(STAMP) $(BLENDER_STAMP)
 	$(PY) benchmarks/bench_pmvc.py --work-group --precision
 	$(PY) benchmarks/bench_volume.py
 	$(PY) benchmarks/bench_blender.py
+	$(PY) benchmarks/bench_arap.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) build *.egg-info docs/_build docs/api docs/auto_examples docs/sg_execution_times.rst

@@ -1,19 +1,27 @@
-"""ARAP per new pose: spacedeform against libigl (and Open3D when installed), same meshes, same
-handles, 10 iterations, the factorisation timed apart; volume ARAP on a tetrahedralised bunny;
-CagePoser on cages of 162 and 642 vertices.
+"""ARAP per new pose: spacedeform against libigl, CGAL (when its headers are installed: Debian's
+libcgal-dev) and Open3D (when installed), same meshes, same handles, 10 iterations, the
+factorisation timed apart; volume ARAP on a tetrahedralised bunny; CagePoser on cages of 162 and
+642 vertices.
 
     python benchmarks/bench_arap.py [--quick] [--volume-bunny] [--json PATH]
 
 Meshes: the 40,962- and 163,842-vertex icospheres, and the shared bunny and armadillo (skipped
 without ../shared/data); volume ARAP on a tetrahedralised icosphere (``--volume-bunny``: the bunny). Five handles (seeded); the first moves by a quarter of the bounding-box
 diagonal, the others stay. Each figure is the best of --repeats. "bounded" is the largest
-displacement over the largest handle displacement (a diverging energy gives thousands). A table
-is printed and JSON written to benchmarks/results/.
+displacement over the largest handle displacement (a diverging energy gives thousands). CGAL's
+Surface_mesh_deformation (ORIGINAL_ARAP, SPOKES_AND_RIMS, SRE_ARAP beside spokes,
+spokes_and_rims and smooth_rotations) runs in benchmarks/cgal_arap.cpp, built once into build/
+with g++. A table is printed and JSON written to benchmarks/results/.
 """
 import argparse
 import datetime
+import json
 import os
+import re
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -28,7 +36,11 @@ from spacedeform.datasets import icosphere, shared_file  # noqa: E402
 ENERGIES = ("spokes", "spokes_and_rims", "elements", "smooth_rotations")
 LIBIGL = {"spokes": "ARAP_ENERGY_TYPE_SPOKES", "spokes_and_rims": "ARAP_ENERGY_TYPE_SPOKES_AND_RIMS",
           "elements": "ARAP_ENERGY_TYPE_ELEMENTS"}
+CGAL = {"spokes": "original", "spokes_and_rims": "rims", "smooth_rotations": "sre"}
 ITERATIONS = 10
+HERE = os.path.dirname(os.path.abspath(__file__))
+CGAL_SOURCE = os.path.join(HERE, "cgal_arap.cpp")
+CGAL_BINARY = os.path.join(HERE, os.pardir, "build", "cgal_arap")
 
 
 def best_of(repeats, function):
@@ -88,6 +100,55 @@ def time_libigl(cells, vertices, handles, targets, energy, repeats):
     return {"setup_s": setup, "pose_s": seconds, "moved": moved}
 
 
+def cgal_binary():
+    """The built benchmarks/cgal_arap.cpp (rebuilt when its source is newer), or None with the reason
+    printed (no g++, no CGAL or Eigen headers)."""
+    if os.path.exists(CGAL_BINARY) and os.path.getmtime(CGAL_BINARY) >= os.path.getmtime(CGAL_SOURCE):
+        return CGAL_BINARY
+    compiler = shutil.which("g++")
+    if compiler is None or not os.path.exists("/usr/include/CGAL/Surface_mesh_deformation.h"):
+        print("CGAL: skipped (needs g++ and Debian's libcgal-dev and libeigen3-dev)")
+        return None
+    os.makedirs(os.path.dirname(CGAL_BINARY), exist_ok=True)
+    print("CGAL: building build/cgal_arap (about 30 s)", flush=True)
+    built = subprocess.run([compiler, "-O3", "-march=native", "-DNDEBUG", "-DCGAL_EIGEN3_ENABLED", "-I/usr/include/eigen3", "-o",
+                            CGAL_BINARY, CGAL_SOURCE], capture_output=True, text=True)
+    if built.returncode != 0:
+        print(f"CGAL: skipped (the build failed: {built.stderr.strip()[-500:]})")
+        return None
+    return CGAL_BINARY
+
+
+def cgal_version(binary):
+    """``{"cgal": "5.5.1"}`` from the headers the helper was built with (empty without it)."""
+    if binary is None:
+        return {}
+    with open("/usr/include/CGAL/version.h") as header:
+        found = re.search(r"#define CGAL_VERSION (\S+)", header.read())
+    return {"cgal": found.group(1) if found else "unknown"}
+
+
+def time_cgal(binary, cells, vertices, handles, targets, energy, repeats):
+    """CGAL's deformation of the same pose: ``{"setup_s", "pose_s", "moved"}``, or None where CGAL
+    has no such energy or was not built."""
+    if binary is None or energy not in CGAL:
+        return None
+    with tempfile.TemporaryDirectory() as folder:
+        source, result = os.path.join(folder, "pose.txt"), os.path.join(folder, "moved.txt")
+        with open(source, "w") as handle:
+            handle.write(f"{len(vertices)} {len(cells)} {len(handles)}\n")
+            np.savetxt(handle, vertices, fmt="%.17g")
+            np.savetxt(handle, cells, fmt="%d")
+            np.savetxt(handle, np.column_stack([handles, targets]), fmt=["%d", "%.17g", "%.17g", "%.17g"])
+        ran = subprocess.run([binary, CGAL[energy], str(ITERATIONS), str(repeats), source, result],
+                             capture_output=True, text=True)
+        if ran.returncode != 0:
+            print(f"CGAL {energy}: failed ({ran.stderr.strip()})")
+            return None
+        figures = json.loads(ran.stdout)
+        return {"setup_s": figures["preprocess_s"], "pose_s": figures["pose_s"], "moved": np.loadtxt(result)}
+
+
 def time_open3d(vertices, triangles, handles, targets, repeats):
     try:
         import open3d as o3d
@@ -114,29 +175,37 @@ def main():
                         help="volume ARAP on the tetrahedralised shared bunny (fTetWild: minutes)")
     args = parser.parse_args()
     engine = resolve_device(None)
+    cgal = cgal_binary()
     rows = []
     print(f"device {engine.name}; {ITERATIONS} iterations, 5 handles, best of {args.repeats}")
     print(f"{'mesh':18} {'energy':17} {'V':>8} {'setup s':>8} {'pose s':>8} {'libigl s':>9} {'÷ libigl':>9} "
-          f"{'open3d s':>9} {'bounded':>8} {'libigl bnd':>10} {'descent':>8}")
+          f"{'CGAL s':>8} {'÷ CGAL':>7} {'open3d s':>9} {'bounded':>8} {'libigl bnd':>10} {'CGAL bnd':>9} "
+          f"{'descent':>8}")
     for name, (vertices, triangles) in meshes(args.quick).items():
         handles, targets, move = pose(vertices)
         for energy in ENERGIES:
             ours = time_spacedeform(triangles, vertices, handles, targets, energy, args.repeats)
             theirs = time_libigl(triangles, vertices, handles, targets, energy, args.repeats) \
                 if energy in LIBIGL else None
+            other = time_cgal(cgal, triangles, vertices, handles, targets, energy, args.repeats)
             o3d = time_open3d(vertices, triangles, handles, targets, args.repeats) if energy == "spokes" else None
             row = {"mesh": name, "energy": energy, "vertices": len(vertices), "setup_s": ours["setup_s"],
                    "pose_s": ours["pose_s"], "bounded": bounded(ours["moved"], vertices, move),
                    "energy_decreasing": ours["energy_decreasing"],
                    "libigl_setup_s": theirs and theirs["setup_s"], "libigl_pose_s": theirs and theirs["pose_s"],
                    "libigl_bounded": theirs and bounded(theirs["moved"], vertices, move),
+                   "cgal_setup_s": other and other["setup_s"], "cgal_pose_s": other and other["pose_s"],
+                   "cgal_bounded": other and bounded(other["moved"], vertices, move),
                    "open3d_pose_s": o3d and o3d["pose_s"]}
             row["libigl_over_ours"] = row["libigl_pose_s"] / row["pose_s"] if theirs else None
+            row["cgal_over_ours"] = row["cgal_pose_s"] / row["pose_s"] if other else None
             rows.append(row)
+            nan = float("nan")
             print(f"{name:18} {energy:17} {len(vertices):8,} {row['setup_s']:8.2f} {row['pose_s']:8.3f} "
-                  f"{row['libigl_pose_s'] or float('nan'):9.3f} {row['libigl_over_ours'] or float('nan'):9.2f} "
-                  f"{row['open3d_pose_s'] or float('nan'):9.3f} {row['bounded']:8.2f} "
-                  f"{row['libigl_bounded'] or float('nan'):10.2f} {str(row['energy_decreasing']):>8}", flush=True)
+                  f"{row['libigl_pose_s'] or nan:9.3f} {row['libigl_over_ours'] or nan:9.2f} "
+                  f"{row['cgal_pose_s'] or nan:8.3f} {row['cgal_over_ours'] or nan:7.2f} "
+                  f"{row['open3d_pose_s'] or nan:9.3f} {row['bounded']:8.2f} {row['libigl_bounded'] or nan:10.2f} "
+                  f"{row['cgal_bounded'] or nan:9.2f} {str(row['energy_decreasing']):>8}", flush=True)
     # volume ARAP on a tetrahedralised icosphere (fTetWild on the 34,834-vertex bunny ran more than
     # 8 minutes here: --volume-bunny asks for it)
     volume = None
@@ -180,7 +249,8 @@ def main():
         posers.append({"cage_vertices": len(cage.vertices), "setup_s": setup, "pose_s": seconds})
         print(f"CagePoser, {len(cage.vertices)}-vertex cage: setup {setup * 1e3:.1f} ms, new pose {seconds * 1e3:.1f} ms")
     result = {"benchmark": "bench_arap", "started": datetime.datetime.now().isoformat(timespec="seconds"),
-              "machine": machine_info(), "device": engine.name, "versions": versions(engine, False, ("libigl", "open3d", "pytetwild")),
+              "machine": machine_info(), "device": engine.name, "versions": {**versions(engine, False, ("libigl", "open3d", "pytetwild")),
+                                                                  **cgal_version(cgal)},
               "iterations": ITERATIONS, "repeats": args.repeats, "surface": rows, "volume": volume,
               "cage_poser": posers}
     path = args.json or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",

@@ -156,10 +156,10 @@ inline REAL term_covariance(const int k, __global const int *term_start, __globa
 // ARAP's local step fused with the covariances it needs (spacedeform.editing.rotations.LocalGlobalKernel;
 // its NumPy twin is RigidityEnergy.step's sparse products with best_rotations), LANES rotations a
 // work-item: for rotation k, the covariance of its terms (term_covariance), the rotation closest to
-// it (when `rotate`), and the stretch (the energy's p^T L p, summed on the host).
+// it, and the stretch (the energy's p^T L p, summed on the host).
 __kernel void arap_local_step(__global const int *term_start, __global const int2 *ends,
                               __global const real4 *rest, __global const REAL *positions,
-                              __global REAL *rotations, __global REAL *stretch, const int n, const int rotate)
+                              __global REAL *rotations, __global REAL *stretch, const int n)
 {
     const int first = get_global_id(0) * LANES;
     if (first >= n)
@@ -172,8 +172,17 @@ __kernel void arap_local_step(__global const int *term_start, __global const int
         for (int k = 0; k < 9; ++k)
             lanes[k * LANES + l] = m[k];
     }
-    if (rotate)
-        store_rotations(lanes, rotations, first, n);
+    store_rotations(lanes, rotations, first, n);
+}
+
+// Every rotation (n, 3, 3) set to `rotation` (9 entries): where the smooth-rotation step starts.
+__kernel void fill_rotations(__global const REAL *rotation, __global REAL *rotations, const int n)
+{
+    const int item = get_global_id(0);
+    if (item >= n)
+        return;
+    for (int e = 0; e < 9; ++e)
+        rotations[9 * (size_t)item + e] = rotation[e];
 }
 
 // The smooth-rotation local step (Levi & Gotsman 2015) for one colour class, the places

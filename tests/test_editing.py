@@ -308,7 +308,7 @@ def test_local_global_kernel_matches_its_numpy_twin(sphere, engine, energy):
     np.testing.assert_allclose(rhs, twin_rhs, rtol=0, atol=1e-13 * scale)
     assert stretch == pytest.approx(twin_stretch, rel=1e-13) and roughness == twin_roughness == 0.0
     only, stretch_only, _ = on_device.step(positions, rotate=False)
-    assert only is None and stretch_only == stretch
+    assert only is None and stretch_only == pytest.approx(stretch, rel=1e-13)
     # the stretch is p^T L p, and p . rhs the sum of trace(R^T S) over the rotations
     assert stretch == pytest.approx(float(np.sum(positions * (twin.matrix @ positions))), rel=1e-13)
     turned = np.einsum("rij,rij->", twin.rotations(positions), twin.covariances(positions).transpose(0, 2, 1))

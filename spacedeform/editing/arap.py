@@ -186,6 +186,7 @@ class RigidityEnergy:
                                           (np.concatenate([pairs[:, 0], pairs[:, 1]]),
                                            np.concatenate([pairs[:, 1], pairs[:, 0]]))), shape=(n, n)).tocsr()
             coupling.sum_duplicates()
+            coupling.eliminate_zeros()      # pairs of zero weight (clamped cotangents) are not coupled
             self.coupling = smoothness * area * coupling
             self.coupling_pairs = self.coupling.tocoo()
             colour = greedy_colours(coupling)
@@ -211,8 +212,12 @@ class RigidityEnergy:
 
     def start(self, rotation):
         """Before a solve: the smooth-rotation term's rotations all set to ``rotation`` (the start's)."""
-        if self.coupling is not None:
-            self.previous = np.broadcast_to(rotation.T, (self.n_rotations, 3, 3)).copy()
+        if self.coupling is None:
+            return
+        if self.kernel is None:
+            self._previous = np.broadcast_to(rotation.T, (self.n_rotations, 3, 3)).copy()
+        else:
+            self.kernel.fill_rotations(rotation.T)
 
     def rotations(self, positions):
         """The local step: ``(R, 3, 3)`` rotations minimising the energy for ``positions`` (with the
@@ -246,10 +251,10 @@ class RigidityEnergy:
         """The local step for ``positions`` ``(V, 3)`` and what the energy and the next global step
         need: ``(rhs, stretch, roughness)``, the right-hand side ``(V, 3)`` of the rotations (None
         without ``rotate``: then no rotation is computed), ``sum w ||p_a - p_b||^2`` (``p^T L p``)
-        and the smooth-rotation term of the rotations (0 without one). On the device of
-        :attr:`kernel` where there is one; these sparse products are its NumPy twin."""
-        if self.kernel is not None:
-            return self.kernel(positions, rotate)
+        and the smooth-rotation term of the rotations (0 without one). With ``rotate``, on the
+        device of :attr:`kernel` where there is one; these sparse products are its NumPy twin."""
+        if self.kernel is not None and rotate:
+            return self.kernel(positions)
         stretch = float(np.einsum("vi,vi->", positions, self.matrix @ positions))
         if not rotate:
             return None, stretch, 0.0

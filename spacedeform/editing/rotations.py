@@ -110,10 +110,12 @@ class LocalGlobalKernel(KernelHost):
         super().__init__(engine, "float64")
         program = engine.program("rotations", self.dtype, NEWTON_STEPS=NEWTON_STEPS)
         self.local_step, self.rhs_step = cl.Kernel(program, "arap_local_step"), cl.Kernel(program, "arap_rhs")
-        self.smooth_step = cl.Kernel(program, "arap_smooth_local_step")
+        self.smooth_step, self.fill_step = (cl.Kernel(program, "arap_smooth_local_step"),
+                                            cl.Kernel(program, "fill_rotations"))
         self.group = min([GROUP] + [kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
                                                                engine.device)
-                                    for kernel in (self.local_step, self.rhs_step, self.smooth_step)])
+                                    for kernel in (self.local_step, self.rhs_step, self.smooth_step,
+                                                   self.fill_step)])
         self.n_vertices, width = edges_to_rotations.shape
         self.n_rotations = width // 3
         # the vertices in reverse Cuthill-McKee order (order[i]: the vertex in place i), the
@@ -180,7 +182,7 @@ class LocalGlobalKernel(KernelHost):
                              self.constant(np.append(ordered.col[by_row], 0), np.int32),
                              self.constant(np.append(ordered.data[by_row], 0.0)), self.constant(members, np.int32)]
             self.roughness = cl.Buffer(engine.context, flags, 8 * max(1, self.n_rotations))
-            self.write_rotations(np.broadcast_to(np.eye(3), (self.n_rotations, 3, 3)))
+            self.fill_rotations(np.eye(3))
 
     def read_rotations(self):
         """``(R, 3, 3)`` float64: the rotations on the device (as the local step leaves them, the
@@ -201,15 +203,25 @@ class LocalGlobalKernel(KernelHost):
         cl.enqueue_copy(self.engine.queue, self.rotations, ordered)
         self.engine.queue.finish()
 
+    def fill_rotations(self, rotation):
+        """Set every rotation on the device to ``rotation`` ``(3, 3)`` (a kernel: writing them from
+        the host took 5 ms a pose on the armadillo)."""
+        import pyopencl as cl
+
+        rotation = np.ascontiguousarray(rotation, dtype=np.float64)
+        source = cl.Buffer(self.engine.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=rotation)
+        self.launch(self.fill_step, self.n_rotations, source, self.rotations, np.int32(self.n_rotations))
+        self.engine.queue.finish()
+
     def launch(self, kernel, items, *args):
         """Run ``kernel`` on ``items`` work-items (padded to whole groups of :attr:`group`: the
         kernels leave the padding alone)."""
         kernel(self.engine.queue, (lane_padded(items, self.group),), (self.group,), *args)
 
-    def __call__(self, positions, rotate=True):
-        """``(rhs, stretch, roughness)``: the right-hand side ``(V, 3)`` float64 (None without
-        ``rotate``), the stretch (float) for ``positions`` ``(V, 3)`` and the smooth-rotation term
-        of the new rotations (0.0 without a coupling or without ``rotate``)."""
+    def __call__(self, positions):
+        """``(rhs, stretch, roughness)``: the right-hand side ``(V, 3)`` float64 of the new
+        rotations, the stretch (float) for ``positions`` ``(V, 3)`` and the smooth-rotation term of
+        the new rotations (0.0 without a coupling)."""
         import pyopencl as cl
 
         queue = self.engine.queue
@@ -217,7 +229,7 @@ class LocalGlobalKernel(KernelHost):
         # one wait a call: the copies do not block, and the host arrays live until queue.finish()
         ordered = np.take(np.asarray(positions, dtype=np.float64), self.order, axis=0)
         cl.enqueue_copy(queue, self.positions, ordered, is_blocking=False)
-        if rotate and self.coupling is not None:
+        if self.coupling is not None:
             for begin, end in zip(self.class_start[:-1], self.class_start[1:]):
                 if end > begin:
                     self.launch(self.smooth_step, -(-(end - begin) // self.lanes), term_start, ends, rest,
@@ -225,16 +237,14 @@ class LocalGlobalKernel(KernelHost):
                                 np.int32(begin), np.int32(end))
         else:
             self.launch(self.local_step, -(-self.n_rotations // self.lanes), term_start, ends, rest, self.positions,
-                        self.rotations, self.stretch, np.int32(self.n_rotations), np.int32(rotate))
-        stretch, rhs, per_rotation = np.empty(self.n_rotations), None, None
-        if rotate:
-            self.launch(self.rhs_step, self.n_vertices, row_start, block_rotation, coefficients, vertex,
-                        self.rotations, self.rhs, np.int32(self.n_vertices))
-            rhs = np.empty((self.n_vertices, 3))
-            cl.enqueue_copy(queue, rhs, self.rhs, is_blocking=False)
-            if self.coupling is not None:
-                per_rotation = np.empty(self.n_rotations)
-                cl.enqueue_copy(queue, per_rotation, self.roughness, is_blocking=False)
+                        self.rotations, self.stretch, np.int32(self.n_rotations))
+        self.launch(self.rhs_step, self.n_vertices, row_start, block_rotation, coefficients, vertex,
+                    self.rotations, self.rhs, np.int32(self.n_vertices))
+        stretch, rhs, per_rotation = np.empty(self.n_rotations), np.empty((self.n_vertices, 3)), None
+        cl.enqueue_copy(queue, rhs, self.rhs, is_blocking=False)
+        if self.coupling is not None:
+            per_rotation = np.empty(self.n_rotations)
+            cl.enqueue_copy(queue, per_rotation, self.roughness, is_blocking=False)
         cl.enqueue_copy(queue, stretch, self.stretch, is_blocking=False)
         queue.finish()
         return rhs, float(stretch.sum()), 0.0 if per_rotation is None else float(per_rotation.sum())
