@@ -178,24 +178,24 @@ def pair_distances(points, corners, pairs):
 
 
 def closest_cage_points(points, cage):
-    """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``."""
+    """Closest point of the cage surface to each point: ``(triangle, barycentric (n, 3), distance)``;
+    of equally near triangles, the first. Measured on :func:`candidate_triangles` only (a few per
+    point where the brute force measured every triangle: 9,071 points by 320 triangles, 2.3 s)."""
     points = np.asarray(points, dtype=np.float64)
-    n = len(points)
-    best = np.full(n, np.inf)
-    best_triangle = np.zeros(n, dtype=np.int64)
-    best_point = np.zeros((n, 3))
     corners = cage.vertices[cage.triangles]
-    normal = _unit_normals(corners)
-    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-    for rows in _blocks(n, len(corners)):
-        candidates, lengths, _ = _closest_candidates(points[rows, None, :], a, b, c, normal)
-        which = np.argmin(lengths, axis=0)                           # (P, T)
-        distance = np.take_along_axis(lengths, which[None], axis=0)[0]
-        triangle = np.argmin(distance, axis=1)
-        local = np.arange(len(triangle))
-        best[rows] = distance[local, triangle]
-        best_triangle[rows] = triangle
-        best_point[rows] = candidates[which[local, triangle], local, triangle]
+    point, triangle = candidate_triangles(points, corners)
+    found = corners[triangle][:, :, None, :]                                      # (k, 3, 1, 3)
+    normal = _unit_normals(corners)[triangle][:, None, :]
+    candidates, lengths, _ = _closest_candidates(points[point][:, None, :], found[:, 0], found[:, 1],
+                                                 found[:, 2], normal)
+    which = np.argmin(lengths[:, :, 0], axis=0)                                  # (k,): edge or foot
+    pair = np.arange(len(point))
+    distance = lengths[which, pair, 0]
+    # per point, its pair of least distance (pairs sorted by point, then triangle)
+    order = np.lexsort((triangle, distance, point))
+    nearest = order[np.searchsorted(point[order], np.arange(len(points)))]
+    best_triangle, best = triangle[nearest], distance[nearest]
+    best_point = candidates[which[nearest], nearest, 0]
     found = corners[best_triangle]                                   # (n, 3, 3)
     e1, e2 = found[:, 1] - found[:, 0], found[:, 2] - found[:, 0]
     r = best_point - found[:, 0]
