@@ -159,12 +159,15 @@ __kernel void update_direction(__global REAL* p, __global const REAL* z, __globa
 }
 
 // Partial sums of a.b and of the diagonally scaled a.c (sum of a c / diag^2) per lane: work-item g
-// sums nodes g, g + G, g + 2G, ... (G work-items); the host adds the G partial sums in double precision.
+// sums the g-th of G contiguous runs of nodes (G work-items; a node's LANES values fill whole cache
+// lines, so runs stream on a CPU and cost a GPU nothing); the host adds the G partial sums in
+// double precision.
 __kernel void dot_pair(__global const REAL* a, __global const REAL* b, __global const REAL* c,
                        __global REAL* partial, __global const uchar* mask, __global const REAL* diag, int n) {
-    size_t g = get_global_id(0), stride = get_global_size(0);
+    size_t g = get_global_id(0), run = ((size_t)n + get_global_size(0) - 1) / get_global_size(0);
+    size_t end = min((g + 1) * run, (size_t)n);
     realv ab = (realv)(0), ac = (realv)(0);
-    for (size_t node = g; node < (size_t)n; node += stride) {
+    for (size_t node = g * run; node < end; ++node) {
         if (mask[node] != UNKNOWN) continue;
         realv x = vloadv(node, a);
         REAL w = (REAL)1 / diag[node];
