@@ -80,34 +80,6 @@ __kernel void smooth_from_zero(__global REAL* u, __global const REAL* f, __globa
         vstorev((realv)(0), node, u);
 }
 
-// The coarsest level's solve in one launch of one work-group (get_local_size(0) work-items, each
-// taking every get_local_size(0)-th node): smooth_from_zero with colour 0, then `sweeps` times the
-// half-sweeps of colours 1 and 0, as many launches of smooth would (the same arithmetic); where
-// launches cost more than the 10^3-node level's work.
-__kernel void coarsest_solve(__global REAL* u, __global const REAL* f, __global const uchar* mask,
-                             __global const REAL* diag, __global const uchar* links,
-                             int nx, int ny, int nz, int sweeps) {
-    size_t first = get_local_id(0), stride = get_local_size(0), n = (size_t)nx * ny * nz;
-    size_t sy = nx, sz = (size_t)nx * ny;
-    for (size_t node = first; node < n; node += stride) {
-        int i = node % nx, j = (node / nx) % ny, k = node / sz;
-        if (mask[node] == UNKNOWN && ((i + j + k) & 1) == 0)
-            vstorev(vloadv(node, f) / diag[node], node, u);
-        else
-            vstorev((realv)(0), node, u);
-    }
-    barrier(CLK_GLOBAL_MEM_FENCE);
-    for (int pass = 1; pass <= 2 * sweeps; ++pass) {
-        int colour = pass & 1;
-        for (size_t node = first; node < n; node += stride) {
-            int i = node % nx, j = (node / nx) % ny, k = node / sz;
-            if (mask[node] != UNKNOWN || ((i + j + k) & 1) != colour) continue;
-            vstorev((vloadv(node, f) + linked_sum(u, node, sy, sz, links[node])) / diag[node], node, u);
-        }
-        barrier(CLK_GLOBAL_MEM_FENCE);
-    }
-}
-
 // Coarse right-hand side fc = 4 * full weighting of the fine residual r, at the coarse unknowns.
 // Coarse node (I, J, K) sits on fine node (2I, 2J, 2K); weights (2 - |dx|)(2 - |dy|)(2 - |dz|) / 64.
 __kernel void restrict_residual(__global const REAL* r, __global REAL* fc, __global const uchar* maskc,

@@ -13,8 +13,6 @@ UNKNOWN = 2
 COARSEST_CELLS = 4
 #: Work-items of the dot-product kernel.
 DOT_ITEMS = 4096
-#: Work-items of the coarsest level's one-work-group solve (fewer where the device allows fewer).
-COARSEST_ITEMS = 256
 
 
 def multigrid_masks(unknown):
@@ -143,11 +141,6 @@ class _NumpyBackend:
         self.zero(u)
         self.smooth(level, u, f, 0)
 
-    def coarsest_solve(self, level, u, f, sweeps):
-        self.smooth_from_zero(level, u, f)
-        for _ in range(sweeps):
-            self.smooth(level, u, f, 1)
-            self.smooth(level, u, f, 0)
 
     def restrict(self, level, r, fc):
         a = r
@@ -198,10 +191,8 @@ class _OpenCLBackend:
         self.real = np.dtype(dtype).type
         self.program = engine.program("harmonic", dtype)
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
-            "laplacian", "residual", "smooth", "smooth_from_zero", "coarsest_solve", "restrict_residual",
-            "prolong_add", "update_solution", "update_direction", "dot_pair")}
-        self.coarsest_items = min(COARSEST_ITEMS, self.kernels["coarsest_solve"].get_work_group_info(
-            cl.kernel_work_group_info.WORK_GROUP_SIZE, engine.device))
+            "laplacian", "residual", "smooth", "smooth_from_zero", "restrict_residual", "prolong_add",
+            "update_solution", "update_direction", "dot_pair")}
         mf = cl.mem_flags
         self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
@@ -264,10 +255,6 @@ class _OpenCLBackend:
     def smooth_from_zero(self, level, u, f):
         self.kernels["smooth_from_zero"](self.queue, self._grid(level), None, u, f, self.mask_buffers[level],
                                          self.diag_buffers[level], *self.dims[level], np.int32(0))
-
-    def coarsest_solve(self, level, u, f, sweeps):
-        self.kernels["coarsest_solve"](self.queue, (self.coarsest_items,), (self.coarsest_items,), u, f,
-                                       *self._operator(level), *self.dims[level], np.int32(sweeps))
 
     def restrict(self, level, r, fc):
         self.kernels["restrict_residual"](self.queue, self._grid(level + 1), None, r, fc,
@@ -346,10 +333,12 @@ class LaplaceSolver:
     def _vcycle(self, level, u, f, scratch):
         """u = (approximate inverse of A) f, from u = 0; symmetric in f."""
         b = self.backend
-        if level == self.levels - 1:
-            b.coarsest_solve(level, u, f, self.coarsest_sweeps)
-            return
         b.smooth_from_zero(level, u, f)
+        if level == self.levels - 1:
+            for _ in range(self.coarsest_sweeps):
+                b.smooth(level, u, f, 1)
+                b.smooth(level, u, f, 0)
+            return
         b.smooth(level, u, f, 1)
         b.residual(level, u, f, scratch)
         uc, fc, sc = self.coarse[level]
