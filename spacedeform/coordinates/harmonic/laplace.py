@@ -367,8 +367,9 @@ class LaplaceSolver:
         """
         b = self.backend
         x, r, p, q, z, f = self.x, self.r, self.p, self.q, self.z, self.f
-        for vector in (x, r, p, q, z, f):
-            b.zero(vector)
+        # only x needs zeroing: f, r, p and z are written whole before they are read, and the kernels
+        # write nothing at the nodes that are not unknowns, which stay zero in every vector (q too)
+        b.zero(x)
         values = np.where(self.masks[0].reshape(-1, 1), rhs, 0)
         b.write(f, values)
         b.copy(f, r)                                  # r = b - A x0, x0 = 0
