@@ -239,6 +239,26 @@ def test_solve_matches_direct_sparse_solve(device, dtype, tol):
     assert np.all(solved[~unknown.ravel()] == 0)
 
 
+@pytest.mark.parametrize("device, dtype", [(None, "float32"), (None, "float64"), ("numpy", "float64")])
+def test_a_narrowed_solver_solves_alike(device, dtype):
+    """LaplaceSolver.narrowed (a last batch of a few cage vertices in fewer lanes) gives the wide
+    solver's values bit for bit, lane by lane: the lanes never mix."""
+    cage, grid, scheme = _small_system()
+    engine = resolve_device(device)
+    if engine != "numpy" and dtype == "float64" and not engine.has_float64:
+        pytest.skip("device without float64")
+    wide = LaplaceSolver(scheme.labels == UNKNOWN, scheme.diag, scheme.links, engine, dtype)
+    narrow = wide.narrowed(3)
+    assert narrow.lanes == 4 and wide.narrowed(wide.lanes - 1) is wide
+    values = scheme.rhs[:, :3].toarray().astype(dtype)
+    batches = [np.zeros((grid.n_nodes, solver.lanes), dtype=dtype) for solver in (wide, narrow)]
+    for batch in batches:
+        batch[:, :3] = values
+    (a, its_a, res_a), (b, its_b, res_b) = wide.solve(batches[0]), narrow.solve(batches[1])
+    assert its_a == its_b and np.array_equal(res_a[:3], res_b[:3]) and np.abs(a).max() > 0
+    np.testing.assert_array_equal(a[:, :3], b[:, :3])
+
+
 def test_numpy_twin_matches_opencl():
     cage = ico_cage(1)
     points = uniform_ball(200, 1.0, seed=3)

@@ -151,17 +151,18 @@ class Engine:
                 f"device {self.name} has no float64 support; use dtype='float32' or device='numpy'")
         return name
 
-    def program(self, kernel_file, dtype, **defines):
+    def program(self, kernel_file, dtype, lanes=None, **defines):
         """The built program of ``kernels/<kernel_file>.cl`` for ``dtype`` (built once), with the
-        common build options: REAL, LANES and the re-evaluation thresholds of
-        :data:`spacedeform.tolerances.KERNEL_TOLERANCES` (one value each, for every kernel)."""
+        common build options: REAL, LANES (``lanes``, default :data:`LANES` of ``dtype``) and the
+        re-evaluation thresholds of :data:`spacedeform.tolerances.KERNEL_TOLERANCES` (one value
+        each, for every kernel)."""
         dtype = self.check_dtype(dtype)
-        key = (kernel_file, dtype, tuple(sorted(defines.items())))
+        lanes = LANES[dtype] if lanes is None else int(lanes)
+        key = (kernel_file, dtype, lanes, tuple(sorted(defines.items())))
         if key not in self._programs:
             cl = _opencl()
             source = kernel_source(kernel_file)
-            options = [f"-DREAL={'float' if dtype == 'float32' else 'double'}",
-                       f"-DLANES={LANES[dtype]}"]
+            options = [f"-DREAL={'float' if dtype == 'float32' else 'double'}", f"-DLANES={lanes}"]
             options += [f"-D{name}={value}" for name, value in KERNEL_TOLERANCES[dtype].items()]
             options += [f"-D{name}={value}" for name, value in sorted(defines.items())]
             if dtype == "float64":

@@ -61,11 +61,16 @@ def check_dense_weights(n_points, cage, method, *, dtype, device, gradients, ope
 def harmonic_bytes(grid, n_points, cage, dtype, engine, *, gradients=False, keep_grid=False):
     """``(host bytes, device bytes)`` of :func:`~spacedeform.coordinates.harmonic.harmonic_coordinates`
     on ``grid`` (a harmonic Grid); device bytes are host bytes too on CPU devices and the NumPy twin."""
+    from .harmonic.laplace import last_batch_lanes
+
     nodes = grid.n_nodes
     twin = engine == NUMPY
     vector = LANES["float64"] * 8 if twin else LANES[dtype] * (8 if dtype == "float64" else 4)
+    lanes = LANES["float64"] if twin else LANES[dtype]
+    last = last_batch_lanes(len(cage.vertices), lanes)
+    solvers = 1 + (last / lanes if last < lanes else 0)       # a narrower solver for the last batch
     host = nodes * (HARMONIC_NODE_BYTES + HARMONIC_HOST_VECTORS * vector)
-    device = nodes * (HARMONIC_DEVICE_VECTORS * vector + vector // LANES[dtype] + 2)   # + diagonal, mask, links
+    device = nodes * (HARMONIC_DEVICE_VECTORS * vector * solvers + vector // LANES[dtype] + 2)   # + diag, mask, links
     if twin:
         host += nodes * (HARMONIC_TWIN_NODE_BYTES + HARMONIC_TWIN_VECTORS * vector)
     weights = int(n_points) * len(cage.vertices)

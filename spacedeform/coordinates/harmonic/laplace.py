@@ -15,6 +15,14 @@ COARSEST_CELLS = 4
 DOT_ITEMS = 4096
 
 
+def last_batch_lanes(count, lanes):
+    """The lanes of a solve of a last batch of ``count`` right-hand sides (``count % lanes`` of a
+    cage's vertices, or ``lanes`` when that is 0): the fewest, a power of two from 2, that hold them,
+    ``lanes`` where that is no fewer."""
+    count = count % lanes or lanes
+    return min(lanes, 1 << max(1, int(count - 1).bit_length()))
+
+
 def multigrid_masks(unknown):
     """Unknown-node masks of every level, finest first: a coarse node is unknown where the fine
     node under it is; coarsening stops when an axis' cell count gets odd or below COARSEST_CELLS."""
@@ -181,15 +189,15 @@ class _NumpyBackend:
 class _OpenCLBackend:
     """The kernels of ``harmonic.cl`` on one device; vectors are device buffers."""
 
-    def __init__(self, engine, masks, operators, dtype):
+    def __init__(self, engine, masks, operators, dtype, lanes):
         import pyopencl as cl
 
         self.cl = cl
         self.engine = engine
         self.masks = masks
-        self.lanes = LANES[dtype]
+        self.lanes = lanes
         self.real = np.dtype(dtype).type
-        self.program = engine.program("harmonic", dtype)
+        self.program = engine.program("harmonic", dtype, lanes=lanes)
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "laplacian", "residual", "smooth", "smooth_from_zero", "restrict_residual", "prolong_add",
             "update_solution", "update_direction", "dot_pair")}
@@ -303,9 +311,13 @@ class LaplaceSolver:
     tolerance : float
         Relative residual at which every lane stops.
     max_iterations : int
+    lanes : int, optional
+        Right-hand sides a solve takes (a power of two up to 16); default :data:`LANES` of the
+        precision (8 in the NumPy twin).
     """
 
-    def __init__(self, unknown, diag, links, engine, dtype, *, tolerance=1e-6, max_iterations=200):
+    def __init__(self, unknown, diag, links, engine, dtype, *, tolerance=1e-6, max_iterations=200, lanes=None):
+        self.system = (unknown, diag, links, engine, dtype)
         self.masks = multigrid_masks(unknown)
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
@@ -313,9 +325,9 @@ class LaplaceSolver:
         links = np.where(np.asarray(unknown).ravel(), np.asarray(links, dtype=np.uint8).ravel(), 0).astype(np.uint8)
         operators = [(diag, links)] + coarse_operators(self.masks)
         if engine == NUMPY:
-            self.backend = _NumpyBackend(self.masks, operators, LANES["float64"], np.float64)
+            self.backend = _NumpyBackend(self.masks, operators, lanes or LANES["float64"], np.float64)
         else:
-            self.backend = _OpenCLBackend(engine, self.masks, operators, dtype)
+            self.backend = _OpenCLBackend(engine, self.masks, operators, dtype, lanes or LANES[dtype])
         self.lanes = self.backend.lanes
         self.levels = len(self.masks)
         b = self.backend
@@ -325,6 +337,16 @@ class LaplaceSolver:
         last = np.array(self.masks[-1].shape) - 1
         #: symmetric red-black sweeps on the coarsest level (enough for its size)
         self.coarsest_sweeps = int(2 * last.max())
+
+    def narrowed(self, count):
+        """A solver of the same system for a last batch of ``count`` right-hand sides, in
+        :func:`last_batch_lanes` lanes (this one where that is no fewer). A solve costs about its
+        lanes' bytes per node: a 162-vertex cage's last two vertices in 2 float32 lanes rather than
+        16 took 99 against 315 ms at resolution 64."""
+        lanes = last_batch_lanes(count, self.lanes)
+        if lanes == self.lanes:
+            return self
+        return LaplaceSolver(*self.system, tolerance=self.tolerance, max_iterations=self.max_iterations, lanes=lanes)
 
     @property
     def level_shapes(self):
