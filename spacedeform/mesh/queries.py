@@ -5,7 +5,7 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from ..backend.engine import NUMPY, resolve_device
+from ..backend.engine import LANES, NUMPY, resolve_device
 from ..tolerances import AMBIGUOUS_WINDING
 
 #: Point x triangle pairs per NumPy block.
@@ -58,8 +58,8 @@ def winding_numbers(points, cage, *, device=None):
         part = np.ascontiguousarray(local[start:start + step])
         point_buffer = cl.Buffer(engine.context, flags.READ_ONLY | flags.COPY_HOST_PTR, hostbuf=part)
         out_buffer = cl.Buffer(engine.context, flags.WRITE_ONLY, part.nbytes // 3)
-        kernel(engine.queue, (len(part),), None, point_buffer, corner_buffer, np.int32(len(part)),
-               np.int32(len(corners)), out_buffer)
+        kernel(engine.queue, (-(-len(part) // LANES["float64"]),), None, point_buffer, corner_buffer,
+               np.int32(len(part)), np.int32(len(corners)), out_buffer)
         cl.enqueue_copy(engine.queue, out[start:start + len(part)], out_buffer)
     engine.queue.finish()
     return out
