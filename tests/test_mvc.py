@@ -82,6 +82,30 @@ def test_both_kernels_match_the_twin(shared, host_memory, dtype, cpu_engine):
     np.testing.assert_allclose(storage[:, :len(points)].T, twin(points, cage), atol=atol)
 
 
+def test_a_large_cage_on_a_cpu_takes_half_the_lanes(cpu_engine):
+    """On a CPU, a cage whose shared corners and edges outgrow HALF_LANES_BYTES at 16 float32 lanes
+    (the 642-vertex icosphere) runs its weight kernel with 8; a small one (162), and the gradient
+    kernel, keep 16. Each matches the twin, and the large cage's deformation reproduces affine maps."""
+    from spacedeform.coordinates.mvc import HALF_LANES_BYTES
+
+    rng = np.random.default_rng(8)
+    for subdivisions, gradients, lanes in ((3, False, 8), (2, False, 16), (3, True, 16)):
+        cage = ico_cage(subdivisions)
+        points = np.vstack([inside_points(cage, 300, rng), rng.normal(size=(40, 3)) * 4])
+        local_points, local_vertices = normalized_cage_frame(cage, points)
+        kernel = MeanValueKernel(cpu_engine, local_vertices, cage.triangles, "float32", gradients=gradients)
+        assert kernel.lanes == lanes and (kernel.shared or gradients)
+        assert (sum(kernel.local_bytes) * 16 // lanes > HALF_LANES_BYTES) == (lanes == 8 or gradients)
+        storage = weight_storage(len(points), len(cage.vertices), "float32", gradients=gradients)
+        kernel.evaluate(local_points, storage, 0)
+        weights = storage[0] if gradients else storage
+        np.testing.assert_allclose(weights[:, :len(points)].T, twin(points, cage), atol=FLOAT32_ATOL)
+    coordinates = mean_value_coordinates(points[:300], ico_cage(3), device=cpu_engine, progress=False)
+    A, t = random_affine(rng)
+    np.testing.assert_allclose(coordinates.deform(ico_cage(3).vertices @ A.T + t), points[:300] @ A.T + t,
+                               atol=1e-4 * ico_cage(3).scale)
+
+
 def test_twin_agrees_with_the_papers_formula():
     """The reformulated weights equal Ju et al.'s original per-triangle formula (seed slides)."""
     cage = concave_cage()

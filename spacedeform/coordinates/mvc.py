@@ -24,6 +24,12 @@ TWIN_BLOCK = 1 << 20
 #: 100,000 points: 0.70 s shared, 0.83 s per triangle (it was 1.3x slower shared before the
 #: gradient sums moved to local memory).
 SHARED_BYTES = 2 << 20
+#: Beyond this much shared corner and edge data a weight kernel's work-item takes half the lanes on
+#: a CPU (8 float32 points, not 16), halving its working set. Measured, 200,000 points in a
+#: 642-vertex icosphere cage (820 KiB at 16 lanes): 1.5x faster at 8 (1.93 against 2.97 s); the
+#: shared cages of 144-342 vertices (180-440 KiB) showed no steady difference either way. Not the
+#: gradient kernel, whose sums are in local memory: 1.14x slower at 8 with the 642-vertex cage.
+HALF_LANES_BYTES = 512 << 10
 #: Taylor coefficients of P(z) = (asin(sqrt z) / sqrt z - 1) / z, used below z = 0.05.
 _ASIN_RATIO_TAYLOR = np.array([
     0.16666666666666666, 0.075, 0.044642857142857144, 0.030381944444444444, 0.022372159090909092,
@@ -384,8 +390,11 @@ class MeanValueKernel(KernelHost):
         self.vertices_buffer = self.constant(v, self.real, 4)
         self.triangles_buffer = self.constant(triangles, np.int32, 4)
         self.normals_buffer = self.constant(normals, self.real, 4)
-        vector_bytes = itemsize * self.lanes
         edge_values = 10 if gradients else 5  # EDGE_GRADIENT_VALUES, EDGE_VALUES in mvc.cl
+        if self.cpu and not gradients and self.lanes > 8 and \
+                (5 * self.n_vertices + edge_values * self.n_edges) * itemsize * self.lanes > HALF_LANES_BYTES:
+            self.lanes //= 2
+        vector_bytes = itemsize * self.lanes
         self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
         # the gradient sums (LOCAL_ACCUMULATE): 4 vectors per vertex, or a placeholder
         self.accumulator_bytes = 4 * vector_bytes * self.n_vertices if gradients and self.local_sums else vector_bytes
@@ -401,7 +410,7 @@ class MeanValueKernel(KernelHost):
                 self.point_vectors += 1
             self.accumulator_bytes *= self.point_vectors
         defines["POINT_VECTORS"] = self.point_vectors
-        self.program = engine.program("mvc", self.dtype, **defines)
+        self.program = engine.program("mvc", self.dtype, lanes=self.lanes, **defines)
         name = "mean_value_weights_gradients" if gradients else "mean_value_weights"
         if self.shared:
             self.kernel = cl.Kernel(self.program, name + "_shared")
