@@ -9,6 +9,7 @@ import numpy as np
 from scipy import sparse
 
 from ...backend.engine import NUMPY, resolve_precision
+from ...backend.memory import shares_host_memory
 from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
 from ...mesh.queries import normalized_cage_frame
@@ -213,16 +214,19 @@ def positive_correction(w, d, row, indptr, n, engine=None):
                              CORRECTION_TOL=repr(CORRECTION_TOLERANCE), SEARCH_STEPS=CORRECTION_SEARCH_STEPS)
     kernel = cl.Kernel(program, "positive_correction")
     context, queue, flags = engine.context, engine.queue, cl.mem_flags
+    # a CPU device reads the host arrays themselves (no copy of d's 24 bytes per weight); they are
+    # kept until the queue finishes
+    source = flags.READ_ONLY | (flags.USE_HOST_PTR if shares_host_memory(engine) else flags.COPY_HOST_PTR)
     indptr = np.asarray(indptr, dtype=np.int64)
-    out, deviation = np.empty_like(w), np.zeros(n)
+    out, deviation, inputs = np.empty_like(w), np.zeros(n), []
     first = 0
     while first < n:           # rows in passes of about CORRECTION_CHUNK stored weights
         last = max(int(np.searchsorted(indptr, indptr[first] + CORRECTION_CHUNK, side="right")) - 1, first + 1)
         last = min(last, n)
         begin, end = int(indptr[first]), int(indptr[last])
-        local_indptr = indptr[first:last + 1] - begin
-        buffers = [cl.Buffer(context, flags.READ_ONLY | flags.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
-                   for a in (w[begin:end], d[begin:end], local_indptr)]
+        inputs.append([np.ascontiguousarray(a)
+                       for a in (w[begin:end], d[begin:end], indptr[first:last + 1] - begin)])
+        buffers = [cl.Buffer(context, source, hostbuf=a) for a in inputs[-1]]
         weights_out = cl.Buffer(context, flags.WRITE_ONLY, max(end - begin, 1) * 8)
         deviation_out = cl.Buffer(context, flags.WRITE_ONLY, (last - first) * 8)
         kernel(queue, (last - first,), None, *buffers, weights_out, deviation_out, np.int32(last - first))
