@@ -391,11 +391,15 @@ class MeanValueKernel(KernelHost):
         self.triangles_buffer = self.constant(triangles, np.int32, 4)
         self.normals_buffer = self.constant(normals, self.real, 4)
         edge_values = 10 if gradients else 5  # EDGE_GRADIENT_VALUES, EDGE_VALUES in mvc.cl
-        if self.cpu and not gradients and self.lanes > 8 and \
-                (5 * self.n_vertices + edge_values * self.n_edges) * itemsize * self.lanes > HALF_LANES_BYTES:
+
+        def local_bytes(lanes):                # the shared corners and edges of one work-item
+            return 5 * itemsize * lanes * self.n_vertices, edge_values * itemsize * lanes * self.n_edges
+
+        self.local_bytes = local_bytes(self.lanes)
+        if self.cpu and not gradients and self.lanes > 8 and sum(self.local_bytes) > HALF_LANES_BYTES:
             self.lanes //= 2
+            self.local_bytes = local_bytes(self.lanes)
         vector_bytes = itemsize * self.lanes
-        self.local_bytes = (5 * vector_bytes * self.n_vertices, edge_values * vector_bytes * self.n_edges)
         # the gradient sums (LOCAL_ACCUMULATE): 4 vectors per vertex, or a placeholder
         self.accumulator_bytes = 4 * vector_bytes * self.n_vertices if gradients and self.local_sums else vector_bytes
         fits = (self.fits_local(sum(self.local_bytes), SHARED_BYTES) and

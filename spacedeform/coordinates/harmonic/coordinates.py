@@ -546,14 +546,15 @@ def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress):
     batch to ``iterations`` and, if ``kept`` is a list, the values at the unknown nodes to it."""
     rhs = scheme.rhs.tocsc()
     unknown = np.flatnonzero(scheme.labels.ravel() == UNKNOWN)
+    batch = np.zeros((rhs.shape[0], solver.lanes), dtype=dtype)
     with progress_bar(V, "harmonic coordinates", progress) as bar:
         for first in range(0, V, solver.lanes):
             count = min(solver.lanes, V - first)
             batch_solver = solver if count == solver.lanes else solver.narrowed(count)
-            batch = np.zeros((rhs.shape[0], batch_solver.lanes), dtype=dtype)
+            batch[...] = 0
             block = rhs[:, first:first + count].tocoo()
             batch[block.row, block.col] = block.data
-            values, its, res = batch_solver.solve(batch)
+            values, its, res = batch_solver.solve(batch[:, :batch_solver.lanes])
             values = values[:, :count]
             iterations.append((its, float(res[:count].max())))
             if kept is not None:
