@@ -98,6 +98,18 @@ def test_worker_without_spacedeform_or_python_is_a_clear_error(tmp_path):
     assert bare.process is None
 
 
+
+#: Libraries that only some jobs need, imported where they are used: the worker's start (and the CLI's)
+#: would pay 0.5 s for them (laspy 0.14, scipy.spatial 0.17, scipy.ndimage 0.11, csgraph 0.08, tqdm 0.03).
+DEFERRED_IMPORTS = ("laspy", "scipy.spatial", "scipy.ndimage", "scipy.sparse.csgraph", "tqdm")
+
+
+def test_worker_and_package_import_without_the_libraries_of_other_jobs():
+    script = ("import sys, spacedeform, spacedeform.blender.worker, spacedeform.cli.main; "
+              f"print([name for name in {DEFERRED_IMPORTS!r} if name in sys.modules])")
+    loaded = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert loaded.strip() == "[]"
+
 def test_worker_python_comes_from_the_environment_then_the_config(tmp_path, monkeypatch):
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"python": sys.executable}))

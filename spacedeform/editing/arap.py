@@ -5,7 +5,6 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse
-from scipy.sparse.csgraph import connected_components
 
 from ..geometry.tets import TetMesh
 from ..mesh.operators import cell_edges, half_edge_weights, incidence, mesh_arrays, tet_edge_weights
@@ -105,6 +104,8 @@ def rigid_fit(rest, targets):
 def check_components(cells, n_vertices, held):
     """Every connected component of the mesh (triangles or tetrahedra) must hold a handle, else its
     position is undetermined."""
+    from scipy.sparse.csgraph import connected_components  # 0.08 s: not imported with spacedeform
+
     edges = cell_edges(cells).reshape(-1, 2)
     graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
     _, label = connected_components(graph, directed=False)

@@ -4,7 +4,6 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 from scipy import sparse
-from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ..backend.engine import NUMPY, resolve_device
 from ..backend.kernel_host import KernelHost, lane_padded
@@ -125,6 +124,8 @@ class LocalGlobalKernel(KernelHost):
         # through
         graph = sparse.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])),
                                   shape=(self.n_vertices, self.n_vertices)).tocsr()
+        from scipy.sparse.csgraph import reverse_cuthill_mckee  # 0.08 s: not imported with spacedeform
+
         self.order = reverse_cuthill_mckee(graph + graph.T, symmetric_mode=True).astype(np.int64)
         place = np.empty_like(self.order)
         place[self.order] = np.arange(self.n_vertices)

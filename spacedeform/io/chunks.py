@@ -8,7 +8,6 @@ import re
 import shutil
 import tempfile
 
-import laspy
 import numpy as np
 import plyfile
 
@@ -95,6 +94,8 @@ class LasChunks(_Chunks):
     """LAS / LAZ points in ranges through laspy (a LAZ file seeks by its chunk table)."""
 
     def __init__(self, path):
+        import laspy  # imported with the first LAS file (0.14 s), not with spacedeform
+
         self.path = path
         check_header(path)
         try:
@@ -121,6 +122,8 @@ class LasChunks(_Chunks):
 
     def cloud_of(self, records):
         """The PointCloud of raw point records of this file (a structured array, as read)."""
+        import laspy
+
         return las_cloud(laspy.ScaleAwarePointRecord(records, self.header.point_format, self.header.scales,
                                                      self.header.offsets), self.header)
 
@@ -455,6 +458,8 @@ class LasWriter(_Writer):
     header's bounds and counts with each chunk and rewrites it at the end, as for a whole file."""
 
     def __enter__(self):
+        import laspy
+
         super().__enter__()
         self.header = las_output_header(self.reader)
         self._las = laspy.LasWriter(self.out, self.header, do_compress=_extension(self.path) == ".laz",
@@ -466,6 +471,8 @@ class LasWriter(_Writer):
 
     def write_records(self, records):
         """Append output point records (a structured array of :func:`las_records`, in this header's format)."""
+        import laspy
+
         self._las.write_points(laspy.ScaleAwarePointRecord(records, self.header.point_format, self.header.scales,
                                                            self.header.offsets))
         if self.written == 0:
@@ -489,6 +496,8 @@ class LasWriter(_Writer):
 def las_output_header(reader):
     """The header that LAS/LAZ output of ``reader``'s points (a :class:`LasChunks`) is written with: the input's,
     as spacedeform.io.las.write hands it to laspy (LasData syncs it to the point format)."""
+    import laspy
+
     return laspy.LasData(copy.deepcopy(reader.header)).header
 
 
@@ -496,6 +505,8 @@ def las_records(cloud, header):
     """The output point records (a laspy ``ScaleAwarePointRecord`` in ``header``'s format) of a deformed LAS
     chunk ``cloud``: the records it was read with (``cloud.source['raw']``), its attributes set, its points
     quantised by the header's scales and offsets."""
+    import laspy
+
     source = cloud.source if isinstance(cloud.source, dict) else {}
     raw = source.get("raw")
     if raw is None or len(raw) != len(cloud):

@@ -6,7 +6,6 @@ import copy
 import os
 import struct
 
-import laspy
 import numpy as np
 
 from ..backend.memory import check_memory
@@ -63,6 +62,8 @@ def check_header(path):
 
 
 def read(path):
+    import laspy  # imported with the first LAS file (0.14 s), not with spacedeform
+
     count, record = check_header(path)
     check_memory(count * (3 * record + 56), f"reading {os.fspath(path)} ({count} points)",
                  "free memory or raise the memory limit (or a damaged point count)")
@@ -106,6 +107,8 @@ def _quantise(points, scales, offsets):
 
 
 def _fresh_header(cloud):
+    import laspy
+
     has_rgb = all(c in cloud.attributes for c in ("red", "green", "blue"))
     header = laspy.LasHeader(version="1.4", point_format=7 if has_rgb else 6)
     pts = cloud.points
@@ -138,6 +141,8 @@ def _fresh_header(cloud):
 
 
 def write(path, cloud):
+    import laspy
+
     src = cloud.source if isinstance(cloud.source, dict) and cloud.source.get("format") == \
         "las" else None
     n = len(cloud)

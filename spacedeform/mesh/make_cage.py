@@ -8,8 +8,6 @@ import time
 
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, cKDTree
 
 from ..geometry import GeometryError, PointCloud, PolygonSoup, TriangleMesh, Volume, check_finite
 from ..geometry.foreign import from_foreign
@@ -384,6 +382,8 @@ class _Guards:
         phi = (1.0 + 5.0 ** 0.5) / 2.0
         unit = np.array([(0, s, t * phi) for s in (-1, 1) for t in (-1, 1)], dtype=np.float64)
         unit = np.concatenate([np.roll(unit, k, axis=1) for k in range(3)])
+        from scipy.spatial import ConvexHull  # 0.17 s: imported by the first cage, not with spacedeform
+
         hull = ConvexHull(unit)
         self._vertices = unit / -hull.equations[:, 3].max()   # inradius 1
         self._triangles = hull.simplices.astype(np.int64)
@@ -484,6 +484,9 @@ class _Enclosure:
         means of the ``clear`` cells (which hold all their points) and about each point of the
         other cells; one winding number is taken per group of overlapping balls (k-d tree
         neighbours), and one per point whose ball is empty."""
+        from scipy.sparse.csgraph import connected_components
+        from scipy.spatial import cKDTree
+
         loose = np.flatnonzero(~clear[which])
         centres = np.concatenate([means[clear], points[loose]])
         radius = np.concatenate([centre_distance[clear], self.distance[loose]]) - self._slack
@@ -536,6 +539,8 @@ def _means(points, which):
 def _shape_volume(pymeshlab, points, triangles, diagonal):
     """``(volume, what it is)``: the enclosed volume of a closed, consistently oriented input mesh,
     else that of a fine alpha wrap of the input."""
+    from scipy.spatial import cKDTree
+
     if len(triangles):
         directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
         undirected = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)[1]

@@ -2,7 +2,6 @@
 degenerate or duplicate triangles) and the report that lists what they found."""
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 #: a triangle is degenerate when its area is at most this times ``scale**2``
 DEGENERATE_AREA = 1e-12
@@ -201,6 +200,8 @@ def analyse(vertices, triangles):
 
 def _topology(a, t_all, good, nv):
     """Edge and vertex checks on the non-degenerate, non-duplicate triangles ``t_all[good]``."""
+    from scipy.sparse.csgraph import connected_components  # 0.08 s: not imported with spacedeform
+
     face_ids = np.flatnonzero(good)
     t = t_all[good]
     nf = len(t)

@@ -4,7 +4,7 @@ and trilinear interpolation (with its gradient).
 Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 
 from ...mesh.queries import closest_cage_points, winding_numbers
 from ...tolerances import INSIDE_SLACK
@@ -110,6 +110,8 @@ def boundary_cells(grid, cage):
 
 def classify_cells(grid, cage):
     """(nz, ny, nx) uint8 cell labels: EXTERIOR, BOUNDARY or INTERIOR."""
+    from scipy import ndimage  # 0.1 s: imported by the first harmonic bind, not with spacedeform
+
     boundary = boundary_cells(grid, cage)
     labels, count = ndimage.label(~boundary)                  # 6-connected components
     border = np.zeros_like(boundary)
