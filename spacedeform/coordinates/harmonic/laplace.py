@@ -13,6 +13,9 @@ UNKNOWN = 2
 COARSEST_CELLS = 4
 #: Work-items of the dot-product kernel.
 DOT_ITEMS = 4096
+#: Symmetric red-black sweeps of a V-cycle on each level before the coarse correction, and as many
+#: after: 2 took 7 iterations instead of 11 at 64^3 (a batch 0.35 against 0.41-0.45 s).
+SWEEPS = 2
 
 
 def last_batch_lanes(count, lanes):
@@ -355,20 +358,24 @@ class LaplaceSolver:
     def _vcycle(self, level, u, f, scratch):
         """u = (approximate inverse of A) f, from u = 0; symmetric in f."""
         b = self.backend
-        b.smooth_from_zero(level, u, f)
+        b.smooth_from_zero(level, u, f)          # red, then black: the first sweep
         if level == self.levels - 1:
             for _ in range(self.coarsest_sweeps):
                 b.smooth(level, u, f, 1)
                 b.smooth(level, u, f, 0)
             return
         b.smooth(level, u, f, 1)
+        for _ in range(SWEEPS - 1):
+            b.smooth(level, u, f, 0)
+            b.smooth(level, u, f, 1)
         b.residual(level, u, f, scratch)
         uc, fc, sc = self.coarse[level]
         b.restrict(level, scratch, fc)
         self._vcycle(level + 1, uc, fc, sc)
         b.prolong_add(level + 1, uc, u)
-        b.smooth(level, u, f, 1)
-        b.smooth(level, u, f, 0)
+        for _ in range(SWEEPS):                  # black, then red: the adjoint of the sweeps before
+            b.smooth(level, u, f, 1)
+            b.smooth(level, u, f, 0)
 
     def solve(self, rhs):
         """Solve ``A x = rhs`` for one batch.
