@@ -1,6 +1,6 @@
 // The positivity-preserving correction of harmonic coordinates, one work-item per point (row):
 // exponential tilting w_j exp(mu . d_j) / Z of the row's kept weights w_j (d_j = v_j - x, the
-// normalized cage frame), mu minimising the convex F(mu) = log sum_j w_j exp(mu . d_j) by damped
+// normalized cage frame, computed here from the weight's vertex index: not stored per weight), mu minimising the convex F(mu) = log sum_j w_j exp(mu . d_j) by damped
 // Newton steps with an Armijo line search, so that the row reproduces its point (sum p_j d_j = 0)
 // with a partition of unity. The same algorithm, step for step, as its NumPy twin
 // spacedeform.coordinates.harmonic.coordinates._positive_correction. Built in float64 only.
@@ -10,25 +10,43 @@
 
 #include "prelude.cl"
 
+// d_j = v_j - x of entry j (x: the row's point x0, x1, x2), as the host computes it
+#define OFFSETS(j)                                                                     \
+    const int vertex = indices[j];                                                     \
+    const REAL x = vertices[3 * vertex] - x0, y = vertices[3 * vertex + 1] - x1,        \
+               z = vertices[3 * vertex + 2] - x2;
+
+#define CORRECTION_INPUTS                                                              \
+    __global const REAL *w, __global const int *indices,                               \
+    __global const REAL *vertices,       /* (V, 3), normalized cage frame */           \
+    const REAL x0, const REAL x1, const REAL x2
+
 // F(mu) of the row's entries first..last-1; p_j (unnormalised e_j) are not kept
-static REAL objective(__global const REAL *w, __global const REAL *d, const long first, const long last,
-                      const REAL m0, const REAL m1, const REAL m2)
+static REAL objective(CORRECTION_INPUTS, const long first, const long last, const REAL m0, const REAL m1,
+                      const REAL m2)
 {
     REAL top = -INFINITY;
-    for (long j = first; j < last; ++j)
-        top = fmax(top, d[3 * j] * m0 + d[3 * j + 1] * m1 + d[3 * j + 2] * m2);
+    for (long j = first; j < last; ++j) {
+        OFFSETS(j)
+        top = fmax(top, x * m0 + y * m1 + z * m2);
+    }
     REAL Z = 0;
-    for (long j = first; j < last; ++j)
-        Z += w[j] * exp(d[3 * j] * m0 + d[3 * j + 1] * m1 + d[3 * j + 2] * m2 - top);
+    for (long j = first; j < last; ++j) {
+        OFFSETS(j)
+        Z += w[j] * exp(x * m0 + y * m1 + z * m2 - top);
+    }
     return log(Z) + top;
 }
 
-__kernel void positive_correction(__global const REAL *w, __global const REAL *d, __global const long *indptr,
-                                  __global REAL *out, __global REAL *deviation, const int n)
+__kernel void positive_correction(__global const REAL *w, __global const int *indices,
+                                  __global const REAL *vertices, __global const REAL *points,  /* (n, 3) */
+                                  __global const long *indptr, __global REAL *out, __global REAL *deviation,
+                                  const int n)
 {
     const int row = get_global_id(0);
     if (row >= n)
         return;
+    const REAL x0 = points[3 * row], x1 = points[3 * row + 1], x2 = points[3 * row + 2];
     const long first = indptr[row], last = indptr[row + 1];
     deviation[row] = 0;
     if (last == first)
@@ -37,18 +55,22 @@ __kernel void positive_correction(__global const REAL *w, __global const REAL *d
     for (int iteration = 0; iteration <= ITERATIONS; ++iteration) {
         // p = w exp(mu . d) / Z at the current mu; its first and second moments
         REAL top = -INFINITY;
-        for (long j = first; j < last; ++j)
-            top = fmax(top, d[3 * j] * m0 + d[3 * j + 1] * m1 + d[3 * j + 2] * m2);
+        for (long j = first; j < last; ++j) {
+            OFFSETS(j)
+            top = fmax(top, x * m0 + y * m1 + z * m2);
+        }
         REAL Z = 0;
         for (long j = first; j < last; ++j) {
-            const REAL e = w[j] * exp(d[3 * j] * m0 + d[3 * j + 1] * m1 + d[3 * j + 2] * m2 - top);
+            OFFSETS(j)
+            const REAL e = w[j] * exp(x * m0 + y * m1 + z * m2 - top);
             out[j] = e;
             Z += e;
         }
         const REAL F = log(Z) + top;
         REAL g0 = 0, g1 = 0, g2 = 0, h00 = 0, h01 = 0, h02 = 0, h11 = 0, h12 = 0, h22 = 0;
         for (long j = first; j < last; ++j) {
-            const REAL p = out[j] / Z, x = d[3 * j], y = d[3 * j + 1], z = d[3 * j + 2];
+            OFFSETS(j)
+            const REAL p = out[j] / Z;
             out[j] = p;
             g0 += p * x; g1 += p * y; g2 += p * z;
             h00 += p * x * x; h01 += p * x * y; h02 += p * x * z;
@@ -72,7 +94,7 @@ __kernel void positive_correction(__global const REAL *w, __global const REAL *d
         REAL t = 1;
         int accepted = 0;
         for (int search = 0; search < SEARCH_STEPS; ++search) {
-            const REAL trial = objective(w, d, first, last, m0 + t * s0, m1 + t * s1, m2 + t * s2);
+            const REAL trial = objective(w, indices, vertices, x0, x1, x2, first, last, m0 + t * s0, m1 + t * s1, m2 + t * s2);
             // Armijo's decrease, or a decrease below F's rounding (near the optimum, where
             // Newton's full step is right and no trial can be told apart from F)
             if (trial <= F + (REAL)1e-4 * t * slope || -slope <= (REAL)1e-15 * (fabs(F) + 1)) {

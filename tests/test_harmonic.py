@@ -463,21 +463,21 @@ def test_correction_kernel_matches_its_twin(engine):
     captured = {}
     original = harmonic.positive_correction
 
-    def capture(w, d, row, indptr, n, engine=None):
-        captured.update(w=w, d=d, row=row, indptr=indptr, n=n)
-        return original(w, d, row, indptr, n, engine)
+    def capture(w, indices, vertices, points, indptr, engine=None):
+        captured.update(w=w, indices=indices, vertices=vertices, points=points, indptr=indptr)
+        return original(w, indices, vertices, points, indptr, engine)
 
     harmonic.positive_correction = capture
     try:
         sd.harmonic_coordinates(points, cage, resolution=16, progress=False, device=engine)
     finally:
         harmonic.positive_correction = original
-    arguments = (captured["w"], captured["d"], captured["row"], captured["indptr"], captured["n"])
+    arguments = tuple(captured[name] for name in ("w", "indices", "vertices", "points", "indptr"))
     twin, twin_error = harmonic._positive_correction(*arguments)
     kernel, kernel_error = harmonic.positive_correction(*arguments, engine)
     np.testing.assert_allclose(kernel, twin, atol=1e-9)
     assert np.all(kernel >= 0)
-    rows = np.repeat(np.arange(captured["n"]), np.diff(captured["indptr"]))
+    rows = np.repeat(np.arange(len(points)), np.diff(captured["indptr"]))
     np.testing.assert_allclose(np.bincount(rows, weights=kernel), 1.0, atol=1e-12)
     converged = twin_error <= harmonic.CORRECTION_TOLERANCE
     assert converged.any() and np.all(kernel_error[converged] <= 1e-11)

@@ -171,10 +171,9 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
     weights.eliminate_zeros()
     weights.sort_indices()
     n, V = weights.shape
-    row = np.repeat(np.arange(n), np.diff(weights.indptr))
     local_points, local_vertices = normalized_cage_frame(cage, points)
-    d = local_vertices[weights.indices] - local_points[row]                   # (nnz, 3)
-    corrected, deviation = positive_correction(weights.data.astype(np.float64), d, row, weights.indptr, n, engine)
+    corrected, deviation = positive_correction(weights.data.astype(np.float64), weights.indices, local_vertices,
+                                               local_points, weights.indptr, engine)
     if report is not None:
         bad = deviation > CORRECTION_TOLERANCE
         report.update(unreproduced=int(bad.sum()),
@@ -185,6 +184,7 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
         return weights, None
     # gradients on the weights' pattern, corrected so that sum_i grad w_i = 0 and
     # sum_i grad w_i (v_i - x)^T = I (the derivatives of both reproduction identities)
+    row, d = _row_offsets(weights.indices, local_vertices, local_points, weights.indptr)
     omega = np.abs(corrected) + CORRECTION_FLOOR
     K = _moment_matrices(omega, d, row, n)
     out = []
@@ -202,34 +202,49 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
     return weights, out
 
 
-def positive_correction(w, d, row, indptr, n, engine=None):
+def _row_offsets(indices, vertices, points, indptr):
+    """Each stored weight's row and ``d = v - x`` ``(nnz, 3)``: its vertex (``indices`` into
+    ``vertices``) minus its row's point (``points``)."""
+    row = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+    return row, vertices[indices] - points[row]
+
+
+def positive_correction(w, indices, vertices, points, indptr, engine=None):
     """The row correction of :func:`_positive_correction` (its twin) in the OpenCL kernel
     ``kernels/correction.cl``, one work-item per row, on ``engine`` when it has float64; else the
-    twin. Returns the corrected weights and each row's remaining reproduction error."""
+    twin. ``w`` are the rows' weights (CSR ``indices`` and ``indptr``), ``vertices`` ``(V, 3)`` and
+    ``points`` ``(n, 3)`` float64 in the normalized cage frame. The kernel computes each weight's
+    ``d = v - x`` itself: stored, it took 24 bytes a weight (160 MB, 0.6-0.8 s at 64^3 and 162 cage
+    vertices). Returns the corrected weights and each row's remaining reproduction error."""
     if engine is None or engine == NUMPY or not engine.has_float64:
-        return _positive_correction(w, d, row, indptr, n)
+        return _positive_correction(w, indices, vertices, points, indptr)
     import pyopencl as cl
 
     program = engine.program("correction", "float64", ITERATIONS=CORRECTION_ITERATIONS,
                              CORRECTION_TOL=repr(CORRECTION_TOLERANCE), SEARCH_STEPS=CORRECTION_SEARCH_STEPS)
     kernel = cl.Kernel(program, "positive_correction")
     context, queue, flags = engine.context, engine.queue, cl.mem_flags
-    # a CPU device reads the host arrays themselves (no copy of d's 24 bytes per weight); they are
-    # kept until the queue finishes
+    # a CPU device reads the host arrays themselves (no copy of the weights, indices and points);
+    # they are kept until the queue finishes
     source = flags.READ_ONLY | (flags.USE_HOST_PTR if shares_host_memory(engine) else flags.COPY_HOST_PTR)
-    indptr = np.asarray(indptr, dtype=np.int64)
-    out, deviation, inputs = np.empty_like(w), np.zeros(n), []
+    indptr, indices = np.asarray(indptr, dtype=np.int64), np.asarray(indices, dtype=np.int32)
+    n = len(indptr) - 1
+    out, deviation = np.empty_like(w), np.zeros(n)
+    vertex_buffer = cl.Buffer(context, flags.READ_ONLY | flags.COPY_HOST_PTR,
+                              hostbuf=np.ascontiguousarray(vertices, dtype=np.float64))
+    inputs = []
     first = 0
     while first < n:           # rows in passes of about CORRECTION_CHUNK stored weights
         last = max(int(np.searchsorted(indptr, indptr[first] + CORRECTION_CHUNK, side="right")) - 1, first + 1)
         last = min(last, n)
         begin, end = int(indptr[first]), int(indptr[last])
-        inputs.append([np.ascontiguousarray(a)
-                       for a in (w[begin:end], d[begin:end], indptr[first:last + 1] - begin)])
-        buffers = [cl.Buffer(context, source, hostbuf=a) for a in inputs[-1]]
+        inputs.append([np.ascontiguousarray(a) for a in (w[begin:end], indices[begin:end], points[first:last],
+                                                         indptr[first:last + 1] - begin)])
+        w_in, indices_in, points_in, indptr_in = (cl.Buffer(context, source, hostbuf=a) for a in inputs[-1])
         weights_out = cl.Buffer(context, flags.WRITE_ONLY, max(end - begin, 1) * 8)
         deviation_out = cl.Buffer(context, flags.WRITE_ONLY, (last - first) * 8)
-        kernel(queue, (last - first,), None, *buffers, weights_out, deviation_out, np.int32(last - first))
+        kernel(queue, (last - first,), None, w_in, indices_in, vertex_buffer, points_in, indptr_in, weights_out,
+               deviation_out, np.int32(last - first))
         if end > begin:
             cl.enqueue_copy(queue, out[begin:end], weights_out)
         cl.enqueue_copy(queue, deviation[first:last], deviation_out)
@@ -238,7 +253,7 @@ def positive_correction(w, d, row, indptr, n, engine=None):
     return out, deviation
 
 
-def _positive_correction(w, d, row, indptr, n):
+def _positive_correction(w, indices, vertices, points, indptr):
     """Exponential tilting of each row: ``w_i exp(mu . d_i) / Z``, with ``mu`` minimising the
     convex ``log sum_i w_i exp(mu . d_i)``, whose stationary point reproduces the point exactly
     (``sum w_i d_i = 0``) with an exact partition of unity; the result is the closest positive
@@ -247,6 +262,8 @@ def _positive_correction(w, d, row, indptr, n):
     minimisation moves towards the nearest face of that hull and stops after
     CORRECTION_ITERATIONS. Damped Newton, vectorised over rows. Returns the weights and each row's
     remaining reproduction error (normalised cage frame)."""
+    n = len(indptr) - 1
+    _, d = _row_offsets(indices, vertices, points, indptr)
     out = w.copy()
     deviation = np.zeros(n)
     active = np.flatnonzero(np.diff(indptr) > 0)
