@@ -136,18 +136,25 @@ class HarmonicGrid:
 
 def _interpolated(matrices, batches, known):
     """Raw interpolated weights ``M @ (solved + known)`` for each interpolation matrix ``M``
-    (n, nodes): each batch of solved values ((nodes, k) ndarrays) interpolated on its own, then the
-    boundary values' part added. The bind and the look-up in a kept grid both go through here, so
-    they round alike. Returns one (n, V) CSR matrix per matrix."""
-    parts = [[] for _ in matrices]
+    (n, nodes): the boundary values' part, then each batch of solved values ((nodes, k) ndarrays)
+    interpolated on its own and added to its columns. The bind and the look-up in a kept grid both
+    go through here, so they round alike. Returns one (n, V) float64 ndarray per matrix: harmonic
+    functions are positive inside the cage, so the raw values are dense, and a dense array takes
+    8 bytes a value where CSR took 12 (and 0.45 s at 64^3 for 41k points and 162 vertices to stack)."""
+    out = [np.asarray((matrix @ known).todense()) for matrix in matrices]
+    first = 0
     for values in batches:
-        for part, matrix in zip(parts, matrices):
-            part.append(sparse.csr_matrix(np.asarray(matrix @ values)))
-    return [sparse.hstack(part, format="csr") + matrix @ known for part, matrix in zip(parts, matrices)]
+        columns = slice(first, first + values.shape[1])
+        for interpolated, matrix in zip(out, matrices):
+            interpolated[:, columns] += matrix @ values
+        first = columns.stop
+    return out
 
 
 def _scatter_rows(matrix, rows, n):
-    """A (n, columns) CSR matrix with ``matrix``'s rows at ``rows`` and zero rows elsewhere."""
+    """A (n, columns) CSR matrix with ``matrix``'s rows at ``rows`` (sorted) and zero rows elsewhere."""
+    if len(rows) == n:                  # every row: ``matrix`` itself
+        return matrix
     matrix = matrix.tocoo()
     return sparse.csr_matrix((matrix.data, (rows[matrix.row], matrix.col)), shape=(n, matrix.shape[1]))
 
@@ -155,21 +162,19 @@ def _scatter_rows(matrix, rows, n):
 def sparse_weights(weights, gradients, points, cage, threshold, report=None, engine=None):
     """Drop weights below ``threshold`` and correct each row (module doc of :func:`harmonic_coordinates`).
 
-    ``weights`` is a sparse (n, V) matrix of raw interpolated values; ``gradients`` three such
-    matrices or None. Returns CSR matrices (the gradients on the weights' pattern). ``report``
+    ``weights`` is a dense (n, V) array of raw interpolated values (:func:`_interpolated`);
+    ``gradients`` three such arrays or None. Returns CSR matrices (the gradients on the weights'
+    pattern). ``report``
     (a dict), if given, receives ``unreproduced`` (rows whose point the correction could not
     reproduce to CORRECTION_TOLERANCE) and ``reproduction_deviation`` (their largest error, in
     cage sizes). The correction runs in ``kernels/correction.cl`` on ``engine`` where it has float64,
     else in its NumPy twin.
     """
-    weights = sparse.csr_matrix(weights)
     if report is not None:
         report.update(unreproduced=0, reproduction_deviation=0.0)
     if threshold <= 0:
-        return weights, None if gradients is None else [sparse.csr_matrix(g) for g in gradients]
-    weights.data[weights.data < threshold] = 0          # negative values too (solver rounding)
-    weights.eliminate_zeros()
-    weights.sort_indices()
+        return sparse.csr_matrix(weights), None if gradients is None else [sparse.csr_matrix(g) for g in gradients]
+    weights = _kept_entries(weights, threshold)
     n, V = weights.shape
     local_points, local_vertices = normalized_cage_frame(cage, points)
     corrected, deviation = positive_correction(weights.data.astype(np.float64), weights.indices, local_vertices,
@@ -189,7 +194,7 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
     K = _moment_matrices(omega, d, row, n)
     out = []
     for axis, g in enumerate(gradients):
-        values = _on_pattern(sparse.csr_matrix(g), weights)
+        values = _on_pattern(g, weights)
         e = np.zeros((n, 3))
         e[:, axis] = 1.0 / cage.scale
         rhs = np.concatenate([-np.bincount(row, weights=values, minlength=n)[:, None],
@@ -200,6 +205,17 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
         out.append(sparse.csr_matrix((values.astype(weights.dtype), weights.indices, weights.indptr),
                                      shape=weights.shape))
     return weights, out
+
+
+def _kept_entries(dense, threshold):
+    """The CSR matrix of the entries of ``dense`` (n, V) not below ``threshold`` (negative values from the
+    solver's rounding are dropped too), built straight from the mask: SciPy's conversion of a dense
+    array took 0.55 s for 41k points and 162 vertices, this about 0.1 s."""
+    keep = ~(dense < threshold)
+    indptr = np.zeros(len(dense) + 1, dtype=np.int64)
+    np.cumsum(np.count_nonzero(keep, axis=1), out=indptr[1:])
+    indices = (np.flatnonzero(keep) % dense.shape[1]).astype(np.int32)
+    return sparse.csr_matrix((dense[keep], indices, indptr), shape=dense.shape)
 
 
 def _row_offsets(indices, vertices, points, indptr):
@@ -335,11 +351,9 @@ def _positive_correction(w, indices, vertices, points, indptr):
 
 
 def _on_pattern(matrix, pattern):
-    """Values of ``matrix`` at the stored entries of ``pattern`` (CSR, sorted indices), 0 where absent."""
+    """Values of the dense ``matrix`` at the stored entries of ``pattern`` (CSR)."""
     rows = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr))
-    if rows.size == 0:          # scipy answers an empty fancy index with a sparse matrix, not values
-        return np.zeros(0)
-    return np.asarray(matrix[rows, pattern.indices]).ravel().astype(np.float64)
+    return np.asarray(matrix[rows, pattern.indices], dtype=np.float64)
 
 
 def _moment_matrices(w, d, row, n):
