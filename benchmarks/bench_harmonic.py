@@ -4,7 +4,10 @@ A 40,962-vertex icosphere mesh (radius 1, ``icosphere(6)``) in icosphere cages o
 42 and 162 vertices, bound at 32^3, 64^3 and 128^3; each run in its own process so that its peak
 memory (max RSS) is its own. In the same run, a direct sparse LU factorisation (SciPy's SuperLU,
 what Blender does with Eigen's SparseLU) of the same 64^3 grid system, solved for all right-hand
-sides. Prints a table and writes JSON to benchmarks/results/.
+sides. In the same run, Blender's Mesh Deform (precision 5, its default) binds the same mesh in the
+same two cages, in the Blender venv that ``make test`` builds (.venv/blender; skipped, with a note,
+where it is missing): issue 15's target is the 64^3 bind in the 162-vertex cage faster than it.
+Prints a table and writes JSON to benchmarks/results/.
 
     .venv/bin/python benchmarks/bench_harmonic.py [--quick]
 """
@@ -14,6 +17,7 @@ import multiprocessing as mp
 import os
 import platform
 import resource
+import subprocess
 import sys
 import time
 from datetime import date
@@ -22,6 +26,33 @@ from pathlib import Path
 import numpy as np
 
 CAGES = {42: 1, 162: 2}
+BLENDER_PYTHON = os.environ.get("SPACEDEFORM_BLENDER_PYTHON",
+                                str(Path(__file__).resolve().parents[1] / ".venv" / "blender" / "bin" / "python"))
+#: Mesh Deform's bind in Blender: Blender counts an icosphere's subdivisions from 1 (12 vertices), so
+#: its subdivisions 7 are our icosphere(6); the bind happens at the next evaluation, which is timed with it.
+MESH_DEFORM = r"""
+import json, sys, time
+import bpy
+args = json.loads(sys.argv[1])
+bpy.ops.object.select_all(action="SELECT"); bpy.ops.object.delete()
+bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=args["cage_subdivisions"], radius=1.3)
+cage = bpy.context.active_object
+bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=7, radius=1.0)
+mesh = bpy.context.active_object
+modifier = mesh.modifiers.new("MeshDeform", "MESH_DEFORM")
+modifier.object, modifier.precision = cage, 5
+times = []
+for _ in range(args["repeats"]):
+    if modifier.is_bound:
+        bpy.ops.object.meshdeform_bind(modifier="MeshDeform")      # (the same operator unbinds)
+    start = time.perf_counter()
+    bpy.ops.object.meshdeform_bind(modifier="MeshDeform")
+    mesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+    times.append(time.perf_counter() - start)
+    assert modifier.is_bound
+print("RESULT " + json.dumps({"bpy": bpy.app.version_string, "vertices": len(mesh.data.vertices),
+                              "cage_vertices": len(cage.data.vertices), "seconds": min(times), "all_seconds": times}))
+"""
 
 
 def _peak_mb():
@@ -75,6 +106,21 @@ def _direct(resolution, n_cage, queue):
                "lu_nnz": int(lu.L.nnz + lu.U.nnz), "solution_finite": bool(np.isfinite(X).all())})
 
 
+def _mesh_deform(n_cage, repeats=3):
+    """Mesh Deform's bind (precision 5) of the 40,962-vertex icosphere in the ``n_cage``-vertex cage, best
+    of ``repeats``, or None where Blender's venv is missing."""
+    if not os.path.isfile(BLENDER_PYTHON):
+        return None
+    arguments = json.dumps({"cage_subdivisions": CAGES[n_cage] + 1, "repeats": repeats})
+    done = subprocess.run([BLENDER_PYTHON, "-c", MESH_DEFORM, arguments], capture_output=True, text=True)
+    lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
+    if done.returncode or not lines:
+        sys.exit(f"the Blender run failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+    result = json.loads(lines[-1][len("RESULT "):])
+    assert result["vertices"] == 40962 and result["cage_vertices"] == n_cage, result
+    return result
+
+
 def _run(target, *args):
     queue = mp.get_context("spawn").Queue()
     process = mp.get_context("spawn").Process(target=target, args=args + (queue,))
@@ -104,6 +150,20 @@ def main():
                   f"{result['affine_error']:.1e}, peak {result['peak_mb']:7.0f} MB, {result['nnz']} weights "
                   f"({result['sparse_mb']:.1f} MB), {result['iterations']} iterations, residual "
                   f"{result['residual']:.1e}", flush=True)
+    mesh_deform = {n_cage: _mesh_deform(n_cage) for n_cage in CAGES}
+    if mesh_deform[162] is None:
+        print(f"no Blender venv at {BLENDER_PYTHON}: Mesh Deform not timed (`make blender-venv` builds it)")
+    for n_cage, figures in mesh_deform.items():
+        if figures is None:
+            continue
+        ours = next(r for r in runs if r["resolution"] == 64 and r["cage_vertices"] == n_cage)
+        figures["bind_64_over_mesh_deform"] = ours["seconds"] / figures["seconds"]
+        print(f"Mesh Deform (Blender {figures['bpy']}, precision 5) cage {n_cage:4d}: {figures['seconds']:.2f} s "
+              f"(best of {len(figures['all_seconds'])}); our 64^3 bind takes {figures['bind_64_over_mesh_deform']:.2f}x "
+              f"its time", flush=True)
+    if mesh_deform[162] is not None:
+        met = mesh_deform[162]["bind_64_over_mesh_deform"] < 1
+        print(f"target (issue 15): 64^3 in the 162-vertex cage faster than Mesh Deform: {'met' if met else 'NOT met'}")
     direct = None if args.quick else _run(_direct, 64, 162)
     if direct:
         print(f"direct SuperLU 64^3 cage 162: {direct['seconds']:.2f} s (factor {direct['factor_seconds']:.2f} s), "
@@ -118,7 +178,7 @@ def main():
         "device": engine.name if engine != "numpy" else "numpy",
         "versions": {"spacedeform": spacedeform.__version__, "numpy": np.__version__,
                      "scipy": scipy.__version__, "pyopencl": pyopencl.VERSION_TEXT},
-        "binds": runs, "direct": direct,
+        "binds": runs, "direct": direct, "mesh_deform": {str(n): figures for n, figures in mesh_deform.items()},
     }
     out = Path(__file__).resolve().parent / "results" / f"bench_harmonic-{date.today().isoformat()}.json"
     out.parent.mkdir(exist_ok=True)

@@ -149,3 +149,10 @@ __kernel void dot_pair(__global const REAL* a, __global const REAL* b, __global 
     vstorev(ab, 2 * g, partial);
     vstorev(ac, 2 * g + 1, partial);
 }
+
+// The values of x at the nodes listed in `nodes` (those the points' interpolation reads), packed:
+// the host reads them instead of the whole grid.
+__kernel void gather_nodes(__global const REAL* x, __global const int* nodes, __global REAL* out) {
+    size_t i = get_global_id(0);
+    vstorev(vloadv(nodes[i], x), i, out);
+}

@@ -88,13 +88,14 @@ class HarmonicGrid:
         values.eliminate_zeros()
         return values
 
-    def batches(self):
-        """Yields the solved values of each batch at every node, (nodes, k), zero off the UNKNOWN nodes."""
+    def batches(self, nodes):
+        """Yields the solved values of each batch at ``nodes`` (flat indices), (len(nodes), k), zero off
+        the UNKNOWN nodes."""
         unknown = np.flatnonzero(self.node_labels.ravel() == UNKNOWN)
         for solved in self.solved:
             values = np.zeros((self.grid.n_nodes, solved.shape[1]), dtype=solved.dtype)
             values[unknown] = solved
-            yield values
+            yield values[nodes]
 
     def defined(self, points):
         """(n,) bool: points whose cell has values at all eight corners (inside the cage, and
@@ -134,18 +135,27 @@ class HarmonicGrid:
                                     gradients=gradients, max_iterations=solve["max_iterations"], grid=self)
 
 
-def _interpolated(matrices, batches, known):
+def _read_nodes(matrices):
+    """The grid nodes (sorted flat indices) that the interpolation matrices read: only their solved
+    values leave the device."""
+    return np.unique(np.concatenate([matrix.indices for matrix in matrices]))
+
+
+def _interpolated(matrices, batches, known, nodes):
     """Raw interpolated weights ``M @ (solved + known)`` for each interpolation matrix ``M``
-    (n, nodes): the boundary values' part, then each batch of solved values ((nodes, k) ndarrays)
-    interpolated on its own and added to its columns. The bind and the look-up in a kept grid both
+    (n, nodes): the boundary values' part, then each batch of solved values at the matrices'
+    ``nodes`` (:func:`_read_nodes`; (len(nodes), k) ndarrays) interpolated on its own and added to
+    its columns, by the matrices' entries in their own order (the same sums as with every node). The bind and the look-up in a kept grid both
     go through here, so they round alike. Returns one (n, V) float64 ndarray per matrix: harmonic
     functions are positive inside the cage, so the raw values are dense, and a dense array takes
     8 bytes a value where CSR took 12 (and 0.45 s at 64^3 for 41k points and 162 vertices to stack)."""
     out = [np.asarray((matrix @ known).todense()) for matrix in matrices]
+    packed = [sparse.csr_matrix((matrix.data, np.searchsorted(nodes, matrix.indices), matrix.indptr),
+                                shape=(matrix.shape[0], len(nodes))) for matrix in matrices]
     first = 0
     for values in batches:
         columns = slice(first, first + values.shape[1])
-        for interpolated, matrix in zip(out, matrices):
+        for interpolated, matrix in zip(out, packed):
             interpolated[:, columns] += matrix @ values
         first = columns.stop
     return out
@@ -511,6 +521,8 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
 
     rows = np.flatnonzero(inside)
     T, dT = interpolation_matrices(placement, points[rows], gradients=gradients)
+    matrices = [T] + (dT if gradients else [])
+    nodes = _read_nodes(matrices)
     if grid is None:
         scheme = boundary_scheme(placement, cage, cells)
         solver = LaplaceSolver(scheme.labels == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
@@ -518,12 +530,12 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
         iterations, kept = [], []
         stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
         batches = _solved_batches(solver, scheme, cage.n_vertices, used_dtype, iterations,
-                                  kept if keep_grid else None, progress)
+                                  kept if keep_grid else None, progress, nodes)
         known = scheme.known
     else:
         stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
-        batches, known = grid.batches(), grid.known
-    weights, *grads = _interpolated([T] + (dT if gradients else []), batches, known)
+        batches, known = grid.batches(nodes), grid.known
+    weights, *grads = _interpolated(matrices, batches, known, nodes)
     grads = grads if gradients else None
     stages["solve"], clock = time.perf_counter() - clock, time.perf_counter()
     report = {}
@@ -571,10 +583,11 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     return coordinates
 
 
-def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress):
+def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress, nodes):
     """Solve the Laplace equation for the cage's ``V`` hat functions, ``solver.lanes`` at a time
-    (right-hand sides in ``dtype``); yields each batch's values at every node, (nodes, k). Appends ``(iterations, residual)`` of each
-    batch to ``iterations`` and, if ``kept`` is a list, the values at the unknown nodes to it."""
+    (right-hand sides in ``dtype``); yields each batch's values at ``nodes``, (len(nodes), k).
+    Appends ``(iterations, residual)`` of each batch to ``iterations`` and, if ``kept`` is a list,
+    the values at the unknown nodes to it."""
     rhs = scheme.rhs.tocsc()
     unknown = np.flatnonzero(scheme.labels.ravel() == UNKNOWN)
     batch = np.zeros((rhs.shape[0], solver.lanes), dtype=dtype)
@@ -585,11 +598,12 @@ def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress):
             batch[...] = 0
             block = rhs[:, first:first + count].tocoo()
             batch[block.row, block.col] = block.data
-            values, its, res = batch_solver.solve(batch[:, :batch_solver.lanes])
+            values, its, res = batch_solver.solve(batch[:, :batch_solver.lanes], None if kept is not None else nodes)
             values = values[:, :count]
             iterations.append((its, float(res[:count].max())))
             if kept is not None:
                 kept.append(values[unknown])
+                values = values[nodes]
             yield values
             bar.update(count)
 

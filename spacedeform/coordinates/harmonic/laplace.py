@@ -117,8 +117,9 @@ class _NumpyBackend:
     def write(self, vector, values):
         vector[...] = values.reshape(vector.shape)
 
-    def read(self, vector):
-        return vector.reshape(-1, self.lanes).copy()
+    def read(self, vector, nodes=None):
+        values = vector.reshape(-1, self.lanes)
+        return values.copy() if nodes is None else values[nodes]
 
     def zero(self, vector):
         vector[...] = 0
@@ -203,7 +204,7 @@ class _OpenCLBackend:
         self.program = engine.program("harmonic", dtype, lanes=lanes)
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "laplacian", "residual", "smooth", "smooth_from_zero", "restrict_residual", "prolong_add",
-            "update_solution", "update_direction", "dot_pair")}
+            "update_solution", "update_direction", "dot_pair", "gather_nodes")}
         mf = cl.mem_flags
         self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
@@ -233,9 +234,19 @@ class _OpenCLBackend:
     def write(self, vector, values):
         self.cl.enqueue_copy(self.queue, vector, np.ascontiguousarray(values, dtype=self.real))
 
-    def read(self, vector):
-        out = np.empty((self.masks[0].size, self.lanes), dtype=self.real)
-        self.cl.enqueue_copy(self.queue, out, vector)
+    def read(self, vector, nodes=None):
+        if nodes is None:
+            out = np.empty((self.masks[0].size, self.lanes), dtype=self.real)
+            self.cl.enqueue_copy(self.queue, out, vector)
+            return out
+        out = np.empty((len(nodes), self.lanes), dtype=self.real)
+        if len(nodes):
+            mf = self.cl.mem_flags
+            listed = self.cl.Buffer(self.engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                    hostbuf=np.ascontiguousarray(nodes, dtype=np.int32))
+            packed = self.cl.Buffer(self.engine.context, mf.WRITE_ONLY, out.nbytes)
+            self.kernels["gather_nodes"](self.queue, (len(nodes),), None, vector, listed, packed)
+            self.cl.enqueue_copy(self.queue, out, packed)
         return out
 
     def zero(self, vector):
@@ -377,18 +388,21 @@ class LaplaceSolver:
             b.smooth(level, u, f, 1)
             b.smooth(level, u, f, 0)
 
-    def solve(self, rhs):
+    def solve(self, rhs, nodes=None):
         """Solve ``A x = rhs`` for one batch.
 
         Parameters
         ----------
         rhs : (nodes, lanes) ndarray
             Right-hand sides at the unknown nodes (ignored elsewhere), nodes in C order.
+        nodes : (m,) ndarray of int, optional
+            Return the solution at these nodes only (gathered on the device: the points'
+            interpolation reads about a sixth of a 64^3 grid).
 
         Returns
         -------
-        values : (nodes, lanes) ndarray
-            The solution at the unknown nodes, zero elsewhere.
+        values : (nodes, lanes) or (m, lanes) ndarray
+            The solution at the unknown nodes, zero elsewhere (at ``nodes`` where given).
         iterations : int
         residual : (lanes,) ndarray of float64
             Final relative residual per lane, ``||D^-1 (b - A x)|| / ||D^-1 b||`` (D: the
@@ -422,4 +436,4 @@ class LaplaceSolver:
         b.residual(0, x, f, r)
         _, rr = b.dot_pair(r, r, r)
         residual = np.divide(np.sqrt(rr), norm_b, out=np.zeros_like(norm_b), where=norm_b > 0)
-        return b.read(x), iterations, residual
+        return b.read(x, nodes), iterations, residual
