@@ -156,3 +156,10 @@ __kernel void gather_nodes(__global const REAL* x, __global const int* nodes, __
     size_t i = get_global_id(0);
     vstorev(vloadv(nodes[i], x), i, out);
 }
+
+// A sparse right-hand side written into a zeroed vector: value e at lane lanes[e] of node nodes[e].
+__kernel void scatter_entries(__global REAL* f, __global const int* nodes, __global const int* lanes,
+                              __global const REAL* values) {
+    size_t e = get_global_id(0);
+    f[(size_t)nodes[e] * LANES + lanes[e]] = values[e];
+}

@@ -231,9 +231,7 @@ def test_solve_matches_direct_sparse_solve(device, dtype, tol):
     solver = LaplaceSolver(unknown, scheme.diag, scheme.links, engine, dtype,
                            tolerance=1e-7 if dtype == "float32" else 1e-11)
     lanes = solver.lanes
-    batch = np.zeros((grid.n_nodes, lanes))
-    batch[:, :lanes] = scheme.rhs[:, :lanes].toarray()
-    solved, iterations, residual = solver.solve(batch)
+    solved, iterations, residual = solver.solve(scheme.rhs[:, :lanes])
     assert iterations < 40 and residual.max() < (1e-5 if dtype == "float32" else 1e-10)
     np.testing.assert_allclose(solved[index], direct[:, :lanes], atol=tol)
     assert np.all(solved[~unknown.ravel()] == 0)
@@ -250,11 +248,7 @@ def test_a_narrowed_solver_solves_alike(device, dtype):
     wide = LaplaceSolver(scheme.labels == UNKNOWN, scheme.diag, scheme.links, engine, dtype)
     narrow = wide.narrowed(3)
     assert narrow.lanes == 4 and wide.narrowed(wide.lanes - 1) is wide
-    values = scheme.rhs[:, :3].toarray().astype(dtype)
-    batches = [np.zeros((grid.n_nodes, solver.lanes), dtype=dtype) for solver in (wide, narrow)]
-    for batch in batches:
-        batch[:, :3] = values
-    (a, its_a, res_a), (b, its_b, res_b) = wide.solve(batches[0]), narrow.solve(batches[1])
+    (a, its_a, res_a), (b, its_b, res_b) = wide.solve(scheme.rhs[:, :3]), narrow.solve(scheme.rhs[:, :3])
     assert its_a == its_b and np.array_equal(res_a[:3], res_b[:3]) and np.abs(a).max() > 0
     np.testing.assert_array_equal(a[:, :3], b[:, :3])
 

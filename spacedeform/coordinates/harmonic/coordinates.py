@@ -529,8 +529,8 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
                                tolerance=tolerance, max_iterations=max_iterations)
         iterations, kept = [], []
         stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
-        batches = _solved_batches(solver, scheme, cage.n_vertices, used_dtype, iterations,
-                                  kept if keep_grid else None, progress, nodes)
+        batches = _solved_batches(solver, scheme, cage.n_vertices, iterations, kept if keep_grid else None,
+                                  progress, nodes)
         known = scheme.known
     else:
         stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
@@ -583,22 +583,18 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     return coordinates
 
 
-def _solved_batches(solver, scheme, V, dtype, iterations, kept, progress, nodes):
-    """Solve the Laplace equation for the cage's ``V`` hat functions, ``solver.lanes`` at a time
-    (right-hand sides in ``dtype``); yields each batch's values at ``nodes``, (len(nodes), k).
+def _solved_batches(solver, scheme, V, iterations, kept, progress, nodes):
+    """Solve the Laplace equation for the cage's ``V`` hat functions, ``solver.lanes`` at a time;
+    yields each batch's values at ``nodes``, (len(nodes), k).
     Appends ``(iterations, residual)`` of each batch to ``iterations`` and, if ``kept`` is a list,
     the values at the unknown nodes to it."""
     rhs = scheme.rhs.tocsc()
     unknown = np.flatnonzero(scheme.labels.ravel() == UNKNOWN)
-    batch = np.zeros((rhs.shape[0], solver.lanes), dtype=dtype)
     with progress_bar(V, "harmonic coordinates", progress) as bar:
         for first in range(0, V, solver.lanes):
             count = min(solver.lanes, V - first)
             batch_solver = solver if count == solver.lanes else solver.narrowed(count)
-            batch[...] = 0
-            block = rhs[:, first:first + count].tocoo()
-            batch[block.row, block.col] = block.data
-            values, its, res = batch_solver.solve(batch[:, :batch_solver.lanes], None if kept is not None else nodes)
+            values, its, res = batch_solver.solve(rhs[:, first:first + count], None if kept is not None else nodes)
             values = values[:, :count]
             iterations.append((its, float(res[:count].max())))
             if kept is not None:

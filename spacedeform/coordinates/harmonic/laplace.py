@@ -114,8 +114,9 @@ class _NumpyBackend:
     def vector(self, level):
         return np.zeros(self.masks[level].shape + (self.lanes,), dtype=self.real)
 
-    def write(self, vector, values):
-        vector[...] = values.reshape(vector.shape)
+    def write_entries(self, vector, nodes, lanes, values):
+        vector[...] = 0
+        vector.reshape(-1, self.lanes)[nodes, lanes] = values
 
     def read(self, vector, nodes=None):
         values = vector.reshape(-1, self.lanes)
@@ -204,7 +205,7 @@ class _OpenCLBackend:
         self.program = engine.program("harmonic", dtype, lanes=lanes)
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "laplacian", "residual", "smooth", "smooth_from_zero", "restrict_residual", "prolong_add",
-            "update_solution", "update_direction", "dot_pair", "gather_nodes")}
+            "update_solution", "update_direction", "dot_pair", "gather_nodes", "scatter_entries")}
         mf = cl.mem_flags
         self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
@@ -231,8 +232,13 @@ class _OpenCLBackend:
         self.zero(buffer)
         return buffer
 
-    def write(self, vector, values):
-        self.cl.enqueue_copy(self.queue, vector, np.ascontiguousarray(values, dtype=self.real))
+    def write_entries(self, vector, nodes, lanes, values):
+        self.zero(vector)
+        if len(values):
+            mf = self.cl.mem_flags
+            entries = [self.cl.Buffer(self.engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
+                       for a in (nodes.astype(np.int32), lanes.astype(np.int32), values.astype(self.real))]
+            self.kernels["scatter_entries"](self.queue, (len(values),), None, vector, *entries)
 
     def read(self, vector, nodes=None):
         if nodes is None:
@@ -393,8 +399,10 @@ class LaplaceSolver:
 
         Parameters
         ----------
-        rhs : (nodes, lanes) ndarray
-            Right-hand sides at the unknown nodes (ignored elsewhere), nodes in C order.
+        rhs : (nodes, k) SciPy sparse matrix, k <= lanes
+            Right-hand sides at the unknown nodes (ignored elsewhere), nodes in C order; lanes
+            beyond k solve for zero. Only its entries are sent: a dense batch cost four passes
+            over (nodes, lanes) on the host (164 MB at 128^3).
         nodes : (m,) ndarray of int, optional
             Return the solution at these nodes only (gathered on the device: the points'
             interpolation reads about a sixth of a 64^3 grid).
@@ -413,8 +421,9 @@ class LaplaceSolver:
         # only x needs zeroing: f, r, p and z are written whole before they are read, and the kernels
         # write nothing at the nodes that are not unknowns, which stay zero in every vector (q too)
         b.zero(x)
-        values = np.where(self.masks[0].reshape(-1, 1), rhs, 0)
-        b.write(f, values)
+        entries = rhs.tocoo()
+        at_unknown = self.masks[0].ravel()[entries.row]
+        b.write_entries(f, entries.row[at_unknown], entries.col[at_unknown], entries.data[at_unknown])
         b.copy(f, r)                                  # r = b - A x0, x0 = 0
         self._vcycle(0, z, r, q)
         rz, rr = b.dot_pair(r, z, r)
