@@ -21,6 +21,8 @@ FIXED = 1
 OVERLAP_EPSILON = 1e-6
 #: Candidate cells per block of the overlap test.
 BLOCK = 1 << 20
+#: Cells of a triangle's bounding box up to which :func:`boundary_cells` tests it with others.
+SMALL_BOX = 1024
 
 
 class Grid:
@@ -76,35 +78,48 @@ class Grid:
 
 
 def boundary_cells(grid, cage):
-    """(nz, ny, nx) bool: cells the closed cage surface touches (conservative overlap test)."""
+    """(nz, ny, nx) bool: cells the closed cage surface touches (conservative overlap test: the
+    separating axes of a box and a triangle, the box widened by OVERLAP_EPSILON). The cells of
+    the triangles whose bounding boxes hold at most SMALL_BOX cells are tested all together (a
+    loop over triangles took 0.24 s at 64^3 for 320 triangles, this 0.01-0.05 s); a larger box
+    is tested alone, its triangle's axes broadcast."""
     out = np.zeros(grid.cell_shape, dtype=bool)
-    q = grid.index_coordinates(cage.vertices)
-    cells = grid.cells
-    eps = OVERLAP_EPSILON
-    half = 0.5 + eps
-    for tri in cage.triangles:
-        v = q[tri]                                            # (3, 3) corners in grid units
-        lo = np.clip(np.floor(v.min(axis=0) - eps).astype(np.int64), 0, cells - 1)
-        hi = np.clip(np.floor(v.max(axis=0) + eps).astype(np.int64), 0, cells - 1)
-        edges = np.array([v[1] - v[0], v[2] - v[1], v[0] - v[2]])
-        normal = np.cross(edges[0], edges[1])
-        axes = [normal] + [np.cross(np.eye(3)[a], e) for a in range(3) for e in edges]
-        axes = np.array(axes)                                 # (10, 3)
-        radius = half * np.abs(axes).sum(axis=1)              # box projection radius per axis
-        projected = v @ axes.T                                # (3 corners, 10 axes)
-        pmin, pmax = projected.min(axis=0), projected.max(axis=0)
-        ranges = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
-        # chunk along z so that the candidate block stays small
-        per_slice = len(ranges[0]) * len(ranges[1])
-        step = max(1, BLOCK // max(per_slice, 1))
-        for z0 in range(0, len(ranges[2]), step):
-            zs = ranges[2][z0:z0 + step]
-            cz, cy, cx = np.meshgrid(zs, ranges[1], ranges[0], indexing="ij")
-            centres = np.stack([cx, cy, cz], axis=-1).reshape(-1, 3) + 0.5
-            c = centres @ axes.T                              # (m, 10)
-            overlap = np.all((pmin[None] - c <= radius[None]) & (pmax[None] - c >= -radius[None]), axis=1)
-            hit = overlap.reshape(cz.shape)
-            out[zs[0]:zs[-1] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1] |= hit
+    corners = grid.index_coordinates(cage.vertices)[cage.triangles]          # (F, 3, 3) in grid units
+    cells, eps, half = grid.cells, OVERLAP_EPSILON, 0.5 + OVERLAP_EPSILON
+    lo = np.clip(np.floor(corners.min(axis=1) - eps).astype(np.int64), 0, cells - 1)
+    hi = np.clip(np.floor(corners.max(axis=1) + eps).astype(np.int64), 0, cells - 1)
+    edges = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 1],
+                      corners[:, 0] - corners[:, 2]], axis=1)                 # (F, 3, 3)
+    normal = np.cross(edges[:, 0], edges[:, 1])
+    across = np.cross(np.eye(3)[None, :, None, :], edges[:, None, :, :])      # (F, axis, edge, 3)
+    axes = np.concatenate([normal[:, None], across.reshape(len(edges), 9, 3)], axis=1)   # (F, 10, 3)
+    radius = half * np.abs(axes).sum(axis=2)                                 # box projection radius
+    projected = np.einsum("fcd,fad->fca", corners, axes)                     # (F, corner, axis)
+    low, high = projected.min(axis=1) - radius, projected.max(axis=1) + radius
+    sizes = hi - lo + 1                                                      # (F, 3): x, y, z
+    counts = np.prod(sizes, axis=1)
+
+    def mark(triangles, local):
+        """Mark the cells ``local`` (row-major within each box) of ``triangles`` (one per cell, or
+        one slice of length 1 broadcast) that overlap their triangle."""
+        t = triangles
+        sx, sy = sizes[t, 0], sizes[t, 1]
+        cell = lo[t] + np.stack([local % sx, (local // sx) % sy, local // (sx * sy)], axis=1)
+        if isinstance(t, slice):                                            # one triangle: its axes
+            c = (cell + 0.5) @ axes[t][0].T                                  # (m, 10)
+        else:
+            c = np.einsum("md,mad->ma", cell + 0.5, axes[t])
+        hit = cell[np.all((low[t] <= c) & (c <= high[t]), axis=1)]
+        out[hit[:, 2], hit[:, 1], hit[:, 0]] = True
+
+    small = np.flatnonzero(counts <= SMALL_BOX)
+    ends = np.cumsum(counts[small])
+    for chunk in np.array_split(small, max(1, int(np.ceil(ends[-1] / BLOCK))) if small.size else []):
+        n = counts[chunk]
+        mark(np.repeat(chunk, n), np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+    for t in np.flatnonzero(counts > SMALL_BOX):
+        for start in range(0, counts[t], BLOCK):
+            mark(slice(t, t + 1), np.arange(start, min(start + BLOCK, counts[t])))
     return out
 
 
