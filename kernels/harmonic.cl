@@ -163,3 +163,50 @@ __kernel void scatter_entries(__global REAL* f, __global const int* nodes, __glo
     size_t e = get_global_id(0);
     f[(size_t)nodes[e] * LANES + lanes[e]] = values[e];
 }
+
+// The finest level's CG products fused into the passes that produce their operands, one grid row
+// (j, k) per work-item, the row's partial sums to `partial` (row k * ny + j; the host adds them in
+// double precision): a separate dot_pair read both vectors again.
+// q = A p at the row's unknowns (as `laplacian`), and the row's sum of p . q.
+__kernel void laplacian_dot(__global const REAL* p, __global REAL* q, __global const uchar* mask,
+                            __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz,
+                            __global REAL* partial) {
+    int j = get_global_id(0), k = get_global_id(1);
+    size_t sy = nx, sz = (size_t)nx * ny;
+    realv pq = (realv)(0);
+    for (int i = 0; i < nx; ++i) {
+        size_t node = NODE(i, j, k);
+        if (mask[node] != UNKNOWN) continue;
+        realv pv = vloadv(node, p);
+        realv qv = diag[node] * pv - linked_sum(p, node, sy, sz, links[node]);
+        vstorev(qv, node, q);
+        pq += pv * qv;
+    }
+    vstorev(pq, (size_t)k * ny + j, partial);
+}
+
+// The half sweep of `smooth` over the row's nodes of `colour`, then the row's sums of f . u and of
+// f . f / diag^2 over all its unknowns (those of the other colour are final: this sweep reads them).
+__kernel void smooth_dot(__global REAL* u, __global const REAL* f, __global const uchar* mask,
+                         __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz,
+                         int colour, __global REAL* partial) {
+    int j = get_global_id(0), k = get_global_id(1);
+    size_t sy = nx, sz = (size_t)nx * ny;
+    realv fu = (realv)(0), ff = (realv)(0);
+    for (int i = 0; i < nx; ++i) {
+        size_t node = NODE(i, j, k);
+        if (mask[node] != UNKNOWN) continue;
+        realv fv = vloadv(node, f), uv;
+        if (((i + j + k) & 1) == colour) {
+            uv = (fv + linked_sum(u, node, sy, sz, links[node])) / diag[node];
+            vstorev(uv, node, u);
+        } else {
+            uv = vloadv(node, u);
+        }
+        REAL w = (REAL)1 / diag[node];
+        fu += fv * uv;
+        ff += (w * w) * fv * fv;
+    }
+    vstorev(fu, 2 * ((size_t)k * ny + j), partial);
+    vstorev(ff, 2 * ((size_t)k * ny + j) + 1, partial);
+}

@@ -190,6 +190,16 @@ class _NumpyBackend:
         am = a[mask].astype(np.float64)
         return np.einsum("nl,nl->l", am, b[mask]), np.einsum("nl,nl->l", am * self.weight, c[mask])
 
+    def laplacian_dot(self, p, q):
+        """q = A p on the finest level, and p . q per lane."""
+        self.laplacian(0, p, q)
+        return self.dot_pair(p, q, q)[0]
+
+    def smooth_dot(self, u, f, colour):
+        """A half sweep on the finest level, then f . u and sum f^2 / diag^2 per lane."""
+        self.smooth(0, u, f, colour)
+        return self.dot_pair(f, u, f)
+
 
 class _OpenCLBackend:
     """The kernels of ``harmonic.cl`` on one device; vectors are device buffers."""
@@ -205,7 +215,8 @@ class _OpenCLBackend:
         self.program = engine.program("harmonic", dtype, lanes=lanes)
         self.kernels = {name: cl.Kernel(self.program, name) for name in (
             "laplacian", "residual", "smooth", "smooth_from_zero", "restrict_residual", "prolong_add",
-            "update_solution", "update_direction", "dot_pair", "gather_nodes", "scatter_entries")}
+            "update_solution", "update_direction", "dot_pair", "gather_nodes", "scatter_entries",
+            "laplacian_dot", "smooth_dot")}
         mf = cl.mem_flags
         self.mask_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.where(m, UNKNOWN, 0).astype(np.uint8)) for m in masks]
@@ -220,6 +231,9 @@ class _OpenCLBackend:
         n = masks[0].size
         self.dot_items = int(min(DOT_ITEMS, n))
         self.partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.dot_items * self.lanes * self.itemsize)
+        nx, ny, nz = self.dims[0]
+        self.rows = (int(ny), int(nz))          # the fused products' work-items: one per grid row
+        self.row_partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * int(ny) * int(nz) * self.lanes * self.itemsize)
         self.scalar = [cl.Buffer(engine.context, mf.READ_ONLY, self.lanes * self.itemsize) for _ in range(2)]
 
     @property
@@ -305,6 +319,21 @@ class _OpenCLBackend:
         self.kernels["update_direction"](self.queue, (self.masks[0].size,), None, p, z,
                                          self._set_scalar(1, beta), self.mask_buffers[0])
 
+    def laplacian_dot(self, p, q):
+        self.kernels["laplacian_dot"](self.queue, self.rows, None, p, q, *self._operator(0), *self.dims[0],
+                                      self.row_partial)
+        return self._row_sums(1)[0]
+
+    def smooth_dot(self, u, f, colour):
+        self.kernels["smooth_dot"](self.queue, self.rows, None, u, f, *self._operator(0), *self.dims[0],
+                                   np.int32(colour), self.row_partial)
+        return tuple(self._row_sums(2))
+
+    def _row_sums(self, count):
+        partial = np.empty((self.rows[0] * self.rows[1], count, self.lanes), dtype=self.real)
+        self.cl.enqueue_copy(self.queue, partial, self.row_partial)
+        return partial.astype(np.float64).sum(axis=0)
+
     def dot_pair(self, a, b, c):
         self.kernels["dot_pair"](self.queue, (self.dot_items,), None, a, b, c, self.partial,
                                  self.mask_buffers[0], self.diag_buffers[0], np.int32(self.masks[0].size))
@@ -373,7 +402,8 @@ class LaplaceSolver:
         return [m.shape for m in self.masks]
 
     def _vcycle(self, level, u, f, scratch):
-        """u = (approximate inverse of A) f, from u = 0; symmetric in f."""
+        """u = (approximate inverse of A) f, from u = 0; symmetric in f. On the finest level its
+        last half sweep also sums ``(f . u, f . f / diag^2)`` per lane, which it returns."""
         b = self.backend
         b.smooth_from_zero(level, u, f)          # red, then black: the first sweep
         if level == self.levels - 1:
@@ -390,9 +420,13 @@ class LaplaceSolver:
         b.restrict(level, scratch, fc)
         self._vcycle(level + 1, uc, fc, sc)
         b.prolong_add(level + 1, uc, u)
-        for _ in range(SWEEPS):                  # black, then red: the adjoint of the sweeps before
+        for _ in range(SWEEPS - 1):              # black, then red: the adjoint of the sweeps before
             b.smooth(level, u, f, 1)
             b.smooth(level, u, f, 0)
+        b.smooth(level, u, f, 1)
+        if level == 0:
+            return b.smooth_dot(u, f, 0)
+        b.smooth(level, u, f, 0)
 
     def solve(self, rhs, nodes=None):
         """Solve ``A x = rhs`` for one batch.
@@ -425,19 +459,16 @@ class LaplaceSolver:
         at_unknown = self.masks[0].ravel()[entries.row]
         b.write_entries(f, entries.row[at_unknown], entries.col[at_unknown], entries.data[at_unknown])
         b.copy(f, r)                                  # r = b - A x0, x0 = 0
-        self._vcycle(0, z, r, q)
-        rz, rr = b.dot_pair(r, z, r)
+        rz, rr = self._vcycle(0, z, r, q)
         norm_b = np.sqrt(rr)
         target = self.tolerance * norm_b
         b.copy(z, p)
         iterations = 0
         while np.any(np.sqrt(rr) > target) and iterations < self.max_iterations:
-            b.laplacian(0, p, q)
-            pq, _ = b.dot_pair(p, q, q)
+            pq = b.laplacian_dot(p, q)
             alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=pq > 0)
             b.update_solution(x, r, p, q, alpha)
-            self._vcycle(0, z, r, q)
-            rz_new, rr = b.dot_pair(r, z, r)
+            rz_new, rr = self._vcycle(0, z, r, q)
             beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
             rz = rz_new
             b.update_direction(p, z, beta)
