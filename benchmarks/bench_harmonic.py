@@ -9,7 +9,7 @@ same two cages, in the Blender venv that ``make test`` builds (.venv/blender; sk
 where it is missing): issue 15's target is the 64^3 bind in the 162-vertex cage faster than it.
 Prints a table and writes JSON to benchmarks/results/.
 
-    .venv/bin/python benchmarks/bench_harmonic.py [--quick]
+    .venv/bin/python benchmarks/bench_harmonic.py [--quick] [--repeats 2]
 """
 import argparse
 import json
@@ -59,15 +59,20 @@ def _peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _bind(resolution, n_cage, queue):
+def _bind(resolution, n_cage, repeats, queue):
+    """The bind in a fresh process (its first: the OpenCL programs loaded, pyopencl's launchers
+    generated), then the best of ``repeats`` more in the same process, as Mesh Deform's best of 3."""
     import spacedeform as sd
     from spacedeform.datasets import icosphere
 
     points = icosphere(6, 1.0)[0]
     cage = sd.Cage(*icosphere(CAGES[n_cage], 1.3))
-    start = time.perf_counter()
-    coords = sd.harmonic_coordinates(points, cage, resolution=resolution, progress=False)
-    seconds = time.perf_counter() - start
+    times = []
+    for _ in range(1 + repeats):
+        start = time.perf_counter()
+        coords = sd.harmonic_coordinates(points, cage, resolution=resolution, progress=False)
+        times.append(time.perf_counter() - start)
+    seconds, best = times[0], min(times[1:], default=times[0])
     rng = np.random.default_rng(0)
     A, t = rng.normal(size=(3, 3)) + 2 * np.eye(3), rng.normal(size=3)
     posed = cage.vertices @ A.T + t
@@ -76,6 +81,7 @@ def _bind(resolution, n_cage, queue):
     W = coords.weights
     p = coords.parameters
     queue.put({"resolution": resolution, "cage_vertices": n_cage, "points": len(points), "seconds": seconds,
+               "best_seconds": best, "all_seconds": times, "stage_seconds": p["stage_seconds"],
                "affine_error": error, "peak_mb": _peak_mb(), "nnz": int(W.nnz),
                "sparse_mb": (W.data.nbytes + W.indices.nbytes + W.indptr.nbytes) / 2**20,
                "iterations": p["iterations"], "batch_iterations": p["batch_iterations"],
@@ -133,6 +139,7 @@ def _run(target, *args):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="32^3 and 64^3 only, no direct solve")
+    parser.add_argument("--repeats", type=int, default=2, help="binds after the first in each process")
     args = parser.parse_args()
     import pyopencl
     import scipy
@@ -144,9 +151,10 @@ def main():
     runs = []
     for n_cage in (42, 162):
         for resolution in ((32, 64) if args.quick else (32, 64, 128)):
-            result = _run(_bind, resolution, n_cage)
+            result = _run(_bind, resolution, n_cage, args.repeats)
             runs.append(result)
-            print(f"bind {resolution:4d}^3 cage {n_cage:4d}: {result['seconds']:8.2f} s, affine error "
+            print(f"bind {resolution:4d}^3 cage {n_cage:4d}: {result['seconds']:8.2f} s first, "
+                  f"{result['best_seconds']:7.2f} s best of {args.repeats} more, affine error "
                   f"{result['affine_error']:.1e}, peak {result['peak_mb']:7.0f} MB, {result['nnz']} weights "
                   f"({result['sparse_mb']:.1f} MB), {result['iterations']} iterations, residual "
                   f"{result['residual']:.1e}", flush=True)
@@ -158,12 +166,15 @@ def main():
             continue
         ours = next(r for r in runs if r["resolution"] == 64 and r["cage_vertices"] == n_cage)
         figures["bind_64_over_mesh_deform"] = ours["seconds"] / figures["seconds"]
+        figures["best_bind_64_over_mesh_deform"] = ours["best_seconds"] / figures["seconds"]
         print(f"Mesh Deform (Blender {figures['bpy']}, precision 5) cage {n_cage:4d}: {figures['seconds']:.2f} s "
               f"(best of {len(figures['all_seconds'])}); our 64^3 bind takes {figures['bind_64_over_mesh_deform']:.2f}x "
-              f"its time", flush=True)
+              f"its time first in a process, {figures['best_bind_64_over_mesh_deform']:.2f}x at best", flush=True)
     if mesh_deform[162] is not None:
-        met = mesh_deform[162]["bind_64_over_mesh_deform"] < 1
-        print(f"target (issue 15): 64^3 in the 162-vertex cage faster than Mesh Deform: {'met' if met else 'NOT met'}")
+        figures = mesh_deform[162]
+        print(f"target (issue 15): 64^3 in the 162-vertex cage faster than Mesh Deform: best of each "
+              f"{'met' if figures['best_bind_64_over_mesh_deform'] < 1 else 'NOT met'}, our first bind in a process "
+              f"{'met' if figures['bind_64_over_mesh_deform'] < 1 else 'NOT met'}")
     direct = None if args.quick else _run(_direct, 64, 162)
     if direct:
         print(f"direct SuperLU 64^3 cage 162: {direct['seconds']:.2f} s (factor {direct['factor_seconds']:.2f} s), "
