@@ -5,6 +5,9 @@
 // One grid node holds LANES right-hand sides (cage vertices) as one explicit vector (realv), so
 // every operation works on LANES coordinate functions at once, with one mask test per node and
 // contiguous loads and stores. Node (i, j, k) of an (nx, ny, nz) grid is at ((k * ny + j) * nx + i).
+// The host launches every kernel with one work-group size (GROUP work-items along x), the global
+// size rounded up to it, so that PoCL builds each kernel once, not once per grid size (about 0.15 s
+// each, 5 s for a harmonic bind on a grid of new dimensions); work-items past the grid return.
 // mask: UNKNOWN marks the nodes solved for; the known values (Dirichlet nodes, cut edges) are all in
 // the right-hand side, so every vector holds zeros at every node that is not UNKNOWN and the
 // kernels write nothing there. Unknown nodes are never on the grid's border, so their six
@@ -37,6 +40,7 @@ inline realv linked_sum(__global const REAL* u, size_t node, size_t sy, size_t s
 __kernel void laplacian(__global const REAL* p, __global REAL* q, __global const uchar* mask,
                         __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= nx) return;
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     size_t sy = nx, sz = (size_t)nx * ny;
@@ -48,6 +52,7 @@ __kernel void residual(__global const REAL* u, __global const REAL* f, __global 
                        __global const uchar* mask, __global const REAL* diag, __global const uchar* links,
                        int nx, int ny, int nz) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= nx) return;
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     size_t sy = nx, sz = (size_t)nx * ny;
@@ -73,6 +78,7 @@ __kernel void smooth(__global REAL* u, __global const REAL* f, __global const uc
 __kernel void smooth_from_zero(__global REAL* u, __global const REAL* f, __global const uchar* mask,
                                __global const REAL* diag, int nx, int ny, int nz, int colour) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= nx) return;
     size_t node = NODE(i, j, k);
     if (mask[node] == UNKNOWN && ((i + j + k) & 1) == colour)
         vstorev(vloadv(node, f) / diag[node], node, u);
@@ -85,6 +91,7 @@ __kernel void smooth_from_zero(__global REAL* u, __global const REAL* f, __globa
 __kernel void restrict_residual(__global const REAL* r, __global REAL* fc, __global const uchar* maskc,
                                 int nx, int ny, int nz, int cx, int cy, int cz) {
     int I = get_global_id(0), J = get_global_id(1), K = get_global_id(2);
+    if (I >= cx) return;
     size_t coarse = ((size_t)K * cy + J) * cx + I;
     if (maskc[coarse] != UNKNOWN) return;
     realv sum = (realv)(0);
@@ -101,6 +108,7 @@ __kernel void restrict_residual(__global const REAL* r, __global REAL* fc, __glo
 __kernel void prolong_add(__global const REAL* ec, __global REAL* u, __global const uchar* mask,
                           int nx, int ny, int nz, int cx, int cy, int cz) {
     int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    if (i >= nx) return;
     size_t node = NODE(i, j, k);
     if (mask[node] != UNKNOWN) return;
     int i0 = i >> 1, i1 = (i + 1) >> 1, j0 = j >> 1, j1 = (j + 1) >> 1, k0 = k >> 1, k1 = (k + 1) >> 1;
@@ -114,9 +122,9 @@ __kernel void prolong_add(__global const REAL* ec, __global REAL* u, __global co
 // x += alpha p, r -= alpha q (alpha per lane), at the unknown nodes (flat index).
 __kernel void update_solution(__global REAL* x, __global REAL* r, __global const REAL* p,
                               __global const REAL* q, __global const REAL* alpha,
-                              __global const uchar* mask) {
+                              __global const uchar* mask, int n) {
     size_t node = get_global_id(0);
-    if (mask[node] != UNKNOWN) return;
+    if (node >= (size_t)n || mask[node] != UNKNOWN) return;
     realv a = vloadv(0, alpha);
     vstorev(vloadv(node, x) + a * vloadv(node, p), node, x);
     vstorev(vloadv(node, r) - a * vloadv(node, q), node, r);
@@ -124,9 +132,9 @@ __kernel void update_solution(__global REAL* x, __global REAL* r, __global const
 
 // p = z + beta p, at the unknown nodes.
 __kernel void update_direction(__global REAL* p, __global const REAL* z, __global const REAL* beta,
-                               __global const uchar* mask) {
+                               __global const uchar* mask, int n) {
     size_t node = get_global_id(0);
-    if (mask[node] != UNKNOWN) return;
+    if (node >= (size_t)n || mask[node] != UNKNOWN) return;
     vstorev(vloadv(node, z) + vloadv(0, beta) * vloadv(node, p), node, p);
 }
 
@@ -152,15 +160,17 @@ __kernel void dot_pair(__global const REAL* a, __global const REAL* b, __global 
 
 // The values of x at the nodes listed in `nodes` (those the points' interpolation reads), packed:
 // the host reads them instead of the whole grid.
-__kernel void gather_nodes(__global const REAL* x, __global const int* nodes, __global REAL* out) {
+__kernel void gather_nodes(__global const REAL* x, __global const int* nodes, __global REAL* out, int n) {
     size_t i = get_global_id(0);
+    if (i >= (size_t)n) return;
     vstorev(vloadv(nodes[i], x), i, out);
 }
 
 // A sparse right-hand side written into a zeroed vector: value e at lane lanes[e] of node nodes[e].
 __kernel void scatter_entries(__global REAL* f, __global const int* nodes, __global const int* lanes,
-                              __global const REAL* values) {
+                              __global const REAL* values, int n) {
     size_t e = get_global_id(0);
+    if (e >= (size_t)n) return;
     f[(size_t)nodes[e] * LANES + lanes[e]] = values[e];
 }
 

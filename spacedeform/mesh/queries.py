@@ -5,13 +5,14 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from ..backend.engine import LANES, NUMPY, resolve_device
+from ..backend.engine import LANES, NUMPY, item_sizes, resolve_device
 from ..tolerances import AMBIGUOUS_WINDING
 
 #: Point x triangle pairs per NumPy block.
 BLOCK = 1 << 20
-#: Winding numbers of at least this many point x triangle pairs are computed by the kernel.
-KERNEL_PAIRS = 1 << 20
+#: Winding numbers of at least this many point x triangle pairs are computed by the kernel (NumPy
+#: takes about 0.6 s a million pairs, the warm kernel a millisecond for the first hundred thousand).
+KERNEL_PAIRS = 1 << 14
 
 
 def normalized_cage_frame(cage, points):
@@ -58,7 +59,7 @@ def winding_numbers(points, cage, *, device=None):
         part = np.ascontiguousarray(local[start:start + step])
         point_buffer = cl.Buffer(engine.context, flags.READ_ONLY | flags.COPY_HOST_PTR, hostbuf=part)
         out_buffer = cl.Buffer(engine.context, flags.WRITE_ONLY, part.nbytes // 3)
-        kernel(engine.queue, (-(-len(part) // LANES["float64"]),), None, point_buffer, corner_buffer,
+        kernel(engine.queue, *item_sizes(-(-len(part) // LANES["float64"])), point_buffer, corner_buffer,
                np.int32(len(part)), np.int32(len(corners)), out_buffer)
         cl.enqueue_copy(engine.queue, out[start:start + len(part)], out_buffer)
     engine.queue.finish()

@@ -6,7 +6,7 @@ import numpy as np
 from scipy import sparse
 
 from ...mesh.queries import closest_cage_points, winding_numbers
-from .grid import BOUNDARY, EXTERIOR, FIXED, INTERIOR
+from .grid import BOUNDARY, EXTERIOR, FIXED, INTERIOR, classify_cells
 from .laplace import UNKNOWN
 
 #: A node closer than this (in cells, along a grid axis) to the cage becomes a Dirichlet node.
@@ -121,9 +121,7 @@ class _FirstCrossings(NamedTuple):
 def boundary_scheme(grid, cage, cell_labels):
     """The symmetric Shortley-Weller system (see :class:`BoundaryScheme`)."""
     shape = (grid.n_nodes, cage.n_vertices)
-    first = _first_crossings(grid, cage)
-    corner_boundary, corner_interior, all_interior = _corner_masks(cell_labels)
-    labels = _node_labels(grid, cage, first, corner_boundary, all_interior)
+    first, (corner_boundary, corner_interior, _), labels = _labelled(grid, cage, cell_labels)
     fixed_nodes, unknown = np.flatnonzero(labels == FIXED), np.flatnonzero(labels == UNKNOWN)
     known = _coo([_fixed_values(first, fixed_nodes)], shape)
     diag, links, terms = _operator(grid, first, labels, unknown)
@@ -137,6 +135,27 @@ def boundary_scheme(grid, cage, cell_labels):
     return BoundaryScheme(labels=labels.reshape(grid.node_shape), theta=first.theta, diag=diag, links=links,
                           rhs=rhs, known=known, repaired=len(repaired), fixed_nodes=fixed_nodes,
                           unknown_nodes=unknown)
+
+
+def coarse_operator(grid, cage):
+    """The scheme's operator on a coarse multigrid level's ``grid`` (the same cage at a multiple of
+    the spacing): ``(labels, diag, links)`` as :func:`boundary_scheme` builds them, without its
+    right-hand side. As the multigrid's coarse operators they took the CG from 6-7 iterations a
+    batch to 5 at 32^3-128^3 (162-vertex cage), where the plain 7-point Laplacian on the coarsened
+    unknowns puts the boundary up to a coarse cell away."""
+    first, _, labels = _labelled(grid, cage, classify_cells(grid, cage))
+    unknown = np.flatnonzero(labels == UNKNOWN)
+    diag, links, _ = _operator(grid, first, labels, unknown)
+    for inner, _ in _leaks(grid, first, labels, unknown):
+        np.add.at(diag, inner, 1.0)                    # as boundary_scheme's repairs
+    return labels.reshape(grid.node_shape), diag, links
+
+
+def _labelled(grid, cage, cell_labels):
+    """The first crossings, the corner masks of the cell labels and the node labels."""
+    first = _first_crossings(grid, cage)
+    corners = _corner_masks(cell_labels)
+    return first, corners, _node_labels(grid, cage, first, corners[0], corners[2])
 
 
 def _first_crossings(grid, cage):
@@ -221,16 +240,22 @@ def _fixed_couplings(grid, first, labels, unknown, known):
     return couplings
 
 
-def _repairs(grid, cage, first, labels, unknown):
-    """Unknown-exterior edges with no crossing: their unknowns and rhs triplets of a mid-edge crossing."""
-    nodes, repairs = [np.zeros(0, dtype=np.int64)], []
+def _leaks(grid, first, labels, unknown):
+    """Unknown-exterior edges with no crossing, direction by direction: their unknown and exterior ends."""
     for _, neighbour, _, crossed in _edges(grid, first, unknown):
         leak = ~crossed & (labels[neighbour] == EXTERIOR)
         if leak.any():
-            mid = 0.5 * (grid.node_positions(unknown[leak]) + grid.node_positions(neighbour[leak]))
-            columns, bary = _closest_hats(cage, mid)
-            nodes.append(unknown[leak])
-            repairs.append(_hat_triplets(unknown[leak], columns, 2 * bary))
+            yield unknown[leak], neighbour[leak]
+
+
+def _repairs(grid, cage, first, labels, unknown):
+    """Unknown-exterior edges with no crossing: their unknowns and rhs triplets of a mid-edge crossing."""
+    nodes, repairs = [np.zeros(0, dtype=np.int64)], []
+    for inner, outer in _leaks(grid, first, labels, unknown):
+        mid = 0.5 * (grid.node_positions(inner) + grid.node_positions(outer))
+        columns, bary = _closest_hats(cage, mid)
+        nodes.append(inner)
+        repairs.append(_hat_triplets(inner, columns, 2 * bary))
     return np.concatenate(nodes), repairs
 
 

@@ -8,7 +8,7 @@ import time
 import numpy as np
 from scipy import sparse
 
-from ...backend.engine import NUMPY, resolve_precision
+from ...backend.engine import NUMPY, item_sizes, resolve_precision
 from ...backend.memory import shares_host_memory
 from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
@@ -18,9 +18,9 @@ from ..footprint import check_harmonic_memory
 from ..mvc import mean_value_coordinates, mean_value_weights_numpy
 from ..method import Method, Option
 from ..outside import OUTSIDE_POLICIES, check_outside_policy, outside_message
-from .boundary import boundary_scheme
+from .boundary import boundary_scheme, coarse_operator
 from .grid import Grid, classify_cells, interpolation_matrices, locate, points_inside
-from .laplace import UNKNOWN, LaplaceSolver
+from .laplace import UNKNOWN, LaplaceSolver, multigrid_masks
 
 #: Every kept weight's gradient may move by (|w| + CORRECTION_FLOOR) times the correction's factor.
 CORRECTION_FLOOR = 1e-3
@@ -269,7 +269,7 @@ def positive_correction(w, indices, vertices, points, indptr, engine=None):
         w_in, indices_in, points_in, indptr_in = (cl.Buffer(context, source, hostbuf=a) for a in inputs[-1])
         weights_out = cl.Buffer(context, flags.WRITE_ONLY, max(end - begin, 1) * 8)
         deviation_out = cl.Buffer(context, flags.WRITE_ONLY, (last - first) * 8)
-        kernel(queue, (last - first,), None, w_in, indices_in, vertex_buffer, points_in, indptr_in, weights_out,
+        kernel(queue, *item_sizes(last - first), w_in, indices_in, vertex_buffer, points_in, indptr_in, weights_out,
                deviation_out, np.int32(last - first))
         if end > begin:
             cl.enqueue_copy(queue, out[begin:end], weights_out)
@@ -525,8 +525,9 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     nodes = _read_nodes(matrices)
     if grid is None:
         scheme = boundary_scheme(placement, cage, cells)
-        solver = LaplaceSolver(scheme.labels == UNKNOWN, scheme.diag, scheme.links, engine, used_dtype,
-                               tolerance=tolerance, max_iterations=max_iterations)
+        unknown = scheme.labels == UNKNOWN
+        solver = LaplaceSolver(unknown, scheme.diag, scheme.links, engine, used_dtype, tolerance=tolerance,
+                               max_iterations=max_iterations, coarse=_coarse_operators(placement, cage, unknown))
         iterations, kept = [], []
         stages["boundary"], clock = time.perf_counter() - clock, time.perf_counter()
         batches = _solved_batches(solver, scheme, cage.n_vertices, iterations, kept if keep_grid else None,
@@ -581,6 +582,13 @@ def harmonic_coordinates(points, cage, *, resolution=64, tolerance=1e-6, thresho
     if keep_grid and grid is None:
         coordinates.grid = HarmonicGrid(placement, cage, scheme.labels, cells, kept, known, threshold, solve)
     return coordinates
+
+
+def _coarse_operators(grid, cage, unknown):
+    """The boundary scheme's operator on each coarse multigrid level of ``grid``
+    (:func:`~.boundary.coarse_operator`; the levels' cells are the fine ones halved)."""
+    return [coarse_operator(Grid(grid.origin, grid.spacing * 2 ** level, grid.cells // 2 ** level), cage)
+            for level in range(1, len(multigrid_masks(unknown)))]
 
 
 def _solved_batches(solver, scheme, V, iterations, kept, progress, nodes):

@@ -5,7 +5,7 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from ...backend.engine import LANES, NUMPY
+from ...backend.engine import LANES, NUMPY, item_sizes
 
 #: Label of the nodes solved for in the masks (kernels/harmonic.cl has the same value).
 UNKNOWN = 2
@@ -13,6 +13,8 @@ UNKNOWN = 2
 COARSEST_CELLS = 4
 #: Work-items of the dot-product kernel.
 DOT_ITEMS = 4096
+#: The one work-group size (along x) of every grid kernel, on a CPU and on a GPU (kernels/harmonic.cl).
+GROUP = {"cpu": 16, "gpu": 64}
 #: Symmetric red-black sweeps of a V-cycle on each level before the coarse correction, and as many
 #: after: 2 took 7 iterations instead of 11 at 64^3 (a batch 0.35 against 0.41-0.45 s).
 SWEEPS = 2
@@ -38,14 +40,38 @@ def multigrid_masks(unknown):
     return masks
 
 
-def coarse_operators(masks):
-    """(diag, links) of every coarse level: the plain 7-point Laplacian on its unknown nodes."""
+def coarse_operators(masks, rediscretised=None):
+    """(diag, links) of every coarse level: the plain 7-point Laplacian on its unknown nodes, or the
+    fine operator's scheme rediscretised on that level (``rediscretised``: one ``(labels, diag, links)``
+    per coarse level, :func:`~.boundary.coarse_operator`) at the level's unknowns that it solves for
+    too, the plain operator at the others, and a link only where both of its nodes keep it (a
+    symmetric operator)."""
     out = []
-    for mask in masks[1:]:
-        diag = np.where(mask, 6.0, 0.0).ravel()
-        links = np.where(mask, 0x3F, 0).astype(np.uint8).ravel()
-        out.append((diag, links))
+    for level, mask in enumerate(masks[1:]):
+        diag = np.where(mask, 6.0, 0.0)
+        links = np.where(mask, 0x3F, 0).astype(np.uint8)
+        if rediscretised is not None:
+            labels, scheme_diag, scheme_links = rediscretised[level]
+            own = mask & (labels == UNKNOWN)
+            diag = np.where(own, np.asarray(scheme_diag).reshape(mask.shape), diag)
+            links = _symmetric_links(np.where(own, np.asarray(scheme_links).reshape(mask.shape), links), mask)
+        out.append((diag.ravel(), links.ravel()))
     return out
+
+
+def _symmetric_links(links, mask):
+    """``links`` (nz, ny, nx) kept where the neighbour is an unknown of ``mask`` that links back (unknowns
+    are never on the border, so the wrap of ``np.roll`` reaches no unknown)."""
+    out = np.zeros_like(links)
+    for axis in range(3):                       # bit 2 * axis + side: axis 0 is x, the last array axis
+        for side in (0, 1):
+            bit, back = np.uint8(1 << (2 * axis + side)), np.uint8(1 << (2 * axis + 1 - side))
+            step = 1 if side else -1
+            neighbour_links = np.roll(links, -step, axis=2 - axis)
+            neighbour_mask = np.roll(mask, -step, axis=2 - axis)
+            keep = ((links & bit) != 0) & neighbour_mask & ((neighbour_links & back) != 0)
+            out |= np.where(keep, bit, np.uint8(0))
+    return np.where(mask, out, np.uint8(0))
 
 
 def laplace_system(unknown, diag, links):
@@ -227,9 +253,10 @@ class _OpenCLBackend:
         self.link_buffers = [cl.Buffer(engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                        hostbuf=np.ascontiguousarray(l, dtype=np.uint8)) for _, l in operators]
         self.dims = [tuple(np.int32(n) for n in m.shape[::-1]) for m in masks]  # nx, ny, nz
+        self.group = GROUP["gpu" if engine.device.type & cl.device_type.GPU else "cpu"]
         self.itemsize = np.dtype(self.real).itemsize
         n = masks[0].size
-        self.dot_items = int(min(DOT_ITEMS, n))
+        self.dot_items = int(min(DOT_ITEMS, -(-n // self.group) * self.group))
         self.partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.dot_items * self.lanes * self.itemsize)
         nx, ny, nz = self.dims[0]
         self.rows = (int(ny), int(nz))          # the fused products' work-items: one per grid row
@@ -252,7 +279,8 @@ class _OpenCLBackend:
             mf = self.cl.mem_flags
             entries = [self.cl.Buffer(self.engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
                        for a in (nodes.astype(np.int32), lanes.astype(np.int32), values.astype(self.real))]
-            self.kernels["scatter_entries"](self.queue, (len(values),), None, vector, *entries)
+            self.kernels["scatter_entries"](self.queue, *self._items(len(values)), vector, *entries,
+                                            np.int32(len(values)))
 
     def read(self, vector, nodes=None):
         if nodes is None:
@@ -265,7 +293,8 @@ class _OpenCLBackend:
             listed = self.cl.Buffer(self.engine.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
                                     hostbuf=np.ascontiguousarray(nodes, dtype=np.int32))
             packed = self.cl.Buffer(self.engine.context, mf.WRITE_ONLY, out.nbytes)
-            self.kernels["gather_nodes"](self.queue, (len(nodes),), None, vector, listed, packed)
+            self.kernels["gather_nodes"](self.queue, *self._items(len(nodes)), vector, listed, packed,
+                                         np.int32(len(nodes)))
             self.cl.enqueue_copy(self.queue, out, packed)
         return out
 
@@ -276,35 +305,40 @@ class _OpenCLBackend:
         self.cl.enqueue_copy(self.queue, target, source)
 
     def _grid(self, level, half_x=False):
+        """The global and local sizes of a kernel over a level's nodes (half the x's: one colour)."""
         nx, ny, nz = (int(d) for d in self.dims[level])
-        return ((nx + 1) // 2 if half_x else nx, ny, nz)
+        x = (nx + 1) // 2 if half_x else nx
+        return (-(-x // self.group) * self.group, ny, nz), (self.group, 1, 1)
+
+    def _items(self, count):
+        return item_sizes(count, self.group)
 
     def _operator(self, level):
         return self.mask_buffers[level], self.diag_buffers[level], self.link_buffers[level]
 
     def laplacian(self, level, p, q):
-        self.kernels["laplacian"](self.queue, self._grid(level), None, p, q, *self._operator(level),
+        self.kernels["laplacian"](self.queue, *self._grid(level), p, q, *self._operator(level),
                                   *self.dims[level])
 
     def residual(self, level, u, f, r):
-        self.kernels["residual"](self.queue, self._grid(level), None, u, f, r, *self._operator(level),
+        self.kernels["residual"](self.queue, *self._grid(level), u, f, r, *self._operator(level),
                                  *self.dims[level])
 
     def smooth(self, level, u, f, colour):
-        self.kernels["smooth"](self.queue, self._grid(level, half_x=True), None, u, f,
+        self.kernels["smooth"](self.queue, *self._grid(level, half_x=True), u, f,
                                *self._operator(level), *self.dims[level], np.int32(colour))
 
     def smooth_from_zero(self, level, u, f):
-        self.kernels["smooth_from_zero"](self.queue, self._grid(level), None, u, f, self.mask_buffers[level],
+        self.kernels["smooth_from_zero"](self.queue, *self._grid(level), u, f, self.mask_buffers[level],
                                          self.diag_buffers[level], *self.dims[level], np.int32(0))
 
     def restrict(self, level, r, fc):
-        self.kernels["restrict_residual"](self.queue, self._grid(level + 1), None, r, fc,
+        self.kernels["restrict_residual"](self.queue, *self._grid(level + 1), r, fc,
                                           self.mask_buffers[level + 1], *self.dims[level],
                                           *self.dims[level + 1])
 
     def prolong_add(self, level, ec, u):
-        self.kernels["prolong_add"](self.queue, self._grid(level - 1), None, ec, u,
+        self.kernels["prolong_add"](self.queue, *self._grid(level - 1), ec, u,
                                     self.mask_buffers[level - 1], *self.dims[level - 1], *self.dims[level])
 
     def _set_scalar(self, k, values):
@@ -312,20 +346,21 @@ class _OpenCLBackend:
         return self.scalar[k]
 
     def update_solution(self, x, r, p, q, alpha):
-        self.kernels["update_solution"](self.queue, (self.masks[0].size,), None, x, r, p, q,
-                                        self._set_scalar(0, alpha), self.mask_buffers[0])
+        self.kernels["update_solution"](self.queue, *self._items(self.masks[0].size), x, r, p, q,
+                                        self._set_scalar(0, alpha), self.mask_buffers[0], np.int32(self.masks[0].size))
 
     def update_direction(self, p, z, beta):
-        self.kernels["update_direction"](self.queue, (self.masks[0].size,), None, p, z,
-                                         self._set_scalar(1, beta), self.mask_buffers[0])
+        self.kernels["update_direction"](self.queue, *self._items(self.masks[0].size), p, z,
+                                         self._set_scalar(1, beta), self.mask_buffers[0],
+                                         np.int32(self.masks[0].size))
 
     def laplacian_dot(self, p, q):
-        self.kernels["laplacian_dot"](self.queue, self.rows, None, p, q, *self._operator(0), *self.dims[0],
+        self.kernels["laplacian_dot"](self.queue, self.rows, (1, 1), p, q, *self._operator(0), *self.dims[0],
                                       self.row_partial)
         return self._row_sums(1)[0]
 
     def smooth_dot(self, u, f, colour):
-        self.kernels["smooth_dot"](self.queue, self.rows, None, u, f, *self._operator(0), *self.dims[0],
+        self.kernels["smooth_dot"](self.queue, self.rows, (1, 1), u, f, *self._operator(0), *self.dims[0],
                                    np.int32(colour), self.row_partial)
         return tuple(self._row_sums(2))
 
@@ -335,7 +370,7 @@ class _OpenCLBackend:
         return partial.astype(np.float64).sum(axis=0)
 
     def dot_pair(self, a, b, c):
-        self.kernels["dot_pair"](self.queue, (self.dot_items,), None, a, b, c, self.partial,
+        self.kernels["dot_pair"](self.queue, (self.dot_items,), (self.group,), a, b, c, self.partial,
                                  self.mask_buffers[0], self.diag_buffers[0], np.int32(self.masks[0].size))
         partial = np.empty((self.dot_items, 2, self.lanes), dtype=self.real)
         self.cl.enqueue_copy(self.queue, partial, self.partial)
@@ -363,16 +398,21 @@ class LaplaceSolver:
     lanes : int, optional
         Right-hand sides a solve takes (a power of two up to 16); default :data:`LANES` of the
         precision (8 in the NumPy twin).
+    coarse : list, optional
+        The operator rediscretised on each coarse level, as :func:`coarse_operators` takes it;
+        default the plain 7-point Laplacian there.
     """
 
-    def __init__(self, unknown, diag, links, engine, dtype, *, tolerance=1e-6, max_iterations=200, lanes=None):
+    def __init__(self, unknown, diag, links, engine, dtype, *, tolerance=1e-6, max_iterations=200, lanes=None,
+                 coarse=None):
         self.system = (unknown, diag, links, engine, dtype)
+        self.coarse_schemes = coarse
         self.masks = multigrid_masks(unknown)
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
         diag = np.where(np.asarray(unknown).ravel(), np.asarray(diag, dtype=np.float64).ravel(), 0.0)
         links = np.where(np.asarray(unknown).ravel(), np.asarray(links, dtype=np.uint8).ravel(), 0).astype(np.uint8)
-        operators = [(diag, links)] + coarse_operators(self.masks)
+        operators = [(diag, links)] + coarse_operators(self.masks, coarse)
         if engine == NUMPY:
             self.backend = _NumpyBackend(self.masks, operators, lanes or LANES["float64"], np.float64)
         else:
@@ -395,7 +435,8 @@ class LaplaceSolver:
         lanes = last_batch_lanes(count, self.lanes)
         if lanes == self.lanes:
             return self
-        return LaplaceSolver(*self.system, tolerance=self.tolerance, max_iterations=self.max_iterations, lanes=lanes)
+        return LaplaceSolver(*self.system, tolerance=self.tolerance, max_iterations=self.max_iterations, lanes=lanes,
+                             coarse=self.coarse_schemes)
 
     @property
     def level_shapes(self):
