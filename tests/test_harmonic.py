@@ -237,6 +237,37 @@ def test_solve_matches_direct_sparse_solve(device, dtype, tol):
     assert np.all(solved[~unknown.ravel()] == 0)
 
 
+@pytest.mark.parametrize("device", [None, "numpy"])
+def test_rediscretised_coarse_levels_solve_alike_in_fewer_iterations(device):
+    """The multigrid's coarse levels with the boundary scheme rediscretised there (what the bind
+    uses): symmetric coarse operators, the direct solution, and no more iterations than with the
+    plain Laplacian on the coarse levels."""
+    from spacedeform.coordinates.harmonic.coordinates import _coarse_operators
+    from spacedeform.coordinates.harmonic.laplace import coarse_operators, multigrid_masks
+
+    cage, grid, scheme = _small_system(32, subdivisions=2)
+    unknown = scheme.labels == UNKNOWN
+    engine = resolve_device(device)
+    if engine != "numpy" and not engine.has_float64:
+        pytest.skip("device without float64")
+    A, index = laplace_system(unknown, scheme.diag, scheme.links)
+    direct = spsolve(A.tocsc(), scheme.rhs[index].toarray()[:, :8])
+    coarse = _coarse_operators(grid, cage, unknown)
+    masks = multigrid_masks(unknown)
+    assert len(coarse) == len(masks) - 1 >= 2
+    for mask, (diag, links) in zip(masks[1:], coarse_operators(masks, coarse)):
+        Ac, _ = laplace_system(mask, diag, links)
+        assert abs(Ac - Ac.T).max() == 0 and Ac.diagonal().min() > 0
+    solved = {}
+    for name, levels in (("plain", None), ("rediscretised", coarse)):
+        solver = LaplaceSolver(unknown, scheme.diag, scheme.links, engine, "float64", tolerance=1e-11,
+                               coarse=levels)
+        values, iterations, residual = solver.solve(scheme.rhs[:, :8])
+        np.testing.assert_allclose(values[index][:, :8], direct, atol=1e-9)
+        solved[name] = iterations
+    assert solved["rediscretised"] <= solved["plain"]
+
+
 @pytest.mark.parametrize("device, dtype", [(None, "float32"), (None, "float64"), ("numpy", "float64")])
 def test_a_narrowed_solver_solves_alike(device, dtype):
     """LaplaceSolver.narrowed (a last batch of a few cage vertices in fewer lanes) gives the wide
