@@ -182,6 +182,7 @@ __kernel void laplacian_dot(__global const REAL* p, __global REAL* q, __global c
                             __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz,
                             __global REAL* partial) {
     int j = get_global_id(0), k = get_global_id(1);
+    if (j >= ny) return;
     size_t sy = nx, sz = (size_t)nx * ny;
     realv pq = (realv)(0);
     for (int i = 0; i < nx; ++i) {
@@ -201,6 +202,7 @@ __kernel void smooth_dot(__global REAL* u, __global const REAL* f, __global cons
                          __global const REAL* diag, __global const uchar* links, int nx, int ny, int nz,
                          int colour, __global REAL* partial) {
     int j = get_global_id(0), k = get_global_id(1);
+    if (j >= ny) return;
     size_t sy = nx, sz = (size_t)nx * ny;
     realv fu = (realv)(0), ff = (realv)(0);
     for (int i = 0; i < nx; ++i) {

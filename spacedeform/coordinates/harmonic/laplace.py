@@ -260,6 +260,7 @@ class _OpenCLBackend:
         self.partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.dot_items * self.lanes * self.itemsize)
         nx, ny, nz = self.dims[0]
         self.rows = (int(ny), int(nz))          # the fused products' work-items: one per grid row
+        self.row_sizes = ((-(-int(ny) // self.group) * self.group, int(nz)), (self.group, 1))
         self.row_partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * int(ny) * int(nz) * self.lanes * self.itemsize)
         self.scalar = [cl.Buffer(engine.context, mf.READ_ONLY, self.lanes * self.itemsize) for _ in range(2)]
 
@@ -355,12 +356,12 @@ class _OpenCLBackend:
                                          np.int32(self.masks[0].size))
 
     def laplacian_dot(self, p, q):
-        self.kernels["laplacian_dot"](self.queue, self.rows, (1, 1), p, q, *self._operator(0), *self.dims[0],
+        self.kernels["laplacian_dot"](self.queue, *self.row_sizes, p, q, *self._operator(0), *self.dims[0],
                                       self.row_partial)
         return self._row_sums(1)[0]
 
     def smooth_dot(self, u, f, colour):
-        self.kernels["smooth_dot"](self.queue, self.rows, (1, 1), u, f, *self._operator(0), *self.dims[0],
+        self.kernels["smooth_dot"](self.queue, *self.row_sizes, u, f, *self._operator(0), *self.dims[0],
                                    np.int32(colour), self.row_partial)
         return tuple(self._row_sums(2))
 
