@@ -5,7 +5,7 @@ Implementation notes: ``docs/guide/implementation.md``.
 import numpy as np
 from scipy import sparse
 
-from ..backend.engine import NUMPY, resolve_device
+from ..backend.engine import NUMPY, item_sizes, resolve_device
 from ..backend.kernel_host import KernelHost, lane_padded
 
 #: The most Newton steps of the kernel's eigenvalue (it stops at rounding: 1 for a scaled rotation,
@@ -53,7 +53,7 @@ class RotationKernel(KernelHost):
             else:
                 source = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=part)
                 target = cl.Buffer(context, cl.mem_flags.WRITE_ONLY, part.nbytes)
-            self.kernel(queue, (-(-len(part) // self.lanes),), None, source, target, np.int32(len(part)))
+            self.kernel(queue, *item_sizes(-(-len(part) // self.lanes)), source, target, np.int32(len(part)))
             if host:
                 mapped, _ = cl.enqueue_map_buffer(queue, target, cl.map_flags.READ, 0, into.shape, into.dtype)
                 del mapped      # unmapping makes the kernel's writes visible in the host array
