@@ -175,6 +175,11 @@ def main():
         print(f"target (issue 15): 64^3 in the 162-vertex cage faster than Mesh Deform: best of each "
               f"{'met' if figures['best_bind_64_over_mesh_deform'] < 1 else 'NOT met'}, our first bind in a process "
               f"{'met' if figures['bind_64_over_mesh_deform'] < 1 else 'NOT met'}")
+    large = next((r for r in runs if r["resolution"] == 128 and r["cage_vertices"] == 162), None)
+    if large is not None:
+        print(f"target (issue 15): 128^3 in the 162-vertex cage under 20 s: first bind in a process "
+              f"{'met' if large['seconds'] < 20 else 'NOT met'} ({large['seconds']:.1f} s), best "
+              f"{'met' if large['best_seconds'] < 20 else 'NOT met'} ({large['best_seconds']:.1f} s)")
     direct = None if args.quick else _run(_direct, 64, 162)
     if direct:
         print(f"direct SuperLU 64^3 cage 162: {direct['seconds']:.2f} s (factor {direct['factor_seconds']:.2f} s), "
