@@ -13,7 +13,7 @@ the cage kept. Figures, each a best of repeats, in one process:
   can tell: near the cage (within the kernel's NEAR_TOLERANCE of it, 1e-3 cage sizes), far away
   (beyond FAR_TOLERANCE, 50 sizes), or the kernel's rounding estimate (the others);
 - Green float32 with 2 % of the points just outside the cage (pushed out of it along the scan's
-  normals), over MVC on the same points;
+  normals), over MVC on the same points (the two called in turn, best of 5 rounds);
 - positive MVC at resolution 32 over MVC (200,000 points; ``--quick``: 30,000).
 
 Prints a table and writes every figure, the machine and the versions to a JSON file.
@@ -22,6 +22,7 @@ import argparse
 import datetime
 import os
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -56,6 +57,19 @@ def surface_samples(mesh, count, rng):
     c = corners[face]
     points = c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
     return points, cross[face] / np.maximum(area[face], 1e-300)[:, None]
+
+
+def interleaved_best(repeats, *functions):
+    """The best seconds of each of ``functions`` over ``repeats`` rounds that call them in turn, so
+    that a ratio of two of them compares runs on the machine in the same state (two best-of series
+    one after the other gave Green ÷ MVC from 0.77 to 1.81 for the same code)."""
+    best = [float("inf")] * len(functions)
+    for _ in range(repeats):
+        for k, function in enumerate(functions):
+            start = time.perf_counter()
+            function()
+            best[k] = min(best[k], time.perf_counter() - start)
+    return best
 
 
 def case_points(mesh, cage, count, rng):
@@ -120,8 +134,9 @@ def main():
         _, small_rate, _ = mvc_rate(small, cage, repeats)
         near, far = reevaluation_reasons(inside, cage)
         mixed = np.concatenate([inside[len(outside):], outside])
-        mvc_mixed, _ = best_of(repeats, lambda: sd.mean_value_coordinates(mixed, cage, progress=False))
-        green_mixed, _ = best_of(repeats, lambda: sd.green_coordinates(mixed, cage, progress=False))
+        mvc_mixed, green_mixed = interleaved_best(max(repeats, 5),
+                                                  lambda: sd.mean_value_coordinates(mixed, cage, progress=False),
+                                                  lambda: sd.green_coordinates(mixed, cage, progress=False))
         pmvc_points = inside[:30_000] if args.quick else inside
         pmvc_seconds, _ = best_of(1, lambda: sd.positive_mean_value_coordinates(pmvc_points, cage, resolution=32,
                                                                                 progress=False))
