@@ -15,11 +15,13 @@ __all__ = ["check_dense_weights", "check_harmonic_memory", "check_pmvc_memory", 
 #: direction, 48 bytes; diagonal, links, labels), the solver's copies of the operator and the
 #: classification's and the scheme's temporaries (measured: 770 bytes a node in all at 96^3, float32).
 HARMONIC_NODE_BYTES = 160
-#: Per vector lane and node: the host batch of right-hand sides, its masked copy and the solution read
-#: back (3), and the device's six CG vectors plus three per coarse level (6 + 3/7).
-HARMONIC_HOST_VECTORS, HARMONIC_DEVICE_VECTORS = 3, 6 + 3 / 7
-#: The NumPy twin, per node: its six float64 coupling arrays and its stencil temporaries (ten vectors).
-HARMONIC_TWIN_NODE_BYTES, HARMONIC_TWIN_VECTORS = 50, 10
+#: Per vector lane and node: the solution read back (1: every node when the grid is kept, else only
+#: the interpolation's; the right-hand sides go as sparse entries), and the device's six CG vectors
+#: plus three per coarse level (6 + 3/7).
+HARMONIC_HOST_VECTORS, HARMONIC_DEVICE_VECTORS = 1, 6 + 3 / 7
+#: The NumPy twin, per node: its six float64 coupling arrays and its stencil temporaries (eight vectors;
+#: measured in all: 706 bytes a node at resolution 40 with 8 lanes, against an estimate of 1,345).
+HARMONIC_TWIN_NODE_BYTES, HARMONIC_TWIN_VECTORS = 50, 8
 #: Per weight (point x cage vertex) and matrix (the weights, each gradient): the raw interpolated values
 #: (CSR: 8 + 4 bytes) summed with the boundary values (a second copy); then the row correction's arrays
 #: on the kept entries, and those of the gradients' correction.
