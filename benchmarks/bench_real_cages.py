@@ -7,8 +7,9 @@ surface and near it (offsets along the normals of 1 % of the cage's size, seeded
 the cage kept. Figures, each a best of repeats, in one process:
 
 - MVC float32 bind rate (triangle·points per second) of 200,000 points, and its ratio to the
-  icosphere case of the same run (200,000 points in the unit ball inside a 162-vertex icosphere
-  cage of radius 1.3); a 30,000-point bind's rate over the 200,000-point one;
+  icosphere case (200,000 points in the unit ball inside a 162-vertex icosphere cage of radius 1.3)
+  and a 30,000-point bind's rate over the 200,000-point one, the three called in turn, best of 5
+  rounds;
 - the fraction of points the float32 kernel re-evaluated in float64, and why, as far as the host
   can tell: near the cage (within the kernel's NEAR_TOLERANCE of it, 1e-3 cage sizes), far away
   (beyond FAR_TOLERANCE, 50 sizes), or the kernel's rounding estimate (the others);
@@ -129,9 +130,15 @@ def main():
             print(f"{name}: skipped ({error})")
             continue
         inside, outside = case_points(mesh, cage, count, rng)
-        seconds, rate, flagged = mvc_rate(inside, cage, repeats)
         small = inside[:30_000] if count > 30_000 else inside[:5_000]
-        _, small_rate, _ = mvc_rate(small, cage, repeats)
+        flagged = sd.mean_value_coordinates(inside, cage, progress=False).parameters["reevaluated"]
+        # the case, the icosphere and the small bind called in turn: their ratios compare one machine state
+        seconds, case_ico_seconds, small_seconds = interleaved_best(
+            max(repeats, 5), *(lambda p=p, c=c: sd.mean_value_coordinates(p, c, progress=False)
+                               for p, c in ((inside, cage), (ball, ico), (small, cage))))
+        rate = len(inside) * len(cage.triangles) / seconds
+        case_ico_rate = len(ball) * len(ico.triangles) / case_ico_seconds
+        small_rate = len(small) * len(cage.triangles) / small_seconds
         near, far = reevaluation_reasons(inside, cage)
         mixed = np.concatenate([inside[len(outside):], outside])
         mvc_mixed, green_mixed = interleaved_best(max(repeats, 5),
@@ -142,7 +149,8 @@ def main():
                                                                                 progress=False))
         mvc_pmvc_points, _ = best_of(repeats, lambda: sd.mean_value_coordinates(pmvc_points, cage, progress=False))
         row = {"case": name, "points": len(inside), "triangles": len(cage.triangles), "mvc_s": seconds,
-               "mvc_rate": rate, "rate_over_icosphere": rate / ico_rate, "small_points": len(small),
+               "mvc_rate": rate, "icosphere_rate": case_ico_rate, "rate_over_icosphere": rate / case_ico_rate,
+               "small_points": len(small),
                "small_over_large_rate": small_rate / rate, "reevaluated_fraction": flagged / len(inside),
                "near_fraction": near / len(inside), "far_fraction": far / len(inside),
                "rounding_fraction": max(flagged - near - far, 0) / len(inside),
