@@ -23,14 +23,13 @@ import argparse
 import datetime
 import os
 import sys
-import time
 import warnings
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_arap import best_of  # noqa: E402
-from bench_mvc import machine_info, versions, write_json  # noqa: E402
+from bench_mvc import best_times_interleaved, machine_info, versions, write_json  # noqa: E402
 
 import spacedeform as sd  # noqa: E402
 from spacedeform.backend.engine import resolve_device  # noqa: E402
@@ -58,19 +57,6 @@ def surface_samples(mesh, count, rng):
     c = corners[face]
     points = c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
     return points, cross[face] / np.maximum(area[face], 1e-300)[:, None]
-
-
-def interleaved_best(repeats, *functions):
-    """The best seconds of each of ``functions`` over ``repeats`` rounds that call them in turn, so
-    that a ratio of two of them compares runs on the machine in the same state (two best-of series
-    one after the other gave Green ÷ MVC from 0.77 to 1.81 for the same code)."""
-    best = [float("inf")] * len(functions)
-    for _ in range(repeats):
-        for k, function in enumerate(functions):
-            start = time.perf_counter()
-            function()
-            best[k] = min(best[k], time.perf_counter() - start)
-    return best
 
 
 def case_points(mesh, cage, count, rng):
@@ -133,17 +119,17 @@ def main():
         small = inside[:30_000] if count > 30_000 else inside[:5_000]
         flagged = sd.mean_value_coordinates(inside, cage, progress=False).parameters["reevaluated"]
         # the case, the icosphere and the small bind called in turn: their ratios compare one machine state
-        seconds, case_ico_seconds, small_seconds = interleaved_best(
-            max(repeats, 5), *(lambda p=p, c=c: sd.mean_value_coordinates(p, c, progress=False)
-                               for p, c in ((inside, cage), (ball, ico), (small, cage))))
+        seconds, case_ico_seconds, small_seconds = best_times_interleaved(
+            [lambda p=p, c=c: sd.mean_value_coordinates(p, c, progress=False)
+             for p, c in ((inside, cage), (ball, ico), (small, cage))], max(repeats, 5))
         rate = len(inside) * len(cage.triangles) / seconds
         case_ico_rate = len(ball) * len(ico.triangles) / case_ico_seconds
         small_rate = len(small) * len(cage.triangles) / small_seconds
         near, far = reevaluation_reasons(inside, cage)
         mixed = np.concatenate([inside[len(outside):], outside])
-        mvc_mixed, green_mixed = interleaved_best(max(repeats, 5),
-                                                  lambda: sd.mean_value_coordinates(mixed, cage, progress=False),
-                                                  lambda: sd.green_coordinates(mixed, cage, progress=False))
+        mvc_mixed, green_mixed = best_times_interleaved(
+            [lambda: sd.mean_value_coordinates(mixed, cage, progress=False),
+             lambda: sd.green_coordinates(mixed, cage, progress=False)], max(repeats, 5))
         pmvc_points = inside[:30_000] if args.quick else inside
         pmvc_seconds, _ = best_of(1, lambda: sd.positive_mean_value_coordinates(pmvc_points, cage, resolution=32,
                                                                                 progress=False))
