@@ -1,8 +1,9 @@
 // The positivity-preserving correction of harmonic coordinates, one work-item per point (row):
 // exponential tilting w_j exp(mu . d_j) / Z of the row's kept weights w_j (d_j = v_j - x, the
-// normalized cage frame, computed here from the weight's vertex index: not stored per weight), mu minimising the convex F(mu) = log sum_j w_j exp(mu . d_j) by damped
-// Newton steps with an Armijo line search, so that the row reproduces its point (sum p_j d_j = 0)
-// with a partition of unity. The same algorithm, step for step, as its NumPy twin
+// normalized cage frame, computed here from the weight's vertex index: not stored per weight), mu
+// minimising the convex F(mu) = log sum_j w_j exp(mu . d_j) by damped Newton steps with an Armijo
+// line search, so that the row reproduces its point (sum p_j d_j = 0) with a partition of unity.
+// The same algorithm, step for step, as its NumPy twin
 // spacedeform.coordinates.harmonic.coordinates._positive_correction. Built in float64 only.
 //
 // Build options beyond the common ones: -DITERATIONS=<Newton steps> -DCORRECTION_TOL=<stop when
@@ -94,7 +95,8 @@ __kernel void positive_correction(__global const REAL *w, __global const int *in
         REAL t = 1;
         int accepted = 0;
         for (int search = 0; search < SEARCH_STEPS; ++search) {
-            const REAL trial = objective(w, indices, vertices, x0, x1, x2, first, last, m0 + t * s0, m1 + t * s1, m2 + t * s2);
+            const REAL trial = objective(w, indices, vertices, x0, x1, x2, first, last,
+                                         m0 + t * s0, m1 + t * s1, m2 + t * s2);
             // Armijo's decrease, or a decrease below F's rounding (near the optimum, where
             // Newton's full step is right and no trial can be told apart from F)
             if (trial <= F + (REAL)1e-4 * t * slope || -slope <= (REAL)1e-15 * (fabs(F) + 1)) {

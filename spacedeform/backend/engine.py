@@ -112,14 +112,6 @@ def resolve_precision(device, dtype):
     return engine, ("float64" if engine == NUMPY else engine.check_dtype(dtype))
 
 
-def item_sizes(count, group=16):
-    """Global and local sizes of a 1-D launch over ``count`` work-items in work-groups of ``group``
-    (the kernel returns past ``count``). One local size for every count: PoCL builds a kernel's
-    work-group function for each local size it is launched with, and the size it picks itself changes
-    with the global size, which cost about 0.15 s a launch of each new size (cached on disk)."""
-    return (-(-int(count) // group) * group,), (group,)
-
-
 def storage_lanes(engine, dtype):
     """Points per vector of the storage a kernel writes: 1 for the NumPy twin, else ``LANES``."""
     return 1 if engine == NUMPY else LANES[canonical_dtype(dtype)]

@@ -17,6 +17,14 @@ def lane_padded(count, lanes):
     return -(-count // lanes) * lanes
 
 
+def item_sizes(count, group=16):
+    """Global and local sizes of a 1-D launch over ``count`` work-items in work-groups of ``group``
+    (the kernel returns past ``count``). One local size for every count: PoCL builds a kernel's
+    work-group function for each local size it is launched with, and the size it picks itself changes
+    with the global size, which cost about 0.15 s a launch of each new size (cached on disk)."""
+    return (lane_padded(int(count), group),), (group,)
+
+
 def aligned_empty(shape, dtype, alignment=4096):
     """``np.empty`` whose data starts on an ``alignment``-byte boundary. NumPy's large arrays start
     16 bytes into a page, so each kernel row store (LANES values, one cache line) would straddle

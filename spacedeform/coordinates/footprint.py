@@ -23,8 +23,8 @@ HARMONIC_HOST_VECTORS, HARMONIC_DEVICE_VECTORS = 1, 6 + 3 / 7
 #: measured in all: 706 bytes a node at resolution 40 with 8 lanes, against an estimate of 1,345).
 HARMONIC_TWIN_NODE_BYTES, HARMONIC_TWIN_VECTORS = 50, 8
 #: Per weight (point x cage vertex) and matrix (the weights, each gradient): the raw interpolated values
-#: (CSR: 8 + 4 bytes) summed with the boundary values (a second copy); then the row correction's arrays
-#: on the kept entries, and those of the gradients' correction.
+#: (dense, 8 bytes) and the boundary values' product added to them (CSR, 12), rounded up; then the row
+#: correction's arrays on the kept entries, and those of the gradients' correction.
 HARMONIC_WEIGHT_BYTES, CORRECTION_WEIGHT_BYTES, GRADIENT_CORRECTION_BYTES = 24, 170, 30
 #: PMVC's NumPy twin, per pixel ray and cage triangle: three edge functions, the depth, the coverage
 #: mask and two temporaries.

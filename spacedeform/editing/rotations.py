@@ -5,8 +5,8 @@ Implementation notes: ``docs/guide/implementation.md``.
 import numpy as np
 from scipy import sparse
 
-from ..backend.engine import NUMPY, item_sizes, resolve_device
-from ..backend.kernel_host import KernelHost, lane_padded
+from ..backend.engine import NUMPY, resolve_device
+from ..backend.kernel_host import KernelHost, item_sizes, lane_padded
 
 #: The most Newton steps of the kernel's eigenvalue (it stops at rounding: 1 for a scaled rotation,
 #: 7-8 for ARAP's covariances on a surface, near rank 2, about 5-10 for a random covariance).

@@ -5,7 +5,8 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from ..backend.engine import LANES, NUMPY, item_sizes, resolve_device
+from ..backend.engine import LANES, NUMPY, resolve_device
+from ..backend.kernel_host import item_sizes
 from ..tolerances import AMBIGUOUS_WINDING
 
 #: Point x triangle pairs per NumPy block.

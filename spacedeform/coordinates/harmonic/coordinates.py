@@ -8,7 +8,8 @@ import time
 import numpy as np
 from scipy import sparse
 
-from ...backend.engine import NUMPY, item_sizes, resolve_precision
+from ...backend.engine import NUMPY, resolve_precision
+from ...backend.kernel_host import item_sizes
 from ...backend.memory import shares_host_memory
 from ...backend.progress import progress_bar
 from ...mesh.cage import warn_if_self_intersecting
@@ -92,10 +93,12 @@ class HarmonicGrid:
         """Yields the solved values of each batch at ``nodes`` (flat indices), (len(nodes), k), zero off
         the UNKNOWN nodes."""
         unknown = np.flatnonzero(self.node_labels.ravel() == UNKNOWN)
+        place = np.minimum(np.searchsorted(unknown, nodes), max(len(unknown) - 1, 0))
+        solved_at = np.flatnonzero(unknown[place] == nodes) if len(unknown) else np.zeros(0, dtype=np.int64)
         for solved in self.solved:
-            values = np.zeros((self.grid.n_nodes, solved.shape[1]), dtype=solved.dtype)
-            values[unknown] = solved
-            yield values[nodes]
+            values = np.zeros((len(nodes), solved.shape[1]), dtype=solved.dtype)
+            values[solved_at] = solved[place[solved_at]]
+            yield values
 
     def defined(self, points):
         """(n,) bool: points whose cell has values at all eight corners (inside the cage, and
@@ -145,8 +148,8 @@ def _interpolated(matrices, batches, known, nodes):
     """Raw interpolated weights ``M @ (solved + known)`` for each interpolation matrix ``M``
     (n, nodes): the boundary values' part, then each batch of solved values at the matrices'
     ``nodes`` (:func:`_read_nodes`; (len(nodes), k) ndarrays) interpolated on its own and added to
-    its columns, by the matrices' entries in their own order (the same sums as with every node). The bind and the look-up in a kept grid both
-    go through here, so they round alike. Returns one (n, V) float64 ndarray per matrix: harmonic
+    its columns, by the matrices' entries in their own order (the same sums as with every node).
+    The bind and the look-up in a kept grid both go through here, so they round alike. Returns one (n, V) float64 ndarray per matrix: harmonic
     functions are positive inside the cage, so the raw values are dense, and a dense array takes
     8 bytes a value where CSR took 12 (and 0.45 s at 64^3 for 41k points and 162 vertices to stack)."""
     out = [np.asarray((matrix @ known).todense()) for matrix in matrices]
@@ -174,9 +177,8 @@ def sparse_weights(weights, gradients, points, cage, threshold, report=None, eng
 
     ``weights`` is a dense (n, V) array of raw interpolated values (:func:`_interpolated`);
     ``gradients`` three such arrays or None. Returns CSR matrices (the gradients on the weights'
-    pattern). ``report``
-    (a dict), if given, receives ``unreproduced`` (rows whose point the correction could not
-    reproduce to CORRECTION_TOLERANCE) and ``reproduction_deviation`` (their largest error, in
+    pattern). ``report`` (a dict), if given, receives ``unreproduced`` (rows whose point the
+    correction could not reproduce to CORRECTION_TOLERANCE) and ``reproduction_deviation`` (their largest error, in
     cage sizes). The correction runs in ``kernels/correction.cl`` on ``engine`` where it has float64,
     else in its NumPy twin.
     """

@@ -5,7 +5,8 @@ Implementation notes: ``docs/guide/implementation.md``.
 """
 import numpy as np
 
-from ...backend.engine import LANES, NUMPY, item_sizes
+from ...backend.engine import LANES, NUMPY
+from ...backend.kernel_host import item_sizes, lane_padded
 
 #: Label of the nodes solved for in the masks (kernels/harmonic.cl has the same value).
 UNKNOWN = 2
@@ -180,7 +181,6 @@ class _NumpyBackend:
         self.zero(u)
         self.smooth(level, u, f, 0)
 
-
     def restrict(self, level, r, fc):
         a = r
         for axis in range(3):
@@ -256,12 +256,12 @@ class _OpenCLBackend:
         self.group = GROUP["gpu" if engine.device.type & cl.device_type.GPU else "cpu"]
         self.itemsize = np.dtype(self.real).itemsize
         n = masks[0].size
-        self.dot_items = int(min(DOT_ITEMS, -(-n // self.group) * self.group))
+        self.dot_items = int(min(DOT_ITEMS, lane_padded(n, self.group)))
         self.partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.dot_items * self.lanes * self.itemsize)
-        nx, ny, nz = self.dims[0]
-        self.rows = (int(ny), int(nz))          # the fused products' work-items: one per grid row
-        self.row_sizes = ((-(-int(ny) // self.group) * self.group, int(nz)), (self.group, 1))
-        self.row_partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * int(ny) * int(nz) * self.lanes * self.itemsize)
+        _, ny, nz = (int(d) for d in self.dims[0])
+        self.rows = ny * nz                     # the fused products' work-items: one per grid row
+        self.row_sizes = ((lane_padded(ny, self.group), nz), (self.group, 1))
+        self.row_partial = cl.Buffer(engine.context, mf.READ_WRITE, 2 * self.rows * self.lanes * self.itemsize)
         self.scalar = [cl.Buffer(engine.context, mf.READ_ONLY, self.lanes * self.itemsize) for _ in range(2)]
 
     @property
@@ -309,7 +309,7 @@ class _OpenCLBackend:
         """The global and local sizes of a kernel over a level's nodes (half the x's: one colour)."""
         nx, ny, nz = (int(d) for d in self.dims[level])
         x = (nx + 1) // 2 if half_x else nx
-        return (-(-x // self.group) * self.group, ny, nz), (self.group, 1, 1)
+        return (lane_padded(x, self.group), ny, nz), (self.group, 1, 1)
 
     def _items(self, count):
         return item_sizes(count, self.group)
@@ -366,7 +366,7 @@ class _OpenCLBackend:
         return tuple(self._row_sums(2))
 
     def _row_sums(self, count):
-        partial = np.empty((self.rows[0] * self.rows[1], count, self.lanes), dtype=self.real)
+        partial = np.empty((self.rows, count, self.lanes), dtype=self.real)
         self.cl.enqueue_copy(self.queue, partial, self.row_partial)
         return partial.astype(np.float64).sum(axis=0)
 
